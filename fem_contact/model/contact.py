@@ -1,0 +1,458 @@
+"""Contact interfaces: slave nodes against master segments, with search, history and assembly.
+
+A :class:`ContactInterface` is one pass of node-to-segment contact: slave nodes (with their
+tributary weights) against a chain of straight master segments, all given as indices into
+the scene's *contact node table* (reference coordinates ``X`` (N, 2) and global DOFs
+``dofs`` (N, 2)). A rigid platen appears in that table as two nodes that share the
+platen's two DOFs, so scatter-adding a pair's forces onto them gives the platen's
+resultant, and its tangent the rigid-translation chain rule, with no special case.
+
+Search (each evaluation): a KD-tree over the current master segment midpoints gives the
+``k`` nearest segments of each slave node; the pair is the candidate whose projection lies
+on the segment (within ``xi_tol``) with the smallest ``|g|``. Only pairs with
+``-search_distance < g < search_distance`` are evaluated; the cost grows with the number of
+nearby pairs, not with all slave x segment pairs.
+
+History: the law state per slave node, and the last converged contact point (segment and
+``xi``), from which the slip of the current step is measured (DESIGN 1.1). If the node moved
+onto a neighbouring segment, the old point is re-expressed in the new segment's parameter
+(using reference lengths); trial values are committed only by :meth:`commit`.
+
+Variants (``algorithm``):
+
+* ``one_pass``: slave forces at the slave node, reactions on the master segment by the
+  segment's linear shape functions at the projection (the classical NTS; variationally
+  consistent, fails the contact patch test for non-matching meshes);
+* ``two_pass``: the scene builds two one-pass interfaces, each side slave in turn, each with
+  weight 1/2;
+* ``modified``: the slave node's tributary area is split along the master surface into the
+  pieces that fall on each master segment (projected once per step); each piece is a pair
+  of its own, weighted by the piece's length, with the slave node's gap. Master nodes then
+  receive the consistent nodal forces of a uniform pressure, which is what the classical
+  variant misses (Zavarise & De Lorenzis, IJNME 79, 2009, in spirit). See docs/contact.md.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from fem_contact.kernels import nts
+from fem_contact.kernels.laws import FLAG_CLOSED, ContactLaw, LawResult
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ContactEvaluation:
+    """What one evaluation of an interface produced (for assembly and output)."""
+
+    rows: np.ndarray  # residual scatter: global DOF indices (m*6,)
+    res: np.ndarray  # residual values (m*6,)
+    K_rows: np.ndarray | None
+    K_cols: np.ndarray | None
+    K_vals: np.ndarray | None
+    pair_slave: np.ndarray  # (m,) slave index (into the interface's slave list) of each pair
+    pair_seg: np.ndarray  # (m,) master segment of each pair
+    law: LawResult | None  # law output per pair
+    kin: nts.Kinematics | None
+    failed: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+
+
+class ContactInterface:
+    """One pass of node-to-segment contact (see the module docstring).
+
+    Parameters
+    ----------
+    name: label for messages and output.
+    X, dofs: the scene's contact node table, (N, 2) reference coordinates and (N, 2) DOFs.
+    slaves: (S,) node indices; weights: (S,) tributary areas [m^2] (pass weight included).
+    segments: (M, 2) node index pairs, oriented so the outward normal is on the right.
+    law: the contact law; algorithm: "one_pass" or "modified".
+    """
+
+    def __init__(
+        self,
+        name: str,
+        X: np.ndarray,
+        dofs: np.ndarray,
+        slaves: np.ndarray,
+        weights: np.ndarray,
+        segments: np.ndarray,
+        law: ContactLaw,
+        *,
+        algorithm: str = "one_pass",
+        search_distance: float | None = None,
+        xi_tol: float = 1e-3,
+        k_nearest: int = 6,
+        slave_neighbours: np.ndarray | None = None,
+    ):
+        if algorithm not in ("one_pass", "modified"):
+            raise ValueError(f"unknown contact algorithm {algorithm!r}")
+        self.name = name
+        self.X = X
+        self.dofs = dofs
+        self.slaves = np.asarray(slaves, dtype=np.int64)
+        self.weights = np.asarray(weights, dtype=float)
+        self.segments = np.asarray(segments, dtype=np.int64)
+        self.law = law
+        self.algorithm = algorithm
+        self.xi_tol = xi_tol
+        seg_len = np.linalg.norm(X[self.segments[:, 1]] - X[self.segments[:, 0]], axis=1)
+        if np.any(seg_len <= 0):
+            raise ValueError(f"contact {name}: master segment of zero length")
+        self.seg_len0 = seg_len
+        self.search_distance = float(search_distance) if search_distance else float(seg_len.max())
+        self.k = int(min(k_nearest, len(self.segments)))
+        # master chains: order, arc coordinates (reference), closed loops
+        (self.chain_order, self.chain_id, self.chain_closed) = _order_chains(self.segments)
+        self.n_chains = int(self.chain_id.max()) + 1
+        self.arc0 = self._arc_starts(seg_len)
+        self.chain_period = self.chain_period_cur.copy()
+        S = len(self.slaves)
+        self.g0 = np.zeros(S)
+        self.bonded = np.zeros(S, dtype=bool)
+        self.state = law.initial_state(S, self.bonded)
+        self.seg_c = -np.ones(S, dtype=np.int64)  # committed contact segment
+        self.xi_c = np.zeros(S)  # committed projection on it
+        # for the modified variant: neighbouring slave nodes (S, 2): previous, next (or -1)
+        self.slave_neighbours = slave_neighbours
+        self._pieces = None
+        # trial values of the last evaluation (committed by commit())
+        self._trial_state = None
+        self._trial_seg = None
+        self._trial_xi = None
+        self.last: ContactEvaluation | None = None
+
+    # ------------------------------------------------------------------ geometry
+    def _current(self, U, idx):
+        return self.X[idx] + U[self.dofs[idx]]
+
+    def _seg_coords(self, U):
+        return self._current(U, self.segments.reshape(-1)).reshape(-1, 2, 2)
+
+    def _closest(self, xs, seg_x, *, clip: bool = False):
+        """Closest master segment of each point xs (n, 2): (seg, xi, g, found).
+
+        ``clip=False``: among the k nearest segments, those whose projection lies on the
+        segment (within xi_tol), smallest |g|. ``clip=True``: smallest distance to the
+        segment (projection clipped), always found.
+        """
+        mid = 0.5 * (seg_x[:, 0] + seg_x[:, 1])
+        _, cand = cKDTree(mid).query(xs, k=self.k)
+        cand = np.asarray(cand).reshape(len(xs), self.k)
+        n, k = cand.shape
+        c = cand.reshape(-1)
+        xi, g = nts.project(np.repeat(xs, k, axis=0), seg_x[c, 0], seg_x[c, 1])
+        xi = xi.reshape(n, k)
+        g = g.reshape(n, k)
+        if clip:
+            xc = np.clip(xi, 0.0, 1.0)
+            pts = seg_x[cand, 0] + xc[..., None] * (seg_x[cand, 1] - seg_x[cand, 0])
+            score = np.linalg.norm(pts - xs[:, None, :], axis=2)
+            xi = xc
+        else:
+            valid = (xi >= -self.xi_tol) & (xi <= 1.0 + self.xi_tol)
+            score = np.where(valid, np.abs(g), np.inf)
+        j = np.argmin(score, axis=1)
+        rows = np.arange(n)
+        return cand[rows, j], xi[rows, j], g[rows, j], np.isfinite(score[rows, j])
+
+    def _xi_ref_pairs(self, slave_idx, seg):
+        """Committed contact point of the slaves, in the parameter of segment ``seg``.
+
+        The committed point's arc coordinate along the master chain (reference lengths) is
+        re-expressed on the new segment; a node without history gets its step-start point.
+        """
+        seg_c = self.seg_c[slave_idx]
+        xi_c = self.xi_c[slave_idx]
+        arc = self.arc0[np.maximum(seg_c, 0)] + xi_c * self.seg_len0[np.maximum(seg_c, 0)]
+        diff = arc - self.arc0[seg]
+        closed = self.chain_period[seg] > 0
+        P = np.where(closed, self.chain_period[seg], 1.0)
+        diff = np.where(closed, (diff + 0.5 * P) % P - 0.5 * P, diff)
+        return np.where(seg_c >= 0, diff / self.seg_len0[seg], np.nan)
+
+    # ------------------------------------------------------------------ stepping
+    def begin_step(self, U):
+        """Call with the converged displacement before each step.
+
+        Gives nodes without contact history their reference point, and (``modified``)
+        splits the slave areas onto the master segments for this step.
+        """
+        seg_x = self._seg_coords(U)
+        xs = self._current(U, self.slaves)
+        seg, xi, g, found = self._closest(xs, seg_x)
+        new = (self.seg_c < 0) & found
+        self.seg_c[new] = seg[new]
+        self.xi_c[new] = xi[new]
+        if self.algorithm == "modified":
+            self._pieces = self._split_areas(U, seg_x, seg, xi, found)
+
+    def commit(self):
+        """Accept the trial history of the last evaluation (after global convergence)."""
+        if self._trial_state is None:
+            return
+        self.state = self._trial_state
+        self.seg_c = self._trial_seg
+        self.xi_c = self._trial_xi
+
+    def _split_areas(self, U, seg_x, seg, xi, found):
+        """Pieces (slave, segment, weight, xi_centroid) of the slave areas on the master.
+
+        Each slave node's tributary region (from the midpoint of its previous slave facet to
+        the midpoint of its next one) is projected onto the master chain; its weight is
+        split in proportion to the length falling on each master segment.
+        """
+        S = len(self.slaves)
+        xs = self._current(U, self.slaves)
+        nb = self.slave_neighbours
+        if nb is None:
+            nb = -np.ones((S, 2), dtype=np.int64)
+        xp = np.where((nb[:, 0] >= 0)[:, None], 0.5 * (xs + xs[np.maximum(nb[:, 0], 0)]), xs)
+        xn = np.where((nb[:, 1] >= 0)[:, None], 0.5 * (xs + xs[np.maximum(nb[:, 1], 0)]), xs)
+        L = np.linalg.norm(seg_x[:, 1] - seg_x[:, 0], axis=1)
+        # arc coordinate along the master chains at the step start (current lengths)
+        arc_start = self._arc_starts(L)
+        ends = np.concatenate([xp, xn])
+        es, exi, _, _ = self._closest(ends, seg_x, clip=True)
+        a_end = arc_start[es] + exi * L[es]
+        a, b = a_end[:S], a_end[S:]
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        # closed chains: an interval that straddles the wrap point is taken the short way
+        per = self.chain_period_cur
+        P = per[es[:S]]
+        wrap = (P > 0) & (hi - lo > 0.5 * np.where(P > 0, P, np.inf))
+        lo, hi = np.where(wrap, hi, lo), np.where(wrap, lo + P, hi)
+        # candidate segments: all of each chain, expanded by searchsorted on the starts
+        starts = arc_start
+        ends_ = arc_start + L
+        order = np.argsort(starts)
+        s_sorted = starts[order]
+        pieces = []
+        for shift in (0.0, 1.0):  # second pass catches the wrapped part of closed chains
+            offs = shift * per[order]
+            valid = (shift == 0.0) | (per[order] > 0)
+            ss = s_sorted + offs
+            i0 = np.searchsorted(ss, lo, side="right") - 1
+            i1 = np.searchsorted(ss, hi, side="left")
+            i0 = np.clip(i0, 0, len(ss) - 1)
+            i1 = np.clip(i1, 0, len(ss))
+            cnt = np.maximum(i1 - i0, 0)
+            sl = np.repeat(np.arange(S), cnt)
+            pos = np.repeat(i0, cnt) + (np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+            k = order[pos]
+            ok = valid[pos]
+            s0 = starts[k] + offs[pos]
+            e0 = ends_[k] + offs[pos]
+            ov_lo = np.maximum(lo[sl], s0)
+            ov_hi = np.minimum(hi[sl], e0)
+            length = ov_hi - ov_lo
+            keep = ok & (length > 1e-12 * L[k])
+            pieces.append(
+                (sl[keep], k[keep], length[keep], (0.5 * (ov_lo + ov_hi)[keep] - s0[keep]) / L[k][keep])
+            )
+        p_sl = np.concatenate([p[0] for p in pieces])
+        p_k = np.concatenate([p[1] for p in pieces])
+        p_len = np.concatenate([p[2] for p in pieces])
+        p_xic = np.concatenate([p[3] for p in pieces])
+        tot = np.bincount(p_sl, weights=p_len, minlength=S)
+        # nodes whose region has no extent on the master: one piece at their projection
+        lone = np.nonzero((tot <= 0) & found)[0]
+        p_sl = np.concatenate([p_sl, lone])
+        p_k = np.concatenate([p_k, seg[lone]])
+        p_w = np.concatenate(
+            [self.weights[p_sl[: len(p_len)]] * p_len / tot[p_sl[: len(p_len)]], self.weights[lone]]
+        )
+        p_xic = np.concatenate([p_xic, np.clip(xi[lone], 0.0, 1.0)])
+        return p_sl, p_k, p_w, p_xic
+
+    def _arc_starts(self, L):
+        """Arc coordinate of each segment's start along its chain, for lengths L (M,).
+
+        Chains are laid end to end with a gap between them so that intervals on different
+        chains never overlap. Sets ``chain_period_cur`` (chain length for closed chains, 0
+        for open ones, per segment).
+        """
+        Lo = L[self.chain_order]
+        cid = self.chain_id[self.chain_order]
+        excl = np.cumsum(Lo) - Lo
+        first = np.searchsorted(cid, np.arange(self.n_chains))
+        length = np.bincount(self.chain_id, weights=L, minlength=self.n_chains)
+        gap = 10.0 * L.sum()
+        offset = np.concatenate([[0.0], np.cumsum(length + gap)[:-1]])
+        arc = np.empty(len(L))
+        arc[self.chain_order] = excl - excl[first][cid] + offset[cid]
+        self.chain_period_cur = np.where(
+            self.chain_closed[self.chain_id], length[self.chain_id], 0.0)
+        return arc
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate(self, U, *, tangent: bool = True) -> ContactEvaluation:
+        """Residual and tangent contributions at global displacement U (trial history kept)."""
+        seg_x = self._seg_coords(U)
+        xs_all = self._current(U, self.slaves)
+        seg, xi, g, found = self._closest(xs_all, seg_x)
+        near = found & (np.abs(g) < self.search_distance)
+        near |= found & (self.bonded & (self.state.get("broken", np.zeros(len(g))) == 0))
+
+        # trial history: every slave node starts "open"; pairs in contact overwrite it
+        trial = {k: v.copy() for k, v in self.state.items()}
+        trial["eps_t_p"] = trial["eps_t"].copy()
+        self._trial_seg = np.where(found, seg, self.seg_c)
+        self._trial_xi = np.where(found, xi, self.xi_c)
+        self._trial_state = trial
+
+        p_sl = np.nonzero(near)[0]
+        m = len(p_sl)
+        if m == 0:
+            ev = ContactEvaluation(np.zeros(0, np.int64), np.zeros(0), None, None, None,
+                                   p_sl, p_sl, None, None)
+            self.last = ev
+            return ev
+        p_seg = seg[p_sl]
+        nodes_s = self.slaves[p_sl]
+        n1 = self.segments[p_seg, 0]
+        n2 = self.segments[p_seg, 1]
+        xi_ref = self._xi_ref_pairs(p_sl, p_seg)
+        xi_ref = np.where(np.isnan(xi_ref), xi[p_sl], xi_ref)
+        kin = nts.kinematics(xs_all[p_sl], seg_x[p_seg, 0], seg_x[p_seg, 1], xi_ref, second=tangent)
+        law = self.law
+        old = {k: v[p_sl] for k, v in self.state.items()}
+        eps_n = -(kin.g - self.g0[p_sl]) / law.l_n
+        eps_t = old["eps_t"] + kin.s / law.l_t
+        out = law.update(eps_n, eps_t, old)
+        for k, v in out.state.items():
+            trial[k][p_sl] = v
+        pdofs = np.concatenate([self.dofs[nodes_s], self.dofs[n1], self.dofs[n2]], axis=1)
+
+        if self.algorithm == "one_pass" or self._pieces is None:
+            res, Ke = nts.element_vectors(kin, out.sigma_n, out.tau, out.D, self.weights[p_sl],
+                                          law.l_n, law.l_t, tangent=tangent)
+            rows = pdofs.reshape(-1)
+            vals = res.reshape(-1)
+            if tangent:
+                K_rows = np.repeat(pdofs, 6, axis=1).reshape(-1)
+                K_cols = np.tile(pdofs, (1, 6)).reshape(-1)
+                K_vals = Ke.reshape(-1)
+        else:
+            rows, vals, K_rows, K_cols, K_vals = self._assemble_pieces(
+                p_sl, pdofs, kin, out, tangent)
+        if not tangent:
+            K_rows = K_cols = K_vals = None
+        ev = ContactEvaluation(rows, vals, K_rows, K_cols, K_vals, p_sl, p_seg, out, kin,
+                               out.failed)
+        self.last = ev
+        return ev
+
+    def _assemble_pieces(self, p_sl, pdofs, kin, out, tangent):
+        """``modified`` variant: distribute each node's contact force over its pieces.
+
+        Per slave node in contact (its pair on the closest segment gives sigma_n, tau, n, t):
+        ``F = -sigma_n n + tau t``; a piece (weight w, segment k, centroid xi_c) adds
+        ``w F`` to the slave node and ``-w (1 - xi_c) F``, ``-w xi_c F`` to the nodes of k.
+        The tangent is the exact derivative of that with the pieces frozen for the step.
+        """
+        S = len(self.slaves)
+        pair_of = -np.ones(S, dtype=np.int64)
+        pair_of[p_sl] = np.arange(len(p_sl))
+        q_sl, q_k, q_w, q_xc = self._pieces
+        sel = pair_of[q_sl] >= 0
+        q_sl, q_k, q_w, q_xc = q_sl[sel], q_k[sel], q_w[sel], q_xc[sel]
+        q_pair = pair_of[q_sl]
+        nrm, tng = kin.normal[q_pair], kin.tangent[q_pair]
+        sig, tau = out.sigma_n[q_pair], out.tau[q_pair]
+        F = -sig[:, None] * nrm + tau[:, None] * tng  # (q, 2)
+        b = np.stack([np.ones_like(q_xc), -(1.0 - q_xc), -q_xc], axis=1)  # (q, 3)
+        qdofs = np.concatenate(
+            [self.dofs[self.slaves[q_sl]], self.dofs[self.segments[q_k, 0]],
+             self.dofs[self.segments[q_k, 1]]], axis=1)  # (q, 6)
+        res = (q_w[:, None, None] * b[:, :, None] * F[:, None, :]).reshape(-1, 6)
+        rows = qdofs.reshape(-1)
+        vals = res.reshape(-1)
+        if not tangent:
+            return rows, vals, None, None, None
+        law = self.law
+        D = out.D[q_pair]
+        deps_n = -kin.dg[q_pair] / law.l_n
+        deps_t = kin.ds[q_pair] / law.l_t
+        dsig = D[:, 0, 0, None] * deps_n + D[:, 0, 1, None] * deps_t  # (q, 6)
+        dtau = D[:, 1, 0, None] * deps_n + D[:, 1, 1, None] * deps_t
+        # dt/du = (I - t t^T)/l [0, -I, I];  dn/du = R dt/du
+        P = (np.eye(2)[None] - np.einsum("qi,qj->qij", tng, tng)) / kin.length[q_pair][:, None, None]
+        dt = np.concatenate([np.zeros_like(P), -P, P], axis=2)  # (q, 2, 6)
+        dn = np.einsum("ij,qjk->qik", nts._R, dt)
+        dF = (-np.einsum("qi,qj->qij", nrm, dsig) - sig[:, None, None] * dn
+              + np.einsum("qi,qj->qij", tng, dtau) + tau[:, None, None] * dt)  # (q, 2, 6)
+        Kq = (q_w[:, None, None, None] * b[:, :, None, None] * dF[:, None, :, :]).reshape(-1, 6, 6)
+        cols = pdofs[q_pair]  # the primary pair's DOFs
+        K_rows = np.repeat(qdofs, 6, axis=1).reshape(-1)
+        K_cols = np.tile(cols, (1, 6)).reshape(-1)
+        return rows, vals, K_rows, K_cols, Kq.reshape(-1)
+
+    # ------------------------------------------------------------------ output
+    def point_data(self, U):
+        """Per slave node in contact at the last evaluation: arrays for output."""
+        ev = self.last
+        if ev is None or ev.law is None:
+            return None
+        sl = ev.pair_slave
+        out, kin = ev.law, ev.kin
+        w = self.weights[sl]
+        force = w[:, None] * (out.sigma_n[:, None] * kin.normal - out.tau[:, None] * kin.tangent)
+        return {
+            "slave": sl,
+            "x": self._current(U, self.slaves[sl]),
+            "gap": kin.g,
+            "sigma_n": out.sigma_n,
+            "tau": out.tau,
+            "force": force,  # force exerted ON the slave node [N]
+            "flags": out.flags,
+            "state": {k: v[sl] for k, v in self._trial_state.items()},
+        }
+
+    def n_closed(self) -> int:
+        ev = self.last
+        if ev is None or ev.law is None:
+            return 0
+        return int(np.count_nonzero(ev.law.flags & FLAG_CLOSED))
+
+
+def _order_chains(segments):
+    """Order segments into chains following ``end node -> start node``.
+
+    Returns ``order`` (M,) (each chain's segments consecutive, in order), ``chain_id`` (M,)
+    per segment, and ``closed`` (n_chains,) bool. Setup only (a walk over the segments).
+    """
+    M = len(segments)
+    nmax = int(segments.max()) + 1
+    start_of = -np.ones(nmax, dtype=np.int64)
+    start_of[segments[:, 0]] = np.arange(M)
+    nxt = start_of[segments[:, 1]]
+    has_prev = np.zeros(M, dtype=bool)
+    has_prev[nxt[nxt >= 0]] = True
+    heads = list(np.nonzero(~has_prev)[0])
+    order, chain_id, closed = [], np.empty(M, dtype=np.int64), []
+    seen = np.zeros(M, dtype=bool)
+    c = 0
+    while True:
+        if heads:
+            k = heads.pop(0)
+            is_closed = False
+        else:
+            rest = np.nonzero(~seen)[0]
+            if len(rest) == 0:
+                break
+            k = rest[0]
+            is_closed = True
+        while k >= 0 and not seen[k]:
+            seen[k] = True
+            order.append(k)
+            chain_id[k] = c
+            k = nxt[k]
+        closed.append(is_closed)
+        c += 1
+    return np.asarray(order, dtype=np.int64), chain_id, np.asarray(closed, dtype=bool)

@@ -1,0 +1,170 @@
+"""A scene: elastic bodies, rigid platens and contact interfaces on one set of unknowns.
+
+Global unknowns: each body's node-interleaved DOFs in turn, then two translation DOFs per
+platen. The bodies' stiffness is block diagonal and constant (assembled once per distinct
+body); contact adds a sparse, configuration-dependent part, assembled from COO triplets
+produced vectorised over pairs.
+
+The scene knows nothing about cases or files: :mod:`fem_contact.orchestration.build` wires
+a validated case into a scene.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from fem_contact.kernels.laws import ContactLaw
+from fem_contact.model.contact import ContactInterface
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Platen:
+    """A straight rigid segment with prescribed translation.
+
+    ``normal`` points toward the bodies it touches; the segment is centred at ``point``.
+    Its end points are oriented so that the normal is the segment's right-hand normal.
+    """
+
+    name: str
+    point: tuple[float, float]
+    normal: tuple[float, float]
+    length: float
+
+    def ends(self) -> np.ndarray:
+        n = np.asarray(self.normal, dtype=float)
+        n = n / np.linalg.norm(n)
+        t = np.array([-n[1], n[0]])
+        p = np.asarray(self.point, dtype=float)
+        return np.array([p - 0.5 * self.length * t, p + 0.5 * self.length * t])
+
+
+@dataclass
+class Prescribed:
+    """Prescribed values on global DOFs: ``U[dofs] = ref * amplitude(t)``."""
+
+    name: str
+    dofs: np.ndarray
+    ref: np.ndarray
+    amplitude: object  # callable t -> factor, or None for constant 1
+
+
+@dataclass
+class Scene:
+    bodies: list = field(default_factory=list)  # ElasticBody
+    body_names: list[str] = field(default_factory=list)
+    platens: list[Platen] = field(default_factory=list)
+    interfaces: list[ContactInterface] = field(default_factory=list)
+
+    def __post_init__(self):
+        self._finalised = False
+
+    # ------------------------------------------------------------------ layout
+    def finalise(self):
+        """Fix the DOF layout and the contact node table (bodies' nodes, platen ends)."""
+        offs = [0]
+        for b in self.bodies:
+            offs.append(offs[-1] + b.n_dofs)
+        self.body_offset = np.array(offs[:-1], dtype=np.int64)
+        self.platen_offset = offs[-1]
+        self.n_dofs = offs[-1] + 2 * len(self.platens)
+        node_off = [0]
+        for b in self.bodies:
+            node_off.append(node_off[-1] + b.n_nodes)
+        self.node_offset = np.array(node_off[:-1], dtype=np.int64)
+        n_body_nodes = node_off[-1]
+        X = [b.X for b in self.bodies] + [p.ends() for p in self.platens]
+        self.X = np.concatenate(X) if X else np.zeros((0, 2))
+        dofs = [self.body_offset[i] + np.arange(b.n_dofs).reshape(-1, 2)
+                for i, b in enumerate(self.bodies)]
+        for j in range(len(self.platens)):
+            pd = self.platen_offset + 2 * j + np.arange(2)
+            dofs.append(np.stack([pd, pd]))
+        self.dofs = np.concatenate(dofs).astype(np.int64) if dofs else np.zeros((0, 2), int)
+        self.platen_node = {p.name: n_body_nodes + 2 * j + np.arange(2)
+                            for j, p in enumerate(self.platens)}
+        blocks = [b.K for b in self.bodies] + [sp.csr_matrix((2 * len(self.platens),) * 2)]
+        self.K_bodies = sp.block_diag(blocks, format="csr")
+        self._finalised = True
+
+    def body_index(self, name: str) -> int:
+        return self.body_names.index(name)
+
+    def body_nodes(self, name: str, local) -> np.ndarray:
+        """Contact-table node indices of local nodes of a body."""
+        return self.node_offset[self.body_index(name)] + np.asarray(local, dtype=np.int64)
+
+    def body_dofs(self, name: str) -> np.ndarray:
+        i = self.body_index(name)
+        return self.body_offset[i] + np.arange(self.bodies[i].n_dofs)
+
+    def platen_dofs(self, name: str) -> np.ndarray:
+        j = [p.name for p in self.platens].index(name)
+        return self.platen_offset + 2 * j + np.arange(2)
+
+    # ------------------------------------------------------------------ contact
+    def add_contact(self, name, law: ContactLaw, slave, master, *, algorithm="modified",
+                    weight=1.0, search_distance=None) -> ContactInterface:
+        """Add one pass: ``slave`` = (body, boundary); ``master`` = (body, boundary) or platen.
+
+        ``algorithm``: "one_pass" or "modified" (two-pass is two calls with weight 1/2).
+        """
+        sb, sbnd = slave
+        body = self.bodies[self.body_index(sb)]
+        loc_nodes, w = body.tributary_weights(sbnd)
+        slaves = self.body_nodes(sb, loc_nodes)
+        # neighbours of each slave node along its own surface (for area splitting)
+        segs_local = body.boundary_segments(sbnd)
+        pos = -np.ones(body.n_nodes, dtype=np.int64)
+        pos[loc_nodes] = np.arange(len(loc_nodes))
+        nb = -np.ones((len(loc_nodes), 2), dtype=np.int64)
+        nb[pos[segs_local[:, 1]], 0] = pos[segs_local[:, 0]]
+        nb[pos[segs_local[:, 0]], 1] = pos[segs_local[:, 1]]
+        if isinstance(master, str):
+            segments = self.platen_node[master].reshape(1, 2)
+        else:
+            mb, mbnd = master
+            segments = self.body_nodes(mb, self.bodies[self.body_index(mb)].boundary_segments(mbnd))
+        iface = ContactInterface(name, self.X, self.dofs, slaves, weight * w, segments, law,
+                                 algorithm=algorithm, search_distance=search_distance,
+                                 slave_neighbours=nb)
+        self.interfaces.append(iface)
+        return iface
+
+    # ------------------------------------------------------------------ physics
+    def residual(self, U, tangent: bool = True):
+        """Internal force R(U) (n_dofs,) and tangent (CSR) or None; info dict."""
+        R = self.K_bodies @ U
+        rows, cols, vals = [], [], []
+        failed = False
+        for iface in self.interfaces:
+            ev = iface.evaluate(U, tangent=tangent)
+            if len(ev.rows):
+                R += np.bincount(ev.rows, weights=ev.res, minlength=self.n_dofs)
+                if tangent:
+                    rows.append(ev.K_rows)
+                    cols.append(ev.K_cols)
+                    vals.append(ev.K_vals)
+            failed |= bool(np.any(ev.failed))
+        K = None
+        if tangent:
+            if rows:
+                Kc = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows),
+                                    np.concatenate(cols))), shape=(self.n_dofs,) * 2).tocsr()
+                K = self.K_bodies + Kc
+            else:
+                K = self.K_bodies.copy()
+        return R, K, {"failed": failed}
+
+    def begin_step(self, U):
+        for iface in self.interfaces:
+            iface.begin_step(U)
+
+    def commit(self):
+        for iface in self.interfaces:
+            iface.commit()
