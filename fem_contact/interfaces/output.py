@@ -1,0 +1,846 @@
+"""Result files of a run (DESIGN 3): ``summary.json``, ``history.csv``, ``newton.csv``,
+``.pvd`` time series of ``.vtu`` files, and PNG plots.
+
+Everything is written by one :class:`ResultWriter` that owns an output folder::
+
+    with ResultWriter("results/run1", overwrite=True) as out:
+        out.append_history({"step": 1, "load": 0.1, "force": 12.5})
+        out.append_newton({"step": 1, "attempt": 1, "iteration": 0, "residual": 1.0})
+        out.write_vtk("bodies", 1, 0.1, grid)  # vtk/bodies_000001.vtu + bodies.pvd
+        out.write_summary({"status": "completed", "steps": 1})
+        out.plot_curve(strain, stress, xlabel="strain", ylabel="stress [Pa]", title="specimen")
+
+Guarantees that users and their scripts rely on:
+
+* Every file lands inside the output folder; names with path separators, ``..`` or a
+  leading dot are rejected with ``ValueError``.
+* ``summary.json``, ``*.pvd``, ``*.vtu`` and ``*.png`` are replaced atomically (a temporary
+  file ``.NAME.*.tmp`` in the same folder, fsync, ``os.replace``): a reader or a crash sees
+  the old file or the new one, never half of one.
+* CSV rows are flushed as they come, so a crash keeps every row already appended. Floats are
+  written with ``repr`` (shortest string that round-trips exactly), so a result read back is
+  bit-identical to the one computed.
+* An I/O failure mid-run (disk full, permissions changed) raises :class:`OutputError`; files
+  written before stay as they were. A bad output folder at start-up raises
+  :class:`~fem_contact.errors.CaseError` with ``key="--out"``.
+
+meshio (``.vtu``) and matplotlib (PNG, Agg canvas, no display and no pyplot state) are
+imported only when first used.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import enum
+import errno
+import io
+import json
+import logging
+import math
+import os
+import re
+import secrets
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import IO, Any
+from xml.sax.saxutils import quoteattr
+
+import numpy as np
+
+from fem_contact.errors import CaseError, FemContactError
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "OutputError",
+    "ResultWriter",
+    "VtkGrid",
+    "merge_grids",
+    "read_history",
+    "render_curve",
+    "render_newton",
+]
+
+SUMMARY = "summary.json"
+HISTORY = "history.csv"
+NEWTON = "newton.csv"
+RUN_LOG = "run.log"
+VTK_DIR = "vtk"
+
+# files a ResultWriter knows it wrote (removed by overwrite=True); everything else is kept
+_KNOWN_FILES = (SUMMARY, HISTORY, NEWTON, RUN_LOG)
+_KNOWN_PATTERNS = ("*.png", "*.pvd", ".*.tmp")
+_KNOWN_VTK_PATTERNS = ("*.vtu", ".*.tmp")
+
+# a file or series name: no separators, no leading dot, no ".."
+_NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-]*")
+
+# meshio cell type -> nodes per cell (the ones a 2D/3D FE code may hand us)
+NODES_PER_CELL = {
+    "vertex": 1,
+    "line": 2,
+    "line3": 3,
+    "triangle": 3,
+    "triangle6": 6,
+    "quad": 4,
+    "quad8": 8,
+    "quad9": 9,
+    "tetra": 4,
+    "tetra10": 10,
+    "hexahedron": 8,
+    "wedge": 6,
+    "pyramid": 5,
+}
+
+
+class OutputError(FemContactError):
+    """Writing a result file failed mid-run (disk full, permissions, ...).
+
+    Files written before the failure are kept as they were; ``path`` is the file that could
+    not be written.
+    """
+
+    def __init__(self, message: str, path: str | os.PathLike | None = None):
+        self.path = Path(path) if path is not None else None
+        super().__init__(message)
+
+
+# --------------------------------------------------------------------------- atomic files
+
+
+def _check_name(name: str, what: str = "name") -> str:
+    if not isinstance(name, str) or not _NAME_RE.fullmatch(name) or ".." in name:
+        raise ValueError(
+            f"invalid {what} {name!r}: use letters, digits, '_', '-', '.', no path separators,"
+            " no leading dot and no '..'"
+        )
+    return name
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Make a rename durable (best effort: not every platform can open a folder)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _tmp_name(final: Path) -> Path:
+    return final.with_name(f".{final.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+
+
+@contextmanager
+def _atomic_path(final: Path):
+    """Yield a temporary path next to ``final``; on success fsync it and rename it onto
+    ``final``. On any failure the temporary file is removed and ``final`` is untouched;
+    an ``OSError`` becomes :class:`OutputError`."""
+    tmp = _tmp_name(final)
+    try:
+        # create it ourselves (0o666 & ~umask, unlike mkstemp's 0o600)
+        os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+        yield tmp
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, final)
+    except BaseException as exc:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            logger.warning("could not remove temporary file %s", tmp)
+        if isinstance(exc, OSError):
+            raise OutputError(f"cannot write {final}: {exc}", path=final) from exc
+        raise
+    _fsync_dir(final.parent)
+    logger.debug("wrote %s", final)
+
+
+def _atomic_write_bytes(final: Path, write: Callable[[IO[bytes]], None]) -> None:
+    with _atomic_path(final) as tmp, open(tmp, "wb") as fh:
+        write(fh)
+
+
+# --------------------------------------------------------------------------- JSON
+
+
+def _jsonable(obj: Any, where: str = "summary") -> Any:
+    """Plain JSON types from numpy scalars/arrays, Paths, dataclasses, enums, datetimes;
+    non-finite floats become ``None`` (JSON ``null``)."""
+    if obj is None or isinstance(obj, (bool, str)):
+        return obj
+    if isinstance(obj, int):
+        return int(obj)
+    if isinstance(obj, float):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.generic):
+        return _jsonable(obj.item(), where)
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist(), where)
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    if isinstance(obj, enum.Enum):
+        return _jsonable(obj.value, where)
+    if isinstance(obj, (_dt.datetime, _dt.date)):
+        return obj.isoformat()
+    if is_dataclass(obj) and not isinstance(obj, type):
+        obj = {f.name: getattr(obj, f.name) for f in fields(obj)}
+    if isinstance(obj, Mapping):
+        out: dict[str, Any] = {}
+        for key, value in obj.items():
+            skey = key if isinstance(key, str) else str(_jsonable(key, where))
+            if skey in out:
+                raise ValueError(f"{where}: two keys both read {skey!r}")
+            out[skey] = _jsonable(value, f"{where}.{skey}")
+        return out
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v, f"{where}[{i}]") for i, v in enumerate(obj)]
+    if isinstance(obj, (set, frozenset)):
+        return sorted((_jsonable(v, where) for v in obj), key=repr)
+    raise TypeError(f"{where}: cannot write a {type(obj).__name__} to JSON")
+
+
+# --------------------------------------------------------------------------- CSV
+
+
+def _csv_cell(value: Any, column: str) -> str:
+    """One CSV field; floats via ``repr`` (exact round trip), ``None`` -> empty."""
+    if value is None:
+        return ""
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, bool):
+        return "1" if value else "0"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return repr(value)  # 'nan', 'inf', '-inf' for non-finite values
+    if isinstance(value, str):
+        return value
+    if isinstance(value, enum.Enum):
+        return _csv_cell(value.value, column)
+    raise TypeError(f"column {column!r}: a CSV value must be a scalar, not {type(value).__name__}")
+
+
+class _CsvLog:
+    """An append-only CSV file whose columns are fixed by its first row.
+
+    The file is opened unbuffered: each row is one ``write`` to the OS, so a row appended is
+    a row kept if the process dies, and a failed write leaves nothing pending in memory.
+    """
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.columns: tuple[str, ...] | None = None
+        self._fh: IO[bytes] | None = None
+
+    def append(self, row: Mapping[str, Any]) -> None:
+        if not isinstance(row, Mapping) or not row:
+            raise ValueError(f"{self.path.name}: a row must be a non-empty mapping")
+        for key in row:
+            if not isinstance(key, str) or not key:
+                raise ValueError(f"{self.path.name}: column names must be non-empty strings")
+        first = self.columns is None
+        columns = tuple(row) if first else self.columns
+        if not first:
+            new = [k for k in row if k not in columns]
+            if new:
+                raise ValueError(
+                    f"{self.path.name}: new column(s) {new} after the header {list(columns)}"
+                )
+        lines = [columns] if first else []
+        lines.append([_csv_cell(row.get(c), c) for c in columns])  # validate before writing
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="\n").writerows(lines)
+        data = memoryview(buf.getvalue().encode("utf-8"))
+        try:
+            if first:
+                self._fh = open(self.path, "wb", buffering=0)
+                self.columns = columns
+            elif self._fh is None:  # appending after close(): carry on where it stopped
+                self._fh = open(self.path, "ab", buffering=0)
+            while data:
+                data = data[self._fh.write(data) :]
+        except OSError as exc:
+            raise OutputError(f"cannot write {self.path}: {exc}", path=self.path) from exc
+
+    def close(self) -> None:
+        if self._fh is None:
+            return
+        fh, self._fh = self._fh, None
+        try:
+            os.fsync(fh.fileno())
+        except OSError as exc:
+            if exc.errno in (errno.EINVAL, errno.ENOTSUP, errno.EROFS):
+                return  # not a regular file (a pipe, a device): nothing to make durable
+            raise OutputError(f"cannot write {self.path}: {exc}", path=self.path) from exc
+        finally:
+            fh.close()
+
+
+def _parse_column(values: list[str]) -> np.ndarray:
+    """int64 if every value is an integer, float64 if every non-empty value is a number
+    (empty -> nan), else str."""
+    if values and all(re.fullmatch(r"[+-]?\d+", v) for v in values):
+        return np.array([int(v) for v in values], dtype=np.int64)
+    try:
+        return np.array([float(v) if v != "" else np.nan for v in values], dtype=np.float64)
+    except ValueError:
+        return np.array(values, dtype=str)
+
+
+def read_history(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Read a CSV written by :class:`ResultWriter` (``history.csv``, ``newton.csv``).
+
+    Returns ``{column: array}`` in header order; each array has one entry per row: int64
+    when every value is an integer, float64 when every value is a number (empty cells and
+    ``nan`` give NaN, ``inf`` gives inf), str otherwise. An empty file gives ``{}``.
+    """
+    with open(path, newline="", encoding="utf-8") as fh:
+        rows = list(csv.reader(fh))
+    if not rows:
+        return {}
+    header, body = rows[0], rows[1:]
+    for i, r in enumerate(body, start=2):
+        if len(r) != len(header):
+            raise ValueError(f"{path}: line {i} has {len(r)} fields, the header {len(header)}")
+    return {name: _parse_column([r[j] for r in body]) for j, name in enumerate(header)}
+
+
+# --------------------------------------------------------------------------- VTK
+
+
+def _as_field(name: str, arr: Any, n: int, where: str) -> np.ndarray:
+    a = np.asarray(arr)
+    if a.dtype == bool:
+        a = a.astype(np.uint8)
+    if a.dtype.kind not in "iuf":
+        raise TypeError(f"{where} {name!r}: numeric array expected, got dtype {a.dtype}")
+    if a.ndim not in (1, 2) or a.shape[0] != n:
+        raise ValueError(
+            f"{where} {name!r}: shape (n,) or (n, k) with n = {n} expected, got {a.shape}"
+        )
+    return a
+
+
+@dataclass(frozen=True)
+class VtkGrid:
+    """One unstructured grid at one time step (converted to a meshio mesh on write).
+
+    * ``points``: Shape (n, 2) or (n, 3); 2D points get z = 0.
+    * ``cells``: ``[(meshio_type, connectivity (m, k))]``, types ``"vertex"``, ``"line"``,
+      ``"triangle"``, ``"triangle6"`` (meshio/VTK node order: vertices, then the midside
+      nodes of edges 0-1, 1-2, 2-0), ...; indices into ``points``.
+    * ``point_data``: ``{name: (n,) or (n, k)}``; 2-vectors are written with a zero third
+      component so that ParaView treats them as vectors.
+    * ``cell_data``: ``{name: [one (m_b,) or (m_b, k) array per cell block]}``.
+
+    Arrays are validated here, not copied; bools are stored as uint8.
+    """
+
+    points: np.ndarray
+    cells: list[tuple[str, np.ndarray]] = field(default_factory=list)
+    point_data: dict[str, np.ndarray] = field(default_factory=dict)
+    cell_data: dict[str, list[np.ndarray]] = field(default_factory=dict)
+
+    def __post_init__(self):
+        pts = np.asarray(self.points, dtype=np.float64)
+        if pts.size == 0:
+            pts = pts.reshape(0, pts.shape[-1] if pts.ndim == 2 and pts.shape[-1] in (2, 3) else 3)
+        if pts.ndim != 2 or pts.shape[1] not in (2, 3):
+            raise ValueError(f"VtkGrid points: shape (n, 2) or (n, 3) expected, got {pts.shape}")
+        n = pts.shape[0]
+        cells = []
+        for ctype, conn in self.cells:
+            if ctype not in NODES_PER_CELL:
+                raise ValueError(f"VtkGrid: unknown cell type {ctype!r}")
+            c = np.asarray(conn)
+            k = NODES_PER_CELL[ctype]
+            if c.size == 0:
+                c = c.reshape(0, k).astype(np.int64)
+            if c.ndim == 1 and k == 1:
+                c = c[:, None]
+            if c.dtype.kind not in "iu":
+                raise TypeError(f"VtkGrid {ctype!r} cells: integer array expected, got {c.dtype}")
+            if c.ndim != 2 or c.shape[1] != k:
+                raise ValueError(f"VtkGrid {ctype!r} cells: shape (m, {k}) expected, got {c.shape}")
+            if c.size and (c.min() < 0 or c.max() >= n):
+                raise ValueError(f"VtkGrid {ctype!r} cells: node index out of range 0..{n - 1}")
+            cells.append((ctype, c))
+        point_data = {
+            name: _as_field(name, a, n, "VtkGrid point_data") for name, a in self.point_data.items()
+        }
+        cell_data = {}
+        for name, blocks in self.cell_data.items():
+            blocks = list(blocks)
+            if len(blocks) != len(cells):
+                raise ValueError(
+                    f"VtkGrid cell_data {name!r}: {len(blocks)} arrays for {len(cells)} cell blocks"
+                )
+            cell_data[name] = [
+                _as_field(name, a, len(c), "VtkGrid cell_data")
+                for a, (_, c) in zip(blocks, cells, strict=True)
+            ]
+            if len({a.shape[1:] for a in cell_data[name]}) > 1:
+                raise ValueError(f"VtkGrid cell_data {name!r}: blocks have different widths")
+        object.__setattr__(self, "points", pts)
+        object.__setattr__(self, "cells", cells)
+        object.__setattr__(self, "point_data", point_data)
+        object.__setattr__(self, "cell_data", cell_data)
+
+    @property
+    def n_points(self) -> int:
+        return self.points.shape[0]
+
+    @property
+    def n_cells(self) -> int:
+        return sum(len(c) for _, c in self.cells)
+
+    @classmethod
+    def from_points(cls, points: Any, point_data: Mapping[str, Any] | None = None) -> VtkGrid:
+        """A point cloud (e.g. contact points), one ``"vertex"`` cell per point; zero points
+        give a valid empty grid (pass the same ``point_data`` names, as empty arrays, so that
+        every step of a series has the same fields)."""
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.size == 0:
+            pts = pts.reshape(0, pts.shape[-1] if pts.ndim == 2 and pts.shape[-1] in (2, 3) else 3)
+        n = pts.shape[0]
+        return cls(pts, [("vertex", np.arange(n, dtype=np.int64)[:, None])], dict(point_data or {}))
+
+    def to_meshio(self):
+        """The meshio mesh written to disk: 3D points, 2-vectors padded to 3 components."""
+        import meshio
+
+        return meshio.Mesh(
+            _pad3(self.points),
+            [(t, c) for t, c in self.cells],
+            point_data={k: _pad3(v) for k, v in self.point_data.items()},
+            cell_data={k: [_pad3(a) for a in v] for k, v in self.cell_data.items()},
+        )
+
+
+def _pad3(a: np.ndarray) -> np.ndarray:
+    if a.ndim == 2 and a.shape[1] == 2:
+        return np.column_stack([a, np.zeros(a.shape[0], dtype=a.dtype)])
+    return a
+
+
+def merge_grids(
+    grids: Sequence[VtkGrid], *, id_name: str = "body_id", ids: Iterable[int] | None = None
+) -> VtkGrid:
+    """Merge grids (one per body) into one, with an integer cell field ``id_name``
+    (``ids[i]`` on every cell of ``grids[i]``; default ``i``).
+
+    All grids must carry the same point_data and cell_data names. Points are stacked in
+    order and each grid's connectivity is offset accordingly; cell blocks are kept as given.
+    """
+    grids = list(grids)
+    ids = list(range(len(grids))) if ids is None else [int(i) for i in ids]
+    if len(ids) != len(grids):
+        raise ValueError(f"merge_grids: {len(ids)} ids for {len(grids)} grids")
+    if not grids:
+        return VtkGrid(np.zeros((0, 3)), [], {}, {id_name: []})
+    pnames, cnames = set(grids[0].point_data), set(grids[0].cell_data)
+    for g in grids[1:]:
+        if set(g.point_data) != pnames or set(g.cell_data) != cnames:
+            raise ValueError("merge_grids: all grids need the same point_data and cell_data names")
+    if id_name in cnames:
+        raise ValueError(f"merge_grids: the grids already have a cell field {id_name!r}")
+    dim = max(g.points.shape[1] for g in grids)
+    points = np.concatenate(
+        [g.points if g.points.shape[1] == dim else _pad3(g.points) for g in grids]
+    )
+    cells, offset = [], 0
+    cell_data: dict[str, list[np.ndarray]] = {name: [] for name in cnames}
+    cell_data[id_name] = []
+    for g, gid in zip(grids, ids, strict=True):
+        for b, (ctype, conn) in enumerate(g.cells):
+            cells.append((ctype, conn + offset))
+            for name in cnames:
+                cell_data[name].append(g.cell_data[name][b])
+            cell_data[id_name].append(np.full(len(conn), gid, dtype=np.int32))
+        offset += g.n_points
+    point_data = {name: np.concatenate([g.point_data[name] for g in grids]) for name in pnames}
+    return VtkGrid(points, cells, point_data, cell_data)
+
+
+def _pvd_text(entries: Sequence[tuple[float, str]]) -> str:
+    lines = [
+        '<?xml version="1.0"?>',
+        '<VTKFile type="Collection" version="0.1" byte_order="LittleEndian">',
+        "  <Collection>",
+    ]
+    for time, file in entries:
+        lines.append(f'    <DataSet timestep="{time!r}" group="" part="0" file={quoteattr(file)}/>')
+    lines += ["  </Collection>", "</VTKFile>", ""]
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- plots
+
+
+def _new_figure():
+    """A Figure on an Agg canvas: no display, no pyplot global state."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.4, 4.8), dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save_png(fig, path: Path) -> Path:
+    _atomic_write_bytes(path, lambda fh: fig.savefig(fh, format="png"))
+    return path
+
+
+def render_curve(
+    path: str | os.PathLike,
+    x: Any,
+    y: Any,
+    *,
+    xlabel: str,
+    ylabel: str,
+    title: str,
+    marker_peak: bool = False,
+) -> Path:
+    """Plot ``y(x)`` to the PNG file ``path`` (atomically). ``marker_peak`` marks and labels
+    the maximum of ``y``. Used by :meth:`ResultWriter.plot_curve` and ``fem-contact show``."""
+    path = Path(path)
+    x = np.asarray(x, dtype=np.float64).ravel()
+    y = np.asarray(y, dtype=np.float64).ravel()
+    if x.shape != y.shape:
+        raise ValueError(f"plot: x has {x.size} values, y {y.size}")
+    fig = _new_figure()
+    ax = fig.add_subplot()
+    ax.plot(x, y, "-", color="C0", lw=1.5, marker="." if x.size < 50 else None)
+    finite = np.isfinite(x) & np.isfinite(y)
+    if not finite.any():
+        logger.warning("plot %s: no finite data", path.name)
+    elif marker_peak:
+        i = int(np.flatnonzero(finite)[np.argmax(y[finite])])
+        ax.plot([x[i]], [y[i]], "o", color="C3", ms=7, label=f"peak {y[i]:.4g} at {x[i]:.4g}")
+        ax.legend(loc="best")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    return _save_png(fig, path)
+
+
+_RESIDUAL_KEYS = ("residual", "residual_norm", "res_norm", "norm_r", "rnorm")
+
+
+def _newton_columns(rows: Any) -> dict[str, np.ndarray]:
+    if isinstance(rows, (str, os.PathLike)):
+        return read_history(rows)
+    if isinstance(rows, Mapping):
+        return {k: np.asarray(v) for k, v in rows.items()}
+    rows = list(rows)
+    names: list[str] = []
+    for r in rows:
+        names += [k for k in r if k not in names]
+    return {k: np.array([r.get(k, np.nan) for r in rows]) for k in names}
+
+
+def render_newton(
+    path: str | os.PathLike,
+    newton: Any,
+    *,
+    residual: str | None = None,
+) -> Path:
+    """Plot the Newton residual norm per iteration (log scale), one line per step (and per
+    attempt, if an ``attempt`` column is present), to the PNG file ``path``.
+
+    ``newton``: a path to ``newton.csv``, a ``{column: array}`` mapping (as from
+    :func:`read_history`) or a sequence of row dicts. Columns ``step`` and ``iteration`` are
+    required; ``residual`` names the residual column (default: the first of
+    ``residual, residual_norm, res_norm, norm_r, rnorm`` present, else the first column whose
+    name contains ``res``). Non-positive and non-finite residuals are left out.
+    """
+    path = Path(path)
+    cols = _newton_columns(newton)
+    if residual is None:
+        residual = next((k for k in _RESIDUAL_KEYS if k in cols), None)
+        if residual is None:
+            residual = next((k for k in cols if "res" in k.lower()), None)
+    missing = [k for k in ("step", "iteration", residual) if k is None or k not in cols]
+    if missing and cols:
+        raise ValueError(
+            f"plot_newton: columns step, iteration and a residual needed, have {list(cols)}"
+        )
+    fig = _new_figure()
+    ax = fig.add_subplot()
+    groups: list[tuple[Any, Any, np.ndarray, np.ndarray]] = []
+    if cols and len(cols["step"]):
+        step = np.asarray(cols["step"])
+        attempt = np.asarray(cols["attempt"]) if "attempt" in cols else np.ones_like(step)
+        it = np.asarray(cols["iteration"], dtype=np.float64)
+        res = np.asarray(cols[residual], dtype=np.float64)
+        seen: dict[tuple, None] = dict.fromkeys(zip(step.tolist(), attempt.tolist(), strict=True))
+        for s, a in seen:
+            sel = (step == s) & (attempt == a)
+            ok = sel & np.isfinite(res) & (res > 0)
+            groups.append((s, a, it[ok], res[ok]))
+    groups = [g for g in groups if len(g[2])]
+    if not groups:
+        logger.warning("plot %s: no Newton residuals to plot", path.name)
+        ax.text(0.5, 0.5, "no Newton iterations", ha="center", va="center", transform=ax.transAxes)
+    else:
+        from matplotlib import colormaps
+        from matplotlib.cm import ScalarMappable
+        from matplotlib.colors import Normalize
+
+        steps = np.array([float(g[0]) for g in groups])
+        norm = Normalize(steps.min(), max(steps.max(), steps.min() + 1))
+        cmap = colormaps["viridis"]
+        several_attempts = len({g[1] for g in groups}) > 1
+        for s, a, x, r in groups:
+            label = f"step {s}" + (f" (attempt {a})" if several_attempts else "")
+            ax.semilogy(x, r, "o-", ms=3, lw=1, color=cmap(norm(float(s))), label=label)
+        if len(groups) <= 10:
+            ax.legend(loc="best", fontsize="small")
+        else:
+            fig.colorbar(ScalarMappable(norm=norm, cmap=cmap), ax=ax, label="step")
+        ax.xaxis.get_major_locator().set_params(integer=True)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel(f"{residual or 'residual'} norm")
+    ax.set_title("Newton convergence")
+    ax.grid(True, which="both", alpha=0.3)
+    return _save_png(fig, path)
+
+
+# --------------------------------------------------------------------------- the writer
+
+
+class ResultWriter:
+    """Owner of one output folder (DESIGN 3).
+
+    ``ResultWriter(out_dir, overwrite=False)`` creates ``out_dir`` (and its parents). An
+    existing folder must be empty, unless ``overwrite=True``: then only the files a writer
+    produces are removed (``summary.json``, ``history.csv``, ``newton.csv``, ``run.log``,
+    ``*.png``, ``*.pvd``, stale ``.*.tmp``, and ``*.vtu`` in ``vtk/``, ``vtk/`` itself if it
+    is then empty); other files are kept and logged. Folder problems raise
+    :class:`~fem_contact.errors.CaseError` with ``key="--out"``.
+
+    Use it as a context manager (or call :meth:`close`) to close the CSV files.
+    """
+
+    def __init__(self, out_dir: str | os.PathLike, *, overwrite: bool = False):
+        self.out_dir = Path(out_dir).absolute()
+        self._prepare(overwrite)
+        self._history = _CsvLog(self.out_dir / HISTORY)
+        self._newton = _CsvLog(self.out_dir / NEWTON)
+        self._series: dict[str, dict[int, tuple[float, str]]] = {}
+
+    # ---- folder
+    def _prepare(self, overwrite: bool) -> None:
+        out = self.out_dir
+        if out.exists() and not out.is_dir():
+            raise CaseError(f"output folder {out} exists and is not a folder", key="--out")
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise CaseError(
+                f"cannot create output folder {out}: {exc.strerror or exc}", key="--out"
+            ) from exc
+        try:
+            contents = list(out.iterdir())
+        except OSError as exc:
+            raise CaseError(
+                f"cannot read output folder {out}: {exc.strerror or exc}", key="--out"
+            ) from exc
+        if contents:
+            if not overwrite:
+                raise CaseError(
+                    f"output folder {out} is not empty; choose another folder or allow overwriting",
+                    key="--out",
+                )
+            self._remove_known(out)
+        probe = _tmp_name(out / "write-probe")
+        try:
+            os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            probe.unlink()
+        except OSError as exc:
+            raise CaseError(
+                f"output folder {out} is not writable: {exc.strerror or exc}", key="--out"
+            ) from exc
+        logger.info("writing results to %s", out)
+
+    @staticmethod
+    def _remove_known(out: Path) -> None:
+        doomed = [out / name for name in _KNOWN_FILES]
+        doomed += [p for pat in _KNOWN_PATTERNS for p in out.glob(pat)]
+        vtk = out / VTK_DIR
+        try:
+            for p in doomed:
+                if p.is_file() or p.is_symlink():
+                    p.unlink()
+            if vtk.is_symlink():
+                vtk.unlink()
+            elif vtk.is_dir():
+                for pat in _KNOWN_VTK_PATTERNS:
+                    for p in vtk.glob(pat):
+                        if p.is_file() or p.is_symlink():
+                            p.unlink()
+                if any(vtk.iterdir()):
+                    logger.warning("keeping %s: it holds files not written by fem_contact", vtk)
+                else:
+                    vtk.rmdir()
+        except OSError as exc:
+            raise CaseError(f"cannot clear output folder {out}: {exc}", key="--out") from exc
+        kept = sorted(p.name for p in out.iterdir())
+        if kept:
+            logger.warning(
+                "overwrite: keeping files not written by fem_contact in %s: %s",
+                out,
+                ", ".join(kept),
+            )
+
+    def path(self, name: str) -> Path:
+        """``out_dir / name`` for a plain file name (no separators, no ``..``)."""
+        return self.out_dir / _check_name(name, "file name")
+
+    @property
+    def log_path(self) -> Path:
+        """Where the CLI should attach its log file handler (``run.log``)."""
+        return self.out_dir / RUN_LOG
+
+    # ---- JSON
+    def write_summary(self, summary: Mapping[str, Any]) -> Path:
+        """Write ``summary.json`` atomically: sorted keys, indent 2, numpy types, Paths,
+        dataclasses and enums converted, NaN and inf written as ``null``."""
+        if not isinstance(summary, Mapping):
+            raise TypeError("summary must be a mapping")
+        text = json.dumps(_jsonable(summary), indent=2, sort_keys=True, allow_nan=False) + "\n"
+        path = self.out_dir / SUMMARY
+        _atomic_write_bytes(path, lambda fh: fh.write(text.encode("utf-8")))
+        return path
+
+    # ---- CSV
+    def append_history(self, row: Mapping[str, Any]) -> None:
+        """Append one converged step to ``history.csv`` (header = the first row's keys; a
+        later row may omit keys, written empty, but a new key raises ``ValueError``)."""
+        self._history.append(row)
+
+    def append_newton(self, row: Mapping[str, Any]) -> None:
+        """Append one Newton iteration to ``newton.csv`` (same rules as ``append_history``;
+        expected columns: step, attempt, iteration, residual norm(s), line-search factor)."""
+        self._newton.append(row)
+
+    @property
+    def history_columns(self) -> tuple[str, ...] | None:
+        return self._history.columns
+
+    @property
+    def newton_columns(self) -> tuple[str, ...] | None:
+        return self._newton.columns
+
+    # ---- VTK
+    def write_vtk(self, series: str, step: int, time: float, grid: VtkGrid) -> Path:
+        """Write ``vtk/{series}_{step:06d}.vtu`` (meshio, zlib-compressed binary XML) and
+        rewrite ``{series}.pvd`` listing every step of the series so far, sorted by step,
+        with its time. Writing a step again replaces it. Both files are replaced atomically;
+        the ``.vtu`` first, so the ``.pvd`` never names a missing file."""
+        import meshio
+
+        _check_name(series, "series name")
+        if not isinstance(grid, VtkGrid):
+            raise TypeError("write_vtk needs a VtkGrid")
+        if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 0:
+            raise ValueError(f"write_vtk: step must be an integer >= 0, got {step!r}")
+        step, time = int(step), float(time)
+        if not math.isfinite(time):
+            raise ValueError(f"write_vtk: time must be finite, got {time!r}")
+        vtk_dir = self.out_dir / VTK_DIR
+        try:
+            vtk_dir.mkdir(exist_ok=True)
+        except OSError as exc:
+            raise OutputError(f"cannot create {vtk_dir}: {exc}", path=vtk_dir) from exc
+        name = f"{series}_{step:06d}.vtu"
+        vtu = vtk_dir / name
+        mesh = grid.to_meshio()
+        with _atomic_path(vtu) as tmp:
+            meshio.write(tmp, mesh, file_format="vtu", binary=True, compression="zlib")
+
+        entries = dict(self._series.get(series, {}))
+        entries[step] = (time, f"{VTK_DIR}/{name}")
+        ordered = [entries[s] for s in sorted(entries)]
+        times = [t for t, _ in ordered]
+        if any(b <= a for a, b in zip(times, times[1:], strict=False)):
+            logger.warning("series %s: times are not increasing with the step number", series)
+        text = _pvd_text(ordered)
+        _atomic_write_bytes(self.out_dir / f"{series}.pvd", lambda fh: fh.write(text.encode()))
+        self._series[series] = entries
+        return vtu
+
+    # ---- plots
+    def plot_curve(
+        self,
+        x: Any,
+        y: Any,
+        *,
+        xlabel: str,
+        ylabel: str,
+        title: str,
+        filename: str = "curve.png",
+        marker_peak: bool = False,
+    ) -> Path:
+        """Plot ``y(x)`` to ``out_dir/filename`` (a ``.png`` name), see :func:`render_curve`."""
+        return render_curve(
+            self._png(filename),
+            x,
+            y,
+            xlabel=xlabel,
+            ylabel=ylabel,
+            title=title,
+            marker_peak=marker_peak,
+        )
+
+    def plot_newton(
+        self, newton: Any = None, filename: str = "newton.png", *, residual: str | None = None
+    ) -> Path:
+        """Plot Newton residuals to ``out_dir/filename``, see :func:`render_newton`;
+        ``newton`` defaults to this folder's ``newton.csv``."""
+        if newton is None:
+            newton = self.out_dir / NEWTON
+        return render_newton(self._png(filename), newton, residual=residual)
+
+    def _png(self, filename: str) -> Path:
+        path = self.path(filename)
+        if path.suffix.lower() != ".png":
+            raise ValueError(f"plot file name {filename!r} must end in .png")
+        return path
+
+    # ---- lifetime
+    def close(self) -> None:
+        """Fsync and close the CSV files (idempotent; a later append reopens the file)."""
+        try:
+            self._history.close()
+        finally:
+            self._newton.close()
+
+    def __enter__(self) -> ResultWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+            return
+        try:  # do not hide the error already on its way out
+            self.close()
+        except OutputError as close_exc:
+            logger.error("%s", close_exc)
+
+    def __repr__(self) -> str:
+        return f"ResultWriter({str(self.out_dir)!r})"

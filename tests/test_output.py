@@ -1,0 +1,506 @@
+"""Output layer (DESIGN 3): summary.json, CSV logs, .pvd/.vtu series, PNG plots."""
+
+from __future__ import annotations
+
+import errno
+import json
+import math
+import os
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fem_contact.errors import CaseError, FemContactError
+from fem_contact.interfaces import output
+from fem_contact.interfaces.output import (
+    OutputError,
+    ResultWriter,
+    VtkGrid,
+    merge_grids,
+    read_history,
+)
+
+
+@pytest.fixture
+def writer(tmp_path):
+    with ResultWriter(tmp_path / "out") as w:
+        yield w
+
+
+def _tmp_files(folder: Path) -> list[Path]:
+    return [p for p in folder.rglob("*") if p.name.endswith(".tmp")]
+
+
+def _strict_json(path: Path):
+    def reject(token):
+        raise AssertionError(f"non-standard JSON token {token}")
+
+    return json.loads(path.read_text(), parse_constant=reject)
+
+
+# --------------------------------------------------------------------------- summary
+
+
+def test_summary_json_converts_numpy_path_and_nonfinite(writer):
+    summary = {
+        "status": "completed",
+        "steps": np.int64(12),
+        "peak_stress": np.float32(1.5),
+        "converged": np.bool_(True),
+        "u": np.array([[0.0, 1.0], [2.0, np.nan]]),
+        "mesh": Path("meshes") / "disk.msh",
+        "bad": float("nan"),
+        "big": np.float64(np.inf),
+        "nested": {"b": (1, 2.5), "a": [np.int32(3)]},
+        7: "int key",
+    }
+    path = writer.write_summary(summary)
+    assert path == writer.out_dir / "summary.json"
+    data = _strict_json(path)  # no NaN / Infinity tokens
+    assert data == {
+        "status": "completed",
+        "steps": 12,
+        "peak_stress": 1.5,
+        "converged": True,
+        "u": [[0.0, 1.0], [2.0, None]],
+        "mesh": os.path.join("meshes", "disk.msh"),
+        "bad": None,
+        "big": None,
+        "nested": {"a": [3], "b": [1, 2.5]},
+        "7": "int key",
+    }
+    assert type(data["steps"]) is int and type(data["converged"]) is bool
+    text = path.read_text()
+    assert text.endswith("}\n") and '\n  "7": "int key"' in text  # indent 2, sorted keys
+    assert not _tmp_files(writer.out_dir)
+
+
+def test_summary_bytes_do_not_depend_on_insertion_order(tmp_path):
+    a = {"z": 1, "a": {"y": 2.0, "b": 3}}
+    b = {"a": {"b": 3, "y": 2.0}, "z": 1}
+    with ResultWriter(tmp_path / "a") as wa, ResultWriter(tmp_path / "b") as wb:
+        assert wa.write_summary(a).read_bytes() == wb.write_summary(b).read_bytes()
+
+
+def test_summary_rejects_unserialisable_value(writer):
+    with pytest.raises(TypeError, match=r"summary\.obj"):
+        writer.write_summary({"obj": object()})
+    assert not (writer.out_dir / "summary.json").exists()
+
+
+@pytest.mark.parametrize("fail", ["replace", "fsync"])
+def test_summary_write_failure_keeps_previous_file(writer, monkeypatch, fail):
+    path = writer.write_summary({"status": "running", "steps": 1})
+    before = path.read_bytes()
+
+    def boom(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, fail, boom)
+    with pytest.raises(OutputError, match="No space left") as info:
+        writer.write_summary({"status": "completed", "steps": 2})
+    monkeypatch.undo()
+    assert isinstance(info.value, FemContactError) and info.value.path == path
+    assert path.read_bytes() == before
+    assert not _tmp_files(writer.out_dir)
+
+
+# --------------------------------------------------------------------------- CSV
+
+
+def test_history_csv_header_rows_exact_floats_and_missing_key(writer):
+    rows = [
+        {"step": 1, "load": 0.1 + 0.2, "force": 1 / 3, "state": "elastic, bonded"},
+        {"step": 2, "load": np.float64(1e-300), "force": np.float32(0.1), "state": "slip"},
+        {"step": 3, "load": float("nan"), "force": -math.inf},  # "state" missing
+    ]
+    for r in rows:
+        writer.append_history(r)
+    path = writer.out_dir / "history.csv"
+    # flushed as they come: readable while the writer is still open
+    lines = path.read_text().splitlines()
+    assert lines[0] == "step,load,force,state"
+    assert lines[1] == '1,0.30000000000000004,0.3333333333333333,"elastic, bonded"'
+    assert lines[3] == "3,nan,-inf,"
+    h = read_history(path)
+    assert list(h) == ["step", "load", "force", "state"]
+    assert h["step"].dtype == np.int64 and h["step"].tolist() == [1, 2, 3]
+    assert h["load"][0] == 0.1 + 0.2 and h["load"][1] == 1e-300 and np.isnan(h["load"][2])
+    assert h["force"][0] == 1 / 3 and np.float32(h["force"][1]) == np.float32(0.1)
+    assert h["force"][2] == -math.inf
+    assert h["state"].tolist() == ["elastic, bonded", "slip", ""]
+
+
+def test_csv_new_key_raises_and_writes_nothing(writer):
+    writer.append_newton({"step": 1, "attempt": 1, "iteration": 0, "residual": 1.0})
+    path = writer.out_dir / "newton.csv"
+    before = path.read_text()
+    with pytest.raises(ValueError, match="line_search"):
+        writer.append_newton({"step": 1, "iteration": 1, "residual": 0.1, "line_search": 1.0})
+    with pytest.raises(TypeError, match="residual"):
+        writer.append_newton({"step": 1, "iteration": 1, "residual": np.zeros(2)})
+    assert path.read_text() == before
+    writer.append_newton({"step": 1, "iteration": 1, "residual": 0.1})  # attempt omitted
+    assert path.read_text().splitlines() == [
+        "step,attempt,iteration,residual",
+        "1,1,0,1.0",
+        "1,,1,0.1",
+    ]
+    assert writer.newton_columns == ("step", "attempt", "iteration", "residual")
+    assert writer.history_columns is None and not (writer.out_dir / "history.csv").exists()
+
+
+def test_csv_append_after_close_continues_the_file(tmp_path):
+    w = ResultWriter(tmp_path / "out")
+    w.append_history({"step": 1, "load": 0.5})
+    w.close()
+    w.close()  # idempotent
+    w.append_history({"step": 2, "load": 1.0})
+    w.close()
+    assert read_history(w.out_dir / "history.csv")["step"].tolist() == [1, 2]
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_csv_disk_full_raises_output_error(writer):
+    (writer.out_dir / "history.csv").symlink_to("/dev/full")
+    with pytest.raises(OutputError, match="history.csv"):
+        writer.append_history({"step": 1, "load": 0.5})
+
+
+# --------------------------------------------------------------------------- folder
+
+
+def test_refuses_non_empty_folder_unless_overwrite(tmp_path):
+    out = tmp_path / "out"
+    with ResultWriter(out) as w:
+        w.write_summary({"status": "completed"})
+        w.append_history({"step": 1})
+        w.write_vtk("bodies", 0, 0.0, VtkGrid.from_points(np.zeros((1, 2))))
+        w.plot_curve([0, 1], [0, 1], xlabel="x", ylabel="y", title="t")
+    (out / "run.log").write_text("log\n")
+    (out / "notes.txt").write_text("mine\n")
+    (out / "mine").mkdir()
+
+    with pytest.raises(CaseError, match="not empty") as info:
+        ResultWriter(out)
+    assert info.value.key == "--out"
+    assert (out / "summary.json").exists()  # refusing touched nothing
+
+    with ResultWriter(out, overwrite=True):
+        pass
+    assert sorted(p.name for p in out.iterdir()) == ["mine", "notes.txt"]
+
+
+def test_overwrite_keeps_foreign_files_in_vtk_folder(tmp_path):
+    out = tmp_path / "out"
+    with ResultWriter(out) as w:
+        w.write_vtk("contacts", 0, 0.0, VtkGrid.from_points(np.zeros((0, 2))))
+    (out / "vtk" / "README").write_text("mine\n")
+    ResultWriter(out, overwrite=True).close()
+    assert [p.name for p in (out / "vtk").iterdir()] == ["README"]
+    assert not (out / "contacts.pvd").exists()
+
+
+def test_empty_existing_folder_accepted_and_parents_created(tmp_path):
+    (tmp_path / "empty").mkdir()
+    ResultWriter(tmp_path / "empty").close()
+    ResultWriter(tmp_path / "a" / "b" / "c").close()
+    assert (tmp_path / "a" / "b" / "c").is_dir()
+
+
+def test_output_folder_that_cannot_be_made(tmp_path):
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(CaseError, match="not a folder") as info:
+        ResultWriter(tmp_path / "file")
+    assert info.value.key == "--out"
+    with pytest.raises(CaseError, match="cannot create") as info:
+        ResultWriter(tmp_path / "file" / "sub")
+    assert info.value.key == "--out"
+
+
+def test_output_folder_not_writable(tmp_path, monkeypatch):
+    real_open = os.open
+
+    def deny(path, flags, *args):
+        if "write-probe" in os.fspath(path):
+            raise PermissionError(errno.EACCES, "Permission denied")
+        return real_open(path, flags, *args)
+
+    monkeypatch.setattr(os, "open", deny)  # works even as root, where chmod does not
+    with pytest.raises(CaseError, match="not writable") as info:
+        ResultWriter(tmp_path / "ro")
+    assert info.value.key == "--out"
+
+
+@pytest.mark.parametrize("bad", ["../escape", "a/b", "..", "", ".hidden", "/tmp/x", "a\\b"])
+def test_names_escaping_out_dir_rejected(writer, tmp_path, bad):
+    grid = VtkGrid.from_points(np.zeros((1, 2)))
+    with pytest.raises(ValueError, match="invalid"):
+        writer.write_vtk(bad, 0, 0.0, grid)
+    with pytest.raises(ValueError, match="invalid"):
+        writer.plot_curve(
+            [0, 1], [0, 1], xlabel="x", ylabel="y", title="t", filename=bad + ".png" if bad else bad
+        )
+    with pytest.raises(ValueError):
+        writer.path(bad)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    assert list(writer.out_dir.iterdir()) == []
+
+
+def test_plot_filename_must_be_png(writer):
+    with pytest.raises(ValueError, match=r"\.png"):
+        writer.plot_curve([0, 1], [0, 1], xlabel="x", ylabel="y", title="t", filename="c.txt")
+
+
+# --------------------------------------------------------------------------- VTK
+
+
+def _bodies_grid(k: int) -> VtkGrid:
+    """A P1 square (2 triangles) and a P2 triangle, merged; fields depend on the step k."""
+    p1 = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    p2 = np.array([[2.0, 0.0], [3.0, 0.0], [2.0, 1.0], [2.5, 0.0], [2.5, 0.5], [2.0, 0.5]])
+    a = VtkGrid(
+        p1,
+        [("triangle", np.array([[0, 1, 2], [0, 2, 3]]))],
+        {"u": k * p1 * 1e-3, "p": np.arange(4) + 10.0 * k},
+        {"s": [np.array([1.0, 2.0]) * k]},
+    )
+    b = VtkGrid(
+        p2,
+        [("triangle6", np.arange(6)[None, :])],
+        {"u": -k * p2 * 1e-3, "p": np.arange(6) + 100.0 + 10.0 * k},
+        {"s": [np.array([3.0]) * k]},
+    )
+    return merge_grids([a, b], ids=[7, 8])
+
+
+def test_merge_grids_offsets_and_body_id():
+    g = _bodies_grid(1)
+    assert g.n_points == 10 and g.n_cells == 3
+    assert [t for t, _ in g.cells] == ["triangle", "triangle6"]
+    np.testing.assert_array_equal(g.cells[1][1], np.arange(4, 10)[None, :])
+    assert [b.tolist() for b in g.cell_data["body_id"]] == [[7, 7], [8]]
+    with pytest.raises(ValueError, match="same point_data"):
+        merge_grids([g, VtkGrid.from_points(np.zeros((1, 2)))])
+
+
+def test_vtk_series_read_back_with_pyvista_and_meshio(writer):
+    import meshio
+    import pyvista as pv
+
+    times = [0.0, 0.25, 1e-3 + 0.5]
+    for k, t in enumerate(times):
+        writer.write_vtk("bodies", k, t, _bodies_grid(k))
+    pvd = writer.out_dir / "bodies.pvd"
+
+    root = ET.parse(pvd).getroot()
+    assert root.get("type") == "Collection"
+    sets = root.findall("./Collection/DataSet")
+    assert [float(d.get("timestep")) for d in sets] == times
+    assert [d.get("file") for d in sets] == [f"vtk/bodies_{k:06d}.vtu" for k in range(3)]
+
+    assert isinstance(pv.read(pvd), pv.MultiBlock)
+    reader = pv.get_reader(pvd)
+    assert reader.number_time_points == 3
+    assert reader.time_values == pytest.approx(times, rel=0, abs=0)
+    for k, t in enumerate(times):
+        reader.set_active_time_value(t)
+        block = reader.read()[0]
+        expect = _bodies_grid(k)
+        assert block.n_points == 10 and block.n_cells == 3
+        assert sorted(set(block.celltypes.tolist())) == [
+            int(pv.CellType.TRIANGLE),
+            int(pv.CellType.QUADRATIC_TRIANGLE),
+        ]
+        u = np.asarray(block.point_data["u"])
+        assert u.shape == (10, 3)  # 2-vector padded for ParaView
+        np.testing.assert_array_equal(u[:, :2], expect.point_data["u"])
+        np.testing.assert_array_equal(u[:, 2], 0.0)
+        np.testing.assert_array_equal(block.point_data["p"], expect.point_data["p"])
+        np.testing.assert_array_equal(block.cell_data["body_id"], [7, 7, 8])
+        np.testing.assert_array_equal(block.cell_data["s"], np.array([1.0, 2.0, 3.0]) * k)
+        np.testing.assert_array_equal(np.asarray(block.points)[:, :2], expect.points)
+
+    m = meshio.read(writer.out_dir / "vtk" / "bodies_000002.vtu")
+    assert [c.type for c in m.cells] == ["triangle", "triangle6"]
+    np.testing.assert_array_equal(m.cells[1].data, np.arange(4, 10)[None, :])
+    np.testing.assert_array_equal(m.point_data["p"], _bodies_grid(2).point_data["p"])
+    np.testing.assert_array_equal(np.concatenate(m.cell_data["body_id"]), [7, 7, 8])
+    assert not _tmp_files(writer.out_dir)
+
+
+def test_empty_contacts_grid_in_series(writer):
+    import pyvista as pv
+
+    fields = ("gap", "traction")
+
+    def contacts(n: int) -> VtkGrid:
+        pts = np.column_stack([np.arange(n, dtype=float), np.zeros(n)])
+        return VtkGrid.from_points(
+            pts, {"gap": -1e-6 * np.arange(n), "traction": np.ones((n, 2)) * n}
+        )
+
+    sizes = [3, 0, 2]
+    for k, n in enumerate(sizes):
+        writer.write_vtk("contacts", k, float(k), contacts(n))
+
+    empty = writer.out_dir / "vtk" / "contacts_000001.vtu"
+    piece = ET.parse(empty).getroot().find("./UnstructuredGrid/Piece")
+    assert piece.get("NumberOfPoints") == "0" and piece.get("NumberOfCells") == "0"
+
+    reader = pv.get_reader(writer.out_dir / "contacts.pvd")
+    assert reader.number_time_points == 3
+    for k, n in enumerate(sizes):
+        reader.set_active_time_value(float(k))
+        block = reader.read()[0]
+        assert block.n_points == n and block.n_cells == n
+        assert set(fields) <= set(block.point_data.keys())  # same fields at every step
+        assert np.asarray(block.point_data["traction"]).shape == (n, 3)
+        np.testing.assert_array_equal(block.point_data["gap"], -1e-6 * np.arange(n))
+    if sizes[0]:
+        assert set(
+            np.asarray(pv.read(writer.out_dir / "vtk" / "contacts_000000.vtu").celltypes).tolist()
+        ) == {int(pv.CellType.VERTEX)}
+
+
+def test_rewriting_a_step_replaces_it(writer):
+    g = VtkGrid.from_points(np.zeros((1, 2)))
+    writer.write_vtk("contacts", 0, 0.0, g)
+    writer.write_vtk("contacts", 1, 0.5, g)
+    writer.write_vtk("contacts", 1, 0.6, g)
+    sets = ET.parse(writer.out_dir / "contacts.pvd").getroot().findall("./Collection/DataSet")
+    assert [(d.get("timestep"), d.get("file")) for d in sets] == [
+        ("0.0", "vtk/contacts_000000.vtu"),
+        ("0.6", "vtk/contacts_000001.vtu"),
+    ]
+
+
+def test_vtk_write_failure_keeps_previous_series(writer, monkeypatch):
+    writer.write_vtk("bodies", 0, 0.0, _bodies_grid(0))
+    pvd = writer.out_dir / "bodies.pvd"
+    before = pvd.read_bytes()
+
+    def boom(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "replace", boom)
+    with pytest.raises(OutputError, match="bodies_000001.vtu"):
+        writer.write_vtk("bodies", 1, 1.0, _bodies_grid(1))
+    monkeypatch.undo()
+    assert pvd.read_bytes() == before
+    assert not (writer.out_dir / "vtk" / "bodies_000001.vtu").exists()
+    assert not _tmp_files(writer.out_dir)
+    writer.write_vtk("bodies", 1, 1.0, _bodies_grid(1))  # and the series goes on
+    assert len(ET.parse(pvd).getroot().findall("./Collection/DataSet")) == 2
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"points": np.zeros((3, 4))}, "points"),
+        ({"cells": [("hexagon", np.zeros((1, 6), int))]}, "unknown cell type"),
+        ({"cells": [("triangle", np.array([[0, 1]]))]}, r"\(m, 3\)"),
+        ({"cells": [("triangle", np.array([[0, 1, 3]]))]}, "out of range"),
+        ({"point_data": {"u": np.zeros(2)}}, "n = 3"),
+        ({"cell_data": {"s": [np.zeros(1), np.zeros(1)]}}, "2 arrays for 1"),
+    ],
+)
+def test_vtkgrid_validation(kwargs, match):
+    args = {"points": np.zeros((3, 2)), "cells": [("triangle", np.array([[0, 1, 2]]))]}
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        VtkGrid(**args)
+
+
+def test_vtk_bad_step_and_time(writer):
+    g = VtkGrid.from_points(np.zeros((1, 2)))
+    for step, time in [(-1, 0.0), (1.5, 0.0), (0, float("nan"))]:
+        with pytest.raises(ValueError):
+            writer.write_vtk("bodies", step, time, g)
+
+
+# --------------------------------------------------------------------------- plots
+
+
+def _assert_not_blank(path: Path):
+    from matplotlib.image import imread
+
+    img = imread(path)
+    assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 100
+    rgb = img[..., :3]
+    assert rgb.var() > 1e-3
+    return rgb
+
+
+def _colored_pixels(rgb: np.ndarray) -> int:
+    """Pixels that are neither white, black nor gray (axes and text are): the data lines."""
+    return int(((rgb.max(axis=-1) - rgb.min(axis=-1)) > 0.3).sum())
+
+
+def test_plot_curve_png(writer):
+    x = np.linspace(0, 1e-3, 40)
+    y = 1e6 * np.sin(np.pi * x / 1e-3)
+    path = writer.plot_curve(
+        x, y, xlabel="strain", ylabel="stress [Pa]", title="specimen", marker_peak=True
+    )
+    assert path == writer.out_dir / "curve.png"
+    rgb = _assert_not_blank(path)
+    assert _colored_pixels(rgb) > 200  # the curve is drawn
+    # the peak marker is drawn in C3 (red): some strongly red pixels exist
+    red = (rgb[..., 0] > 0.7) & (rgb[..., 1] < 0.3) & (rgb[..., 2] < 0.3)
+    assert red.sum() > 20
+    assert not _tmp_files(writer.out_dir)
+
+
+def test_plot_newton_from_rows_and_from_csv(writer):
+    rows = []
+    for step in (1, 2, 3):
+        for it, r in enumerate([1.0, 1e-2, 1e-5, 1e-11, 0.0]):
+            row = {
+                "step": step,
+                "attempt": 1,
+                "iteration": it,
+                "residual": r * step,
+                "line_search": 1.0,
+            }
+            rows.append(row)
+            writer.append_newton(row)
+    from_rows = writer.plot_newton(rows, filename="newton_rows.png")
+    from_csv = writer.plot_newton()  # this folder's newton.csv
+    assert from_csv == writer.out_dir / "newton.png"
+    a, b = _assert_not_blank(from_rows), _assert_not_blank(from_csv)
+    np.testing.assert_array_equal(a, b)  # same data, same picture
+    assert _colored_pixels(a) > 200  # the residual lines are drawn
+    # no usable residual (all zero): a valid picture, but without lines
+    empty = writer.plot_newton([{"step": 1, "iteration": 0, "residual": 0.0}], filename="e.png")
+    assert _colored_pixels(_assert_not_blank(empty)) == 0
+
+
+def test_plot_newton_needs_a_residual_column(writer):
+    with pytest.raises(ValueError, match="residual"):
+        writer.plot_newton([{"step": 1, "iteration": 0, "norm": 1.0}])
+
+
+def test_library_code_does_not_print(tmp_path, capsys):
+    with ResultWriter(tmp_path / "out") as w:
+        w.write_vtk("bodies", 0, 0.0, _bodies_grid(1))
+        w.write_vtk("contacts", 0, 0.0, VtkGrid.from_points(np.zeros((0, 2)), {"gap": []}))
+        w.append_history({"step": 0, "load": 0.0})
+        w.write_summary({"status": "completed"})
+        w.plot_curve([0, 1], [0, 2], xlabel="x", ylabel="y", title="t")
+    captured = capsys.readouterr()
+    assert captured.out == "" and captured.err == ""
+
+
+def test_module_exports():
+    assert set(output.__all__) == {
+        "OutputError",
+        "ResultWriter",
+        "VtkGrid",
+        "merge_grids",
+        "read_history",
+        "render_curve",
+        "render_newton",
+    }
