@@ -32,6 +32,7 @@ class StepOptions:
     easy_iterations: int = 4
     max_cutbacks: int = 10
     breakpoints: tuple[float, ...] = ()
+    predictor: bool = False  # secant extrapolation; measured slower on Hertz (27 vs 22 it.)
 
 
 @dataclass
@@ -96,12 +97,14 @@ class Stepper:
         t, dt = 0.0, s.dt0
         step, total_it, cutbacks, consecutive = 0, 0, 0, 0
         ref = 0.0
+        dU_last, dt_last = None, None  # last converged increment (secant predictor)
         t0 = _time.perf_counter()
         res = RunResult("completed", "completed")
         eps_t = 1e-12 * s.end_time
         while t < s.end_time - eps_t:
             t_new = min(t + dt, s.end_time)
             nxt = [b for b in s.breakpoints if t + eps_t < b < t_new - eps_t]
+            nxt_was_break = any(abs(t - b) <= eps_t for b in s.breakpoints)
             if nxt:
                 t_new = nxt[0]
             if s.end_time - t_new < 1e-3 * dt:
@@ -110,8 +113,11 @@ class Stepper:
             Ud = self.prescribed_values(t_new)
             fun = self._fun(Ud)
             attempt = cutbacks
+            u_start = U[self.free]
+            if s.predictor and dU_last is not None and not nxt_was_break:
+                u_start = u_start + dU_last[self.free] * ((t_new - t) / dt_last)
             try:
-                nr = newton(fun, U[self.free], self.nopts, ref_norm=ref)
+                nr = newton(fun, u_start, self.nopts, ref_norm=ref)
             except SingularTangentError as exc:
                 nr = None
                 reason = str(exc)
@@ -133,8 +139,10 @@ class Stepper:
                 dt *= 0.5
                 continue
             # converged: final evaluation at the converged point, then commit
+            U_prev = U.copy()
             U[self.fixed] = Ud
             U[self.free] = nr.u
+            dU_last, dt_last = U - U_prev, t_new - t
             R, _, _ = scene.residual(U, tangent=False)
             scene.commit()
             step += 1

@@ -1,0 +1,178 @@
+"""Wire a validated case into a scene: meshes, bodies, platens, contacts, loading.
+
+This is the only place that knows both the case's structure and the model's classes.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fem_contact.errors import CaseError
+from fem_contact.kernels.laws import CoulombPenalty, FrictionlessPenalty
+from fem_contact.kernels.newton import NewtonOptions
+from fem_contact.model import meshing
+from fem_contact.model.bodies import ElasticBody
+from fem_contact.model.mesh_io import load_mesh, require_boundaries, translated
+from fem_contact.model.scene import Platen, Prescribed, Scene
+from fem_contact.orchestration.stepping import StepOptions
+
+log = logging.getLogger(__name__)
+
+
+class Amplitude:
+    """Piecewise-linear amplitude from (t, f) pairs; constant beyond the last pair."""
+
+    def __init__(self, pairs):
+        arr = np.asarray(pairs, dtype=float)
+        self.t, self.f = arr[:, 0], arr[:, 1]
+
+    def __call__(self, t: float) -> float:
+        return float(np.interp(t, self.t, self.f))
+
+
+@dataclass
+class Built:
+    scene: Scene
+    prescribed: list[Prescribed]
+    newton: NewtonOptions
+    steps: StepOptions
+    groups: dict  # name -> (dofs (k, 2) of x/y, kind) for history columns
+    contacts: dict  # contact name -> list of interfaces (passes)
+    materials: dict  # body name -> (E, nu)
+
+
+def mesh_cache_dir(case) -> Path:
+    """Where generated meshes are cached (see docs/case_reference.md, model.mesh_cache)."""
+    if case.model.mesh_cache:
+        return (case.base_dir / case.model.mesh_cache).resolve()
+    env = os.environ.get("FEM_CONTACT_MESH_CACHE")
+    if env:
+        return Path(env)
+    for d in (case.base_dir, case.base_dir.parent):
+        if (d / "meshes").is_dir():
+            return d / "meshes" / "cache"
+    return Path.home() / ".cache" / "fem_contact" / "meshes"
+
+
+def _make_mesh(name, b, cache):
+    if b.type == "mesh":
+        path = (b.base_dir_path / b.file) if hasattr(b, "base_dir_path") else Path(b.file)
+        mesh = load_mesh(path)
+        return mesh, np.asarray(b.offset, dtype=float), path
+    if b.type == "disk":
+        c = np.asarray(b.center, dtype=float)
+        ref = [meshing.Refine(tuple(np.asarray(r.point) - c), r.h, r.radius, r.growth)
+               for r in b.refine]
+        arcs = [meshing.Arc(a.name, a.start, a.end) for a in b.arcs]
+        path = meshing.disk_mesh(b.radius, b.h, arcs=arcs, refine=ref, order=b.order,
+                                 cache_dir=cache)
+        return load_mesh(path), c, path
+    o = np.asarray(b.origin, dtype=float)
+    ref = [meshing.Refine(tuple(np.asarray(r.point) - o), r.h, r.radius, r.growth)
+           for r in b.refine]
+    path = meshing.block_mesh(b.width, b.height, b.h, refine=ref, order=b.order, cache_dir=cache)
+    return load_mesh(path), o, path
+
+
+def make_law(spec, key):
+    if spec.type == "frictionless":
+        return FrictionlessPenalty(E_n=spec.E_n)
+    if spec.type == "coulomb":
+        return CoulombPenalty(E_n=spec.E_n, E_t=spec.E_t, mu=spec.mu)
+    try:
+        from fem_contact.kernels.elastoplastic import law_from_config
+    except ImportError as exc:  # pragma: no cover
+        raise CaseError("the elastoplastic law is not available", key=key) from exc
+    return law_from_config(spec)
+
+
+def build(case) -> Built:
+    cache = mesh_cache_dir(case)
+    t = case.model.thickness
+    scene = Scene()
+    materials = {}
+    meshes: dict[Path, object] = {}
+    for name, b in case.bodies.items():
+        key = f"bodies.{name}"
+        if b.type == "mesh":
+            path = (case.base_dir / b.file).resolve()
+            mesh = meshes.get(path) or load_mesh(path)
+            offset = np.asarray(b.offset, dtype=float)
+        else:
+            mesh, offset, path = _make_mesh(name, b, cache)
+        meshes[path] = mesh
+        names = {d.boundary for d in b.dirichlet}
+        for c in case.contacts.values():
+            for ref in (c.slave_ref, c.master_ref):
+                if ref.kind == "body" and ref.name == name:
+                    names.add(ref.boundary)
+        require_boundaries(mesh, sorted(names), path)
+        mat = case.materials[b.material]
+        body = ElasticBody(translated(mesh, offset) if np.any(offset) else mesh, mat.E, mat.nu,
+                           thickness=t, order=b.order, name=name)
+        materials[name] = (mat.E, mat.nu)
+        scene.bodies.append(body)
+        scene.body_names.append(name)
+        log.info("%s: %d nodes, %d elements (P%d), mesh %s", key, body.n_nodes,
+                 body.n_elements, b.order, path.name)
+    for name, p in case.platens.items():
+        scene.platens.append(Platen(name, tuple(p.point), tuple(p.unit_normal), p.length))
+    scene.finalise()
+
+    amps = {k: Amplitude(v) for k, v in case.loading.amplitudes.items()}
+    prescribed, groups = [], {}
+    for name, b in case.bodies.items():
+        body = scene.bodies[scene.body_index(name)]
+        base = scene.body_offset[scene.body_index(name)]
+        for i, d in enumerate(b.dirichlet):
+            gname = f"{name}.{d.boundary}"
+            nodes = body.boundary_nodes(d.boundary)
+            gd = base + np.stack([2 * nodes, 2 * nodes + 1], axis=1)
+            groups[gname] = gd
+            for comp, val in ((0, d.ux), (1, d.uy)):
+                if val is None:
+                    continue
+                prescribed.append(Prescribed(f"{gname}[{i}].{'xy'[comp]}", gd[:, comp],
+                                             np.full(len(nodes), float(val)),
+                                             amps.get(d.amplitude)))
+    for name, p in case.platens.items():
+        pd = scene.platen_dofs(name)
+        groups[name] = pd.reshape(1, 2)
+        prescribed.append(Prescribed(name, pd, np.array([p.ux, p.uy], dtype=float),
+                                     amps.get(p.amplitude)))
+
+    contacts = {}
+    for cname, c in case.contacts.items():
+        law = make_law(case.laws[c.law], f"laws.{c.law}")
+        s, m = c.slave_ref, c.master_ref
+        master = m.name if m.kind == "platen" else (m.name, m.boundary)
+        if c.algorithm == "two_pass" and m.kind == "body":
+            passes = [
+                scene.add_contact(f"{cname}:1", law, (s.name, s.boundary), master,
+                                  algorithm="one_pass", weight=0.5,
+                                  search_distance=c.search_distance),
+                scene.add_contact(f"{cname}:2", law, master, (s.name, s.boundary),
+                                  algorithm="one_pass", weight=0.5,
+                                  search_distance=c.search_distance),
+            ]
+        else:
+            alg = "one_pass" if c.algorithm == "two_pass" else c.algorithm
+            passes = [scene.add_contact(cname, law, (s.name, s.boundary), master,
+                                        algorithm=alg, search_distance=c.search_distance)]
+        contacts[cname] = passes
+
+    sv, ld = case.solver, case.loading
+    nopts = NewtonOptions(max_iterations=sv.max_iterations, rtol=sv.rtol, atol=sv.atol,
+                          etol=sv.etol, line_search=sv.line_search,
+                          linear_solver="umfpack" if sv.linear_solver == "umfpack" else "superlu")
+    bps = sorted({float(tt) for pairs in ld.amplitudes.values() for tt, _ in pairs})
+    sopts = StepOptions(end_time=ld.end_time, dt0=ld.end_time / ld.steps, dt_min=ld.min_step,
+                        dt_max=ld.max_step, growth=sv.growth,
+                        easy_iterations=sv.easy_iterations, max_cutbacks=sv.max_cutbacks,
+                        breakpoints=tuple(b for b in bps if 0 < b < ld.end_time))
+    return Built(scene, prescribed, nopts, sopts, groups, contacts, materials)
