@@ -27,7 +27,7 @@ CASE = Path(__file__).resolve().parents[2] / "cases" / "hertz_disk_on_block.toml
 def _hertz_variants(quick: bool):
     hc = 2.5e-5  # the shipped default contact size
     graded = [f * hc for f in ((2.0, 1.0) if quick else (2.0, 1.0, 0.5))]
-    uniform = [(f"uniform h={h:.3g}", h) for h in ((4e-4,) if quick else (4e-4, 2e-4, 1e-4))]
+    uniform = [(f"uniform h={h:.3g}", h) for h in ((8e-4,) if quick else (8e-4, 4e-4, 2e-4))]
     out = []
     for order in (1, 2):
         for hcv in graded:
