@@ -192,7 +192,9 @@ def test_interface_tangent_fd(algorithm, lawname, curved):
     for j in range(sc.n_dofs):
         e = np.zeros(sc.n_dofs)
         e[j] = h
-        J[:, j] = (sc.residual(U + e, tangent=False)[0] - sc.residual(U - e, tangent=False)[0]) / (2 * h)
+        rp = sc.residual(U + e, tangent=False)[0]
+        rm = sc.residual(U - e, tangent=False)[0]
+        J[:, j] = (rp - rm) / (2 * h)
     assert np.allclose(K, J, rtol=1e-5, atol=1e-6 * np.abs(K).max())
 
 

@@ -17,7 +17,7 @@ from fem_contact.kernels.laws import FrictionlessPenalty
 from fem_contact.kernels.newton import NewtonOptions
 from fem_contact.model.bodies import ElasticBody
 from fem_contact.model.scene import Prescribed, Scene
-from fem_contact.orchestration.stepping import Stepper, StepOptions
+from fem_contact.orchestration.stepping import StepOptions, Stepper
 
 E, NU = 1.0e9, 0.3
 
@@ -66,7 +66,7 @@ def run_patch(algorithm, strain=-1e-3):
     pd = [i.point_data(U) for i in sc.interfaces]
     sig = np.concatenate([p["sigma_n"] for p in pd if p is not None])
     syy = np.concatenate([b.stress(U[sc.body_dofs(n)])["sigma_yy"]
-                          for b, n in zip(sc.bodies, sc.body_names)])
+                          for b, n in zip(sc.bodies, sc.body_names, strict=True)])
     return sig, syy
 
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 import logging
 import math
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -115,8 +114,9 @@ def run_case(case, out_dir, *, overwrite=False, progress=None) -> tuple[dict, in
     writer = ResultWriter(out_dir, overwrite=overwrite)
     obs = _Observer(built, writer, case, progress)
     summary = {"case": case.case.name, "status": "failed", "message": "",
-               "dofs": int(sc.n_dofs), "bodies": {n: {"nodes": int(b.n_nodes),
-               "elements": int(b.n_elements)} for n, b in zip(sc.body_names, sc.bodies)},
+               "dofs": int(sc.n_dofs),
+               "bodies": {n: {"nodes": int(b.n_nodes), "elements": int(b.n_elements)}
+                          for n, b in zip(sc.body_names, sc.bodies, strict=True)},
                "contact_slave_nodes": {i.name: int(len(i.slaves)) for i in sc.interfaces}}
     code = 1
     try:

@@ -95,7 +95,8 @@ def kinematics(xs, x1, x2, xi_ref, *, second: bool = True) -> Kinematics:
     Rtr = r @ _R  # R^T r  (row-vector form: (R^T r)_j = sum_i R_ij r_i)
     # gradients w.r.t. q = [r, d]
     gq = np.concatenate([nrm, (Rtr - g[:, None] * t) / l[:, None]], axis=1)
-    xiq = np.concatenate([d / qq[:, None], r / qq[:, None] - 2.0 * (p / qq**2)[:, None] * d], axis=1)
+    xi_d = r / qq[:, None] - 2.0 * (p / qq**2)[:, None] * d
+    xiq = np.concatenate([d / qq[:, None], xi_d], axis=1)
     lq = np.concatenate([np.zeros((n, 2)), t], axis=1)
     sq = w[:, None] * lq + l[:, None] * xiq
 

@@ -170,7 +170,8 @@ class ElasticBody:
         if quadratic_mesh and order == 1:
             log.info("body %s: order 1 on a quadratic mesh uses straight-sided triangles", name)
             nv = mesh.nvertices
-            mesh = skfem.MeshTri1(mesh.p[:, :nv], mesh.t, _boundaries=boundaries or None, sort_t=False)
+            mesh = skfem.MeshTri1(mesh.p[:, :nv], mesh.t, _boundaries=boundaries or None,
+                                 sort_t=False)
             quadratic_mesh = False
         self.mesh = mesh
         self.E = float(E)

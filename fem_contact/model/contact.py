@@ -253,7 +253,8 @@ class ContactInterface:
             length = ov_hi - ov_lo
             keep = ok & (length > 1e-12 * L[k])
             pieces.append(
-                (sl[keep], k[keep], length[keep], (0.5 * (ov_lo + ov_hi)[keep] - s0[keep]) / L[k][keep])
+                (sl[keep], k[keep], length[keep],
+                 (0.5 * (ov_lo + ov_hi)[keep] - s0[keep]) / L[k][keep])
             )
         p_sl = np.concatenate([p[0] for p in pieces])
         p_k = np.concatenate([p[1] for p in pieces])
@@ -382,7 +383,8 @@ class ContactInterface:
         dsig = D[:, 0, 0, None] * deps_n + D[:, 0, 1, None] * deps_t  # (q, 6)
         dtau = D[:, 1, 0, None] * deps_n + D[:, 1, 1, None] * deps_t
         # dt/du = (I - t t^T)/l [0, -I, I];  dn/du = R dt/du
-        P = (np.eye(2)[None] - np.einsum("qi,qj->qij", tng, tng)) / kin.length[q_pair][:, None, None]
+        P = (np.eye(2)[None] - np.einsum("qi,qj->qij", tng, tng))
+        P = P / kin.length[q_pair][:, None, None]
         dt = np.concatenate([np.zeros_like(P), -P, P], axis=2)  # (q, 2, 6)
         dn = np.einsum("ij,qjk->qik", nts._R, dt)
         dF = (-np.einsum("qi,qj->qij", nrm, dsig) - sig[:, None, None] * dn
