@@ -28,7 +28,7 @@ def _case(tmp_path):
         "laws": {"pen": {"type": "frictionless", "E_n": KN}},
         "contacts": {"c": {"slave": "block.top", "master": "top", "law": "pen"}},
         "loading": {"amplitudes": {"ramp": [[0.0, 0.0], [1.0, 1.0]]}, "steps": 2},
-        "solver": {"rtol": 1e-10},
+        "solver": {"rtol": 1e-8},
         "output": {"vtk": False},
     }, base_dir=tmp_path)
 
@@ -48,3 +48,25 @@ def test_platen_reaction_equals_uniform_stress(tmp_path):
     # every node of the block's top is in contact, and the bottom reaction balances
     assert h["c.closed"][-1] == summary["contact_slave_nodes"]["c"]
     assert h["block.bottom.fy"][-1] == pytest.approx(F, rel=1e-8)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "known bug, open: on meshes/example_square.inp under a platen, Newton stalls at a "
+    "load-independent residual of 2.3e-6 N (force scale 5 N) at every step size; the same "
+    "set-up on a gmsh block converges to round-off (test above)"))
+def test_foreign_mesh_body_under_platen(tmp_path):
+    """A body from a non-gmsh mesh file (Abaqus .inp via meshio) runs end to end."""
+    from pathlib import Path
+
+    d = _case(tmp_path).model_dump()
+    mesh = Path(__file__).resolve().parents[1] / "meshes" / "example_square.inp"
+    d["bodies"]["block"] = {"type": "mesh", "material": "m", "file": str(mesh),
+                            "dirichlet": [{"boundary": "bottom", "uy": 0.0},
+                                          {"boundary": "left", "ux": 0.0}]}
+    d["platens"]["top"].update(point=[0.5, 1.0], length=2.0)
+    summary, code = run_case(case_from_dict(d, base_dir=tmp_path), tmp_path / "out")
+    assert code == 0, summary["message"]
+    h = read_history(tmp_path / "out" / "history.csv")
+    Ep = E / (1 - NU**2)
+    sigma = -D / (1.0 / Ep + 1.0 / KN)  # unit square
+    assert h["top.fy"][-1] == pytest.approx(-sigma * 1.0 * T, rel=1e-8)

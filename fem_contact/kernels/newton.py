@@ -7,7 +7,10 @@ failed: the step must be cut back) and ``changes`` (contact-state changes, for l
 Convergence (all on the free unknowns):
 
 * residual: ``|R| <= max(rtol * ref, atol)``, ``ref`` the larger of the caller's reference
-  force norm and the first residual of the step;
+  force norm and the current force scale ``info["force_scale"]`` (the norm of the reaction
+  forces at the iterate); without a force scale, the first residual of the step. (The first
+  residual is a poor scale with stiff penalties: a prescribed jump makes it orders of
+  magnitude larger than the forces in the converged state.)
 * energy: ``|du . R| <= etol * |du_0 . R_0|``, the energy norm of the first correction.
 
 Both must hold. The line search is a backtracking on ``|R|`` (it does not need a positive
@@ -80,6 +83,8 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0) -> NewtonResu
     ref = max(ref_norm, float(np.linalg.norm(R)))
     for it in range(opts.max_iterations + 1):
         rn = float(np.linalg.norm(R))
+        if "force_scale" in info:
+            ref = max(ref_norm, float(info["force_scale"]))
         if info.get("failed", False):
             return NewtonResult(u, False, it, "local return mapping failed", rows, info)
         if not np.isfinite(rn):

@@ -59,11 +59,8 @@ def mesh_cache_dir(case) -> Path:
     return Path.home() / ".cache" / "fem_contact" / "meshes"
 
 
-def _make_mesh(name, b, cache):
-    if b.type == "mesh":
-        path = (b.base_dir_path / b.file) if hasattr(b, "base_dir_path") else Path(b.file)
-        mesh = load_mesh(path)
-        return mesh, np.asarray(b.offset, dtype=float), path
+def _make_mesh(b, cache):
+    """Generated (gmsh) mesh of a disk or block body: (mesh, offset, path)."""
     if b.type == "disk":
         c = np.asarray(b.center, dtype=float)
         ref = [meshing.Refine(tuple(np.asarray(r.point) - c), r.h, r.radius, r.growth)
@@ -104,7 +101,7 @@ def build(case) -> Built:
             mesh = meshes.get(path) or load_mesh(path)
             offset = np.asarray(b.offset, dtype=float)
         else:
-            mesh, offset, path = _make_mesh(name, b, cache)
+            mesh, offset, path = _make_mesh(b, cache)
         meshes[path] = mesh
         names = {d.boundary for d in b.dirichlet}
         for c in case.contacts.values():

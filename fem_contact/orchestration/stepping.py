@@ -85,6 +85,7 @@ class Stepper:
         def fun(uf, tangent=True):
             U[free] = uf
             R, K, info = scene.residual(U, tangent=tangent)
+            info["force_scale"] = float(np.linalg.norm(R[fixed])) if len(fixed) else 0.0
             Kff = K[free][:, free] if tangent else None
             return R[free], Kff, info
 
