@@ -58,7 +58,7 @@ def run_patch(algorithm, strain=-1e-3):
              Prescribed("ll", lo_l, np.zeros(len(lo_l)), None),
              Prescribed("ul", up_l, np.zeros(len(up_l)), None),
              Prescribed("ut", up_t, np.full(len(up_t), d), lambda t: t)]
-    st = Stepper(sc, presc, NewtonOptions(rtol=1e-10, atol=0.0),
+    st = Stepper(sc, presc, NewtonOptions(rtol=1e-12, atol=0.0),
                  StepOptions(end_time=1.0, dt0=1.0, dt_max=1.0))
     res = st.run()
     assert res.status == "completed"

@@ -28,7 +28,7 @@ def _case(tmp_path):
         "laws": {"pen": {"type": "frictionless", "E_n": KN}},
         "contacts": {"c": {"slave": "block.top", "master": "top", "law": "pen"}},
         "loading": {"amplitudes": {"ramp": [[0.0, 0.0], [1.0, 1.0]]}, "steps": 2},
-        "solver": {"rtol": 1e-8},
+        "solver": {"rtol": 1e-10},
         "output": {"vtk": False},
     }, base_dir=tmp_path)
 
@@ -50,10 +50,6 @@ def test_platen_reaction_equals_uniform_stress(tmp_path):
     assert h["block.bottom.fy"][-1] == pytest.approx(F, rel=1e-8)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "known bug, open: on meshes/example_square.inp under a platen, Newton stalls at a "
-    "load-independent residual of 2.3e-6 N (force scale 5 N) at every step size; the same "
-    "set-up on a gmsh block converges to round-off (test above)"))
 def test_foreign_mesh_body_under_platen(tmp_path):
     """A body from a non-gmsh mesh file (Abaqus .inp via meshio) runs end to end."""
     from pathlib import Path

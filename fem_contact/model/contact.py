@@ -320,7 +320,12 @@ class ContactInterface:
         n2 = self.segments[p_seg, 1]
         xi_ref = self._xi_ref_pairs(p_sl, p_seg)
         xi_ref = np.where(np.isnan(xi_ref), xi[p_sl], xi_ref)
-        kin = nts.kinematics(xs_all[p_sl], seg_x[p_seg, 0], seg_x[p_seg, 1], xi_ref, second=tangent)
+        # r = x_s - x_1 and d = x_2 - x_1 as (reference difference) + (displacement
+        # difference): forming x = X + u first would cancel digits (a gap of 1e-9 m on
+        # coordinates of 1 m, times a penalty of 1e14 Pa/m, is a pressure error of 0.01 Pa)
+        r = (self.X[nodes_s] - self.X[n1]) + (U[self.dofs[nodes_s]] - U[self.dofs[n1]])
+        d = (self.X[n2] - self.X[n1]) + (U[self.dofs[n2]] - U[self.dofs[n1]])
+        kin = nts.kinematics(r, np.zeros_like(r), d, xi_ref, second=tangent)
         law = self.law
         old = {k: v[p_sl] for k, v in self.state.items()}
         eps_n = -(kin.g - self.g0[p_sl]) / law.l_n
