@@ -2,13 +2,15 @@
 
 Every law has one signature (DESIGN 2)::
 
-    result = law.update(eps_n, eps_t, state_old)
+    result = law.update(eps_n, eps_t, state_old, area=None)
 
 * ``eps_n`` (n,): normal contact strain, compression positive,
   ``eps_n = -(g_N - g_0) / l_n``;
 * ``eps_t`` (n,): total tangential strain ``eps_t = eps_t_old + delta_slip / l_t``
   (the contact element accumulates the slip increment onto the committed ``state_old["eps_t"]``);
-* ``state_old``: dict of (n,) arrays, the *committed* history; never mutated.
+* ``state_old``: dict of (n,) arrays, the *committed* history; never mutated;
+* ``area`` (n,) or None: each point's tributary area [m^2], for laws that depend on the
+  normal *force* (the paper's ``G(F_N)``); the contact element always passes it.
 
 It returns a :class:`LawResult` holding the stresses, the trial history (to be committed by
 the stepper only after the global step converged), the consistent algorithmic tangent
@@ -82,16 +84,8 @@ class ContactLaw(ABC):
         return "bonded" in self.state_fields
 
     @abstractmethod
-    def update(self, eps_n, eps_t, state_old: dict[str, np.ndarray]) -> LawResult:
+    def update(self, eps_n, eps_t, state_old: dict[str, np.ndarray], area=None) -> LawResult:
         """Stresses, trial history and consistent tangent; see the module docstring."""
-
-
-def _open_result(n: int, eps_t: np.ndarray, state_old: dict) -> tuple:
-    """Zero stresses and tangent; tangential elastic strain released on opening."""
-    state = {k: v.copy() for k, v in state_old.items()}
-    state["eps_t"] = eps_t.copy()
-    state["eps_t_p"] = eps_t.copy()
-    return np.zeros(n), np.zeros(n), np.zeros((n, 2, 2)), state
 
 
 @dataclass(frozen=True)
@@ -105,7 +99,7 @@ class FrictionlessPenalty(ContactLaw):
     l_n: float = 1.0
     l_t: float = 1.0
 
-    def update(self, eps_n, eps_t, state_old):
+    def update(self, eps_n, eps_t, state_old, area=None):
         eps_n = np.asarray(eps_n, dtype=float)
         eps_t = np.asarray(eps_t, dtype=float)
         n = eps_n.shape[0]
@@ -135,7 +129,7 @@ class CoulombPenalty(ContactLaw):
     l_n: float = 1.0
     l_t: float = 1.0
 
-    def update(self, eps_n, eps_t, state_old):
+    def update(self, eps_n, eps_t, state_old, area=None):
         eps_n = np.asarray(eps_n, dtype=float)
         eps_t = np.asarray(eps_t, dtype=float)
         n = eps_n.shape[0]

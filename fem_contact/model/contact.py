@@ -330,7 +330,7 @@ class ContactInterface:
         old = {k: v[p_sl] for k, v in self.state.items()}
         eps_n = -(kin.g - self.g0[p_sl]) / law.l_n
         eps_t = old["eps_t"] + kin.s / law.l_t
-        out = law.update(eps_n, eps_t, old)
+        out = law.update(eps_n, eps_t, old, area=self.weights[p_sl])
         for k, v in out.state.items():
             trial[k][p_sl] = v
         pdofs = np.concatenate([self.dofs[nodes_s], self.dofs[n1], self.dofs[n2]], axis=1)
