@@ -42,7 +42,7 @@ class NewtonOptions:
     line_search: bool = True
     ls_max: int = 8
     ls_beta: float = 1e-4
-    linear_solver: str = "superlu"
+    linear_solver: str = "auto"
 
 
 @dataclass
@@ -55,31 +55,79 @@ class NewtonResult:
     info: dict = field(default_factory=dict)
 
 
+def _nested_dissection(K):
+    """METIS nested-dissection ordering of the symmetrised graph of K, or None."""
+    try:
+        import pymetis
+    except ImportError:  # pragma: no cover - pymetis is a dependency; fall back anyway
+        return None
+    A = (abs(K) + abs(K.T)).tocsr()
+    A.setdiag(0)
+    A.eliminate_zeros()
+    perm, _ = pymetis.nested_dissection(pymetis.CSRAdjacency(A.indptr, A.indices))
+    return np.asarray(perm, dtype=np.int64)
+
+
+class DirectSolver:
+    """Sparse direct solves of the Newton systems, ordering kept between calls.
+
+    ``method``: ``"auto"`` (SuperLU on a METIS nested-dissection ordering, computed once for
+    a given number of unknowns and reused: contact changes perturb the graph only a little),
+    ``"superlu"`` (SuperLU with its own COLAMD ordering), ``"umfpack"`` (scikit-umfpack, if
+    installed). Measured on the Hertz tangent (8k DOFs): COLAMD 90 ms per factorisation,
+    nested dissection 41 ms (ordering 46 ms once); ``fem-contact bench solvers``.
+    """
+
+    def __init__(self, method: str = "auto"):
+        self.method = "superlu" if method == "superlu" else method
+        self._perm = None
+
+    def solve(self, K, b):
+        if b.size == 0:
+            return b.copy()
+        K = sp.csc_matrix(K)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", spla.MatrixRankWarning)
+            try:
+                if self.method == "umfpack":
+                    x = spla.spsolve(K, b, use_umfpack=True)
+                elif self.method == "auto":
+                    if self._perm is None or len(self._perm) != K.shape[0]:
+                        self._perm = _nested_dissection(K)
+                    p = self._perm
+                    if p is None:
+                        x = spla.splu(K).solve(b)
+                    else:
+                        lu = spla.splu(K[p][:, p].tocsc(), permc_spec="NATURAL",
+                                       diag_pivot_thresh=0.01)
+                        x = np.empty_like(b)
+                        x[p] = lu.solve(b[p])
+                else:
+                    x = spla.splu(K).solve(b)
+            except (RuntimeError, spla.MatrixRankWarning) as exc:
+                raise SingularTangentError(f"singular tangent ({exc})") from exc
+        if not np.all(np.isfinite(x)):
+            raise SingularTangentError("singular tangent (non-finite solution)")
+        return x
+
+
 def linear_solve(K, b, method: str = "superlu"):
-    """Solve K x = b with a sparse direct solver; raise SingularTangentError if singular."""
-    if b.size == 0:
-        return b.copy()
-    K = sp.csc_matrix(K)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", spla.MatrixRankWarning)
-        try:
-            if method == "umfpack":
-                x = spla.spsolve(K, b, use_umfpack=True)
-            else:
-                x = spla.splu(K).solve(b)
-        except (RuntimeError, spla.MatrixRankWarning) as exc:
-            raise SingularTangentError(f"singular tangent ({exc})") from exc
-    if not np.all(np.isfinite(x)):
-        raise SingularTangentError("singular tangent (non-finite solution)")
-    return x
+    """One solve of K x = b (see :class:`DirectSolver`)."""
+    return DirectSolver(method).solve(K, b)
 
 
-def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0) -> NewtonResult:
-    """Solve R(u) = 0 from u0. Never raises on non-convergence: see ``result.reason``."""
+def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
+           solver: DirectSolver | None = None) -> NewtonResult:
+    """Solve R(u) = 0 from u0. Never raises on non-convergence: see ``result.reason``.
+
+    ``solver`` is reused across calls (its ordering is kept); default: a new one.
+    """
+    solver = solver or DirectSolver(opts.linear_solver)
     u = np.array(u0, dtype=float)
     R, K, info = fun(u, True)
     rows: list[dict] = []
     e0 = None
+    e_last = None  # energy norm |du . R| of the last correction
     ref = max(ref_norm, float(np.linalg.norm(R)))
     for it in range(opts.max_iterations + 1):
         rn = float(np.linalg.norm(R))
@@ -89,20 +137,27 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0) -> NewtonResu
             return NewtonResult(u, False, it, "local return mapping failed", rows, info)
         if not np.isfinite(rn):
             return NewtonResult(u, False, it, "non-finite residual", rows, info)
+        res_ok = rn <= max(opts.rtol * ref, opts.atol)
+        # converged on the residual and on the energy norm of the last correction: no
+        # further factorisation is needed to find out
+        if (res_ok and e_last is not None and e_last <= opts.etol * e0) or rn == 0.0 or (
+                res_ok and rn <= opts.atol):
+            rows.append({"iteration": it, "residual": rn, "ref": ref, "energy": e_last or 0.0,
+                         "alpha": 0.0, "changes": info.get("changes", 0)})
+            return NewtonResult(u, True, it, "converged", rows, info)
         if it == opts.max_iterations:
             break
-        du = -linear_solve(K, R, opts.linear_solver)
+        du = -solver.solve(K, R)
         energy = abs(float(du @ R))
         if e0 is None:
             e0 = max(energy, 1e-300)
-        # convergence test on the state *before* applying du (du only measures it)
-        res_ok = rn <= max(opts.rtol * ref, opts.atol)
-        en_ok = energy <= opts.etol * e0
+        if res_ok and energy <= opts.etol * e0:
+            rows.append({"iteration": it, "residual": rn, "ref": ref, "energy": energy,
+                         "alpha": 0.0, "changes": info.get("changes", 0)})
+            return NewtonResult(u, True, it, "converged", rows, info)
+        e_last = energy
         row = {"iteration": it, "residual": rn, "ref": ref, "energy": energy, "alpha": 0.0,
                "changes": info.get("changes", 0)}
-        if (res_ok and (en_ok or rn <= opts.atol)) or rn == 0.0:
-            rows.append(row)
-            return NewtonResult(u, True, it, "converged", rows, info)
         alpha = 1.0
         u_new = u + du
         R_new, K_new, info_new = fun(u_new, True)

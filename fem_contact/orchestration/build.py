@@ -166,7 +166,8 @@ def build(case) -> Built:
     sv, ld = case.solver, case.loading
     nopts = NewtonOptions(max_iterations=sv.max_iterations, rtol=sv.rtol, atol=sv.atol,
                           etol=sv.etol, line_search=sv.line_search,
-                          linear_solver="umfpack" if sv.linear_solver == "umfpack" else "superlu")
+                          linear_solver={"umfpack": "umfpack", "superlu": "superlu"}.get(
+                              sv.linear_solver, "auto"))
     bps = sorted({float(tt) for pairs in ld.amplitudes.values() for tt, _ in pairs})
     sopts = StepOptions(end_time=ld.end_time, dt0=ld.end_time / ld.steps, dt_min=ld.min_step,
                         dt_max=ld.max_step, growth=sv.growth,

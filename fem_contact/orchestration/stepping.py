@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fem_contact.errors import SingularTangentError
-from fem_contact.kernels.newton import NewtonOptions, newton
+from fem_contact.kernels.newton import DirectSolver, NewtonOptions, newton
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +69,7 @@ class Stepper:
             fixed[p.dofs] = True
         self.fixed = np.nonzero(fixed)[0]
         self.free = np.nonzero(~fixed)[0]
+        self.solver = DirectSolver(newton_opts.linear_solver)
 
     def prescribed_values(self, t: float) -> np.ndarray:
         Ud = np.zeros(self.scene.n_dofs)
@@ -118,7 +119,7 @@ class Stepper:
             if s.predictor and dU_last is not None and not nxt_was_break:
                 u_start = u_start + dU_last[self.free] * ((t_new - t) / dt_last)
             try:
-                nr = newton(fun, u_start, self.nopts, ref_norm=ref)
+                nr = newton(fun, u_start, self.nopts, ref_norm=ref, solver=self.solver)
             except SingularTangentError as exc:
                 nr = None
                 reason = str(exc)
