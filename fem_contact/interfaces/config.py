@@ -254,14 +254,41 @@ Body = Annotated[Union[DiskBody, BlockBody, MeshBody], Field(discriminator="type
 
 
 class Platen(_Model):
-    """``[platens.<name>]``: a rigid straight segment with a prescribed displacement."""
+    """``[platens.<name>]``: a rigid straight segment, translating.
+
+    Each direction is either displacement-controlled (``ux``/``uy`` [m]) or force-controlled
+    (``fx``/``fy`` [N], the force applied *to* the platen; its displacement is then an
+    unknown): mixed control. A direction with neither is held at zero displacement. The
+    values are multiplied by ``amplitude_x``/``amplitude_y`` if given, else by ``amplitude``.
+    """
 
     point: Point
     normal: Point
     length: Positive
-    ux: Real = 0.0
-    uy: Real = 0.0
+    ux: Real | None = None
+    uy: Real | None = None
+    fx: Real | None = None
+    fy: Real | None = None
     amplitude: StrictStr | None = None
+    amplitude_x: StrictStr | None = None
+    amplitude_y: StrictStr | None = None
+
+    @model_validator(mode="after")
+    def _control(self) -> Platen:
+        for c in ("x", "y"):
+            if getattr(self, f"u{c}") is not None and getattr(self, f"f{c}") is not None:
+                raise ValueError(f"give u{c} or f{c}, not both (mixed control is per direction)")
+        return self
+
+    def control(self, comp: int) -> tuple[str, float, str | None]:
+        """("displacement" | "force", reference value, amplitude name) of direction comp."""
+        c = "xy"[comp]
+        amp = getattr(self, f"amplitude_{c}") or self.amplitude
+        f = getattr(self, f"f{c}")
+        if f is not None:
+            return "force", float(f), amp
+        u = getattr(self, f"u{c}")
+        return "displacement", float(u or 0.0), amp
 
     @property
     def unit_normal(self) -> tuple[float, float]:
@@ -336,17 +363,44 @@ class ElastoplasticLaw(_Model):
         return self
 
 
+class TiedLaw(_Model):
+    """Bilateral linear penalty (glue): ``sigma_n = E_n eps_n``, ``tau = E_t eps_t``, both signs."""
+
+    type: Literal["tied"]
+    E_n: Positive
+    E_t: Positive
+
+
 Law = Annotated[
-    Union[FrictionlessLaw, CoulombLaw, ElastoplasticLaw],  # noqa: UP007
+    Union[FrictionlessLaw, CoulombLaw, ElastoplasticLaw, TiedLaw],  # noqa: UP007
     Field(discriminator="type"),
 ]
 
 
 class Bond(_Model):
-    """Initial bonding of a contact (DESIGN 1.5)."""
+    """Initial bonding of a contact (DESIGN 1.5).
+
+    Seeds are the slave nodes whose initial gap is at most ``tolerance`` [m]; the bond is
+    every slave node within ``radius_factor * R`` of a seed (R the slave disk's radius; for
+    other slaves the seeds alone). Bonded nodes take their initial gap as stress-free.
+    """
 
     radius_factor: Positive = 1.0
     tolerance: NonNegative = 0.0
+
+
+class Specimen(_Model):
+    """``[specimen]``: specimen stress and strain from a force and a displacement column.
+
+    ``stress = sign * force / area``, ``strain = sign * displacement / length``; the default
+    ``sign = -1`` makes compression of a platen pushed in -y positive.
+    """
+
+    force: StrictStr
+    displacement: StrictStr
+    area: Positive
+    length: Positive
+    sign: Literal[-1, 1] = -1
 
 
 @dataclass(frozen=True)
@@ -466,6 +520,7 @@ class Case(_Model):
     solver: Solver = Solver()
     output: Output = Output()
     verification: Verification = Verification()
+    specimen: Specimen | None = None
 
     _path: Path | None = PrivateAttr(default=None)
     _base_dir: Path = PrivateAttr(default_factory=Path.cwd)
@@ -939,7 +994,8 @@ def _cross_check(case: Case) -> None:
             raise CaseError(f"platen name {pname!r} is also a body name", key=pkey)
         if math.hypot(*platen.normal) == 0.0:
             raise CaseError("must be a non-zero vector", key=f"{pkey}.normal")
-        check_amplitude(platen.amplitude, f"{pkey}.amplitude")
+        for a in ("amplitude", "amplitude_x", "amplitude_y"):
+            check_amplitude(getattr(platen, a), f"{pkey}.{a}")
 
     for cname, contact in case.contacts.items():
         ckey = f"contacts.{cname}"
@@ -961,7 +1017,7 @@ def _cross_check(case: Case) -> None:
                 key=f"{ckey}.law",
             )
         law = case.laws[contact.law]
-        if contact.bond is not None and not isinstance(law, ElastoplasticLaw):
+        if contact.bond is not None and not isinstance(law, ElastoplasticLaw | TiedLaw):
             raise CaseError(
                 f"a bond needs an elastoplastic law (it carries tension up to the tensile "
                 f"yield); law {contact.law!r} is {law.type}",

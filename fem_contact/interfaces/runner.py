@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from fem_contact.errors import FemContactError
+from fem_contact.errors import CaseError, FemContactError
 from fem_contact.interfaces.output import ResultWriter, VtkGrid, merge_grids, read_history
 from fem_contact.kernels.laws import FLAG_BROKEN, FLAG_CLOSED, FLAG_SLIP, FLAG_YIELD_N
 from fem_contact.orchestration.build import build
@@ -31,8 +31,7 @@ class _Observer:
         self.case = case
         self.progress = progress
         self.timing = {"output": 0.0}
-        self.peak = {}
-        self.attempts = 0
+        self.curve = []  # (specimen strain, stress) per converged step
 
     def on_newton(self, step, attempt, t, row):
         rel = row["residual"] / row["ref"] if row["ref"] > 0 else 0.0
@@ -55,6 +54,14 @@ class _Observer:
             row[f"{cname}.slip"] = int(np.count_nonzero(f & FLAG_SLIP))
             row[f"{cname}.yield_n"] = int(np.count_nonzero(f & FLAG_YIELD_N))
             row[f"{cname}.broken"] = int(np.count_nonzero(f & FLAG_BROKEN))
+        sp_ = self.case.specimen
+        if sp_ is not None:
+            if sp_.force not in row or sp_.displacement not in row:
+                raise CaseError(f"history has no column {sp_.force!r} / {sp_.displacement!r}",
+                                key="specimen")
+            row["specimen.stress"] = sp_.sign * row[sp_.force] / sp_.area
+            row["specimen.strain"] = sp_.sign * row[sp_.displacement] / sp_.length
+            self.curve.append((row["specimen.strain"], row["specimen.stress"]))
         row["iterations"] = nr.iterations
         return row
 
@@ -120,7 +127,7 @@ def run_case(case, out_dir, *, overwrite=False, progress=None) -> tuple[dict, in
                "contact_slave_nodes": {i.name: int(len(i.slaves)) for i in sc.interfaces}}
     code = 1
     try:
-        stepper = Stepper(sc, built.prescribed, built.newton, built.steps, obs)
+        stepper = Stepper(sc, built.prescribed, built.newton, built.steps, obs, built.loads)
         res = stepper.run()
         summary.update(status=res.status, message=res.message, steps=res.steps,
                        newton_iterations=res.iterations, cutbacks=res.cutbacks,
@@ -129,6 +136,8 @@ def run_case(case, out_dir, *, overwrite=False, progress=None) -> tuple[dict, in
                            "mean": float(np.mean(res.step_iterations)) if res.steps else None,
                            "max": int(np.max(res.step_iterations)) if res.steps else None})
         code = 0 if res.status == "completed" else 1
+        if obs.curve:
+            summary["specimen"] = specimen_summary(obs.curve)
         if res.steps and case.verification.hertz is not None:
             try:
                 summary["hertz"] = _hertz(case, built, res.U)
@@ -148,6 +157,17 @@ def run_case(case, out_dir, *, overwrite=False, progress=None) -> tuple[dict, in
             log.warning("plot failed: %s", exc)
         writer.write_summary(summary)
     return summary, code
+
+
+def specimen_summary(curve):
+    """Peak stress, strain at peak, the strain reached after the peak and the final stress."""
+    e, s = np.asarray(curve).T
+    i = int(np.argmax(s))
+    return {"peak_stress": float(s[i]), "strain_at_peak": float(e[i]),
+            "final_strain": float(e[-1]), "final_stress": float(s[-1]),
+            "post_peak_strain": float(e[-1] - e[i]),
+            "final_over_peak": float(s[-1] / s[i]) if s[i] != 0 else None,
+            "min_stress": float(s.min())}
 
 
 def _hertz(case, built, U):

@@ -152,3 +152,32 @@ class CoulombPenalty(ContactLaw):
         state["eps_t_p"] = eps_t_p
         flags = np.where(closed, FLAG_CLOSED, np.uint8(0)) | np.where(slip, FLAG_SLIP, np.uint8(0))
         return LawResult(sigma_n, tau, D, state, flags.astype(np.uint8), np.zeros(n, dtype=bool))
+
+
+@dataclass(frozen=True)
+class TiedPenalty(ContactLaw):
+    """Bilateral linear penalty (glue): ``sigma_n = E_n eps_n``, ``tau = E_t eps_t``.
+
+    Carries tension and shear without limit: for bodies glued together or to a platen
+    (e.g. a platen that must pull a specimen). Intended for bonded nodes (``g_0`` = initial
+    gap); with ``l_n = l_t = 1`` the stiffnesses are penalties in Pa/m.
+    """
+
+    E_n: float
+    E_t: float
+    l_n: float = 1.0
+    l_t: float = 1.0
+
+    def update(self, eps_n, eps_t, state_old, area=None):
+        eps_n = np.asarray(eps_n, dtype=float)
+        eps_t = np.asarray(eps_t, dtype=float)
+        n = eps_n.shape[0]
+        D = np.zeros((n, 2, 2))
+        D[:, 0, 0] = self.E_n
+        D[:, 1, 1] = self.E_t
+        state = {k: v.copy() for k, v in state_old.items()}
+        state["eps_t"] = eps_t.copy()
+        state["eps_t_p"] = np.zeros(n)
+        flags = np.full(n, FLAG_CLOSED | FLAG_BONDED, dtype=np.uint8)
+        return LawResult(self.E_n * eps_n, self.E_t * eps_t, D, state, flags,
+                         np.zeros(n, dtype=bool))

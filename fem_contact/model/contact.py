@@ -127,6 +127,26 @@ class ContactInterface:
         self._trial_xi = None
         self.last: ContactEvaluation | None = None
 
+    # ------------------------------------------------------------------ bonds
+    def initial_gaps(self):
+        """Gap of every slave node in the reference configuration (nan where it does not
+        project onto the master)."""
+        U0 = np.zeros(int(self.dofs.max()) + 1)
+        _, _, g, found = self._closest(self.X[self.slaves], self._seg_coords(U0))
+        return np.where(found, g, np.nan)
+
+    def set_bonds(self, bonded):
+        """Bond the slave nodes in ``bonded`` (S,) bool: their initial gap becomes the
+        stress-free reference ``g_0`` and the law's history starts bonded (DESIGN 1.5)."""
+        g = self.initial_gaps()
+        bonded = np.asarray(bonded, dtype=bool) & np.isfinite(g)
+        self.bonded = bonded
+        self.g0 = np.where(bonded, g, 0.0)
+        self.state = self.law.initial_state(len(self.slaves), bonded)
+        log.info("contact %s: %d of %d slave nodes bonded", self.name, int(bonded.sum()),
+                 len(bonded))
+        return bonded
+
     # ------------------------------------------------------------------ geometry
     def _current(self, U, idx):
         return self.X[idx] + U[self.dofs[idx]]

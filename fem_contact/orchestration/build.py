@@ -13,7 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from fem_contact.errors import CaseError
-from fem_contact.kernels.laws import CoulombPenalty, FrictionlessPenalty
+from scipy.spatial import cKDTree
+
+from fem_contact.kernels.laws import CoulombPenalty, FrictionlessPenalty, TiedPenalty
 from fem_contact.kernels.newton import NewtonOptions
 from fem_contact.model import meshing
 from fem_contact.model.bodies import ElasticBody
@@ -41,9 +43,10 @@ class Built:
     prescribed: list[Prescribed]
     newton: NewtonOptions
     steps: StepOptions
-    groups: dict  # name -> (dofs (k, 2) of x/y, kind) for history columns
+    groups: dict  # name -> dofs (k, 2) of x/y, for history columns
     contacts: dict  # contact name -> list of interfaces (passes)
     materials: dict  # body name -> (E, nu)
+    loads: list  # force-controlled DOFs: Prescribed(dofs, reference force, amplitude)
 
 
 def mesh_cache_dir(case) -> Path:
@@ -81,6 +84,8 @@ def make_law(spec, key):
         return FrictionlessPenalty(E_n=spec.E_n)
     if spec.type == "coulomb":
         return CoulombPenalty(E_n=spec.E_n, E_t=spec.E_t, mu=spec.mu)
+    if spec.type == "tied":
+        return TiedPenalty(E_n=spec.E_n, E_t=spec.E_t)
     try:
         from fem_contact.kernels.elastoplastic import law_from_config
     except ImportError as exc:  # pragma: no cover
@@ -137,11 +142,15 @@ def build(case) -> Built:
                 prescribed.append(Prescribed(f"{gname}[{i}].{'xy'[comp]}", gd[:, comp],
                                              np.full(len(nodes), float(val)),
                                              amps.get(d.amplitude)))
+    loads = []
     for name, p in case.platens.items():
         pd = scene.platen_dofs(name)
         groups[name] = pd.reshape(1, 2)
-        prescribed.append(Prescribed(name, pd, np.array([p.ux, p.uy], dtype=float),
-                                     amps.get(p.amplitude)))
+        for comp in (0, 1):
+            kind, val, amp = p.control(comp)
+            entry = Prescribed(f"{name}.{'xy'[comp]}", pd[comp:comp + 1], np.array([val]),
+                               amps.get(amp) if amp else None)
+            (loads if kind == "force" else prescribed).append(entry)
 
     contacts = {}
     for cname, c in case.contacts.items():
@@ -161,6 +170,9 @@ def build(case) -> Built:
             alg = "one_pass" if c.algorithm == "two_pass" else c.algorithm
             passes = [scene.add_contact(cname, law, (s.name, s.boundary), master,
                                         algorithm=alg, search_distance=c.search_distance)]
+        if c.bond is not None:
+            for p in passes:
+                _bond(case, scene, p, c.bond, f"contacts.{cname}.bond")
         contacts[cname] = passes
 
     sv, ld = case.solver, case.loading
@@ -173,4 +185,24 @@ def build(case) -> Built:
                         dt_max=ld.max_step, growth=sv.growth,
                         easy_iterations=sv.easy_iterations, max_cutbacks=sv.max_cutbacks,
                         breakpoints=tuple(b for b in bps if 0 < b < ld.end_time))
-    return Built(scene, prescribed, nopts, sopts, groups, contacts, materials)
+    return Built(scene, prescribed, nopts, sopts, groups, contacts, materials, loads)
+
+
+def _bond(case, scene, iface, bond, key):
+    """Bond seeds (initial gap <= tolerance) and, for disk slaves, every slave node within
+    ``radius_factor * R`` of a seed: the bond's extent is geometric, not a mesh property."""
+    g = iface.initial_gaps()
+    seeds = np.isfinite(g) & (g <= bond.tolerance)
+    if not seeds.any():
+        raise CaseError(f"no slave node of contact {iface.name!r} is closed at the start "
+                        f"(smallest gap {np.nanmin(g):.3g} m > tolerance {bond.tolerance:g} m)",
+                        key=key)
+    body_name = scene.body_names[int(np.searchsorted(scene.node_offset, iface.slaves[0],
+                                                     side="right") - 1)]
+    b = case.bodies[body_name]
+    bonded = seeds.copy()
+    if b.type == "disk":
+        Xs = iface.X[iface.slaves]
+        dist, _ = cKDTree(Xs[seeds]).query(Xs, k=1)
+        bonded |= dist <= bond.radius_factor * b.radius
+    iface.set_bonds(bonded)

@@ -57,9 +57,10 @@ class Stepper:
     """
 
     def __init__(self, scene, prescribed, newton_opts: NewtonOptions, step_opts: StepOptions,
-                 observer=None):
+                 observer=None, loads=()):
         self.scene = scene
         self.prescribed = prescribed
+        self.loads = list(loads)  # Prescribed-like (dofs, ref, amplitude): external forces
         self.nopts = newton_opts
         self.sopts = step_opts
         self.observer = observer
@@ -78,17 +79,28 @@ class Stepper:
             Ud[p.dofs] = p.ref * f
         return Ud[self.fixed]
 
-    def _fun(self, Ud):
+    def external_forces(self, t: float) -> np.ndarray:
+        """External nodal forces at time t (force-controlled DOFs), (n_dofs,)."""
+        F = np.zeros(self.scene.n_dofs)
+        for p in self.loads:
+            f = 1.0 if p.amplitude is None else float(p.amplitude(t))
+            np.add.at(F, p.dofs, p.ref * f)
+        return F
+
+    def _fun(self, Ud, F=None):
         scene, free, fixed = self.scene, self.free, self.fixed
         U = np.zeros(scene.n_dofs)
         U[fixed] = Ud
+        Ff = np.zeros(len(free)) if F is None else F[free]
+        f_scale = float(np.linalg.norm(Ff))
 
         def fun(uf, tangent=True):
             U[free] = uf
             R, K, info = scene.residual(U, tangent=tangent)
-            info["force_scale"] = float(np.linalg.norm(R[fixed])) if len(fixed) else 0.0
+            react = float(np.linalg.norm(R[fixed])) if len(fixed) else 0.0
+            info["force_scale"] = max(react, f_scale)
             Kff = K[free][:, free] if tangent else None
-            return R[free], Kff, info
+            return R[free] - Ff, Kff, info
 
         return fun
 
@@ -113,7 +125,7 @@ class Stepper:
                 t_new = s.end_time
             scene.begin_step(U)
             Ud = self.prescribed_values(t_new)
-            fun = self._fun(Ud)
+            fun = self._fun(Ud, self.external_forces(t_new))
             attempt = cutbacks
             u_start = U[self.free]
             if s.predictor and dU_last is not None and not nxt_was_break:
