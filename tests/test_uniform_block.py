@@ -16,7 +16,6 @@ from fem_contact.interfaces.config import load_case
 from fem_contact.interfaces.output import read_history
 from fem_contact.interfaces.runner import run_case
 from fem_contact.kernels.elastoplastic import law_from_config, uniaxial_path_normal
-from fem_contact.kernels.laws import FLAG_YIELD_N
 
 CASE = Path(__file__).resolve().parents[1] / "cases" / "uniform_block.toml"
 

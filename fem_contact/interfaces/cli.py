@@ -76,6 +76,9 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("fem-contact: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # e.g. `fem-contact check CASE | head`
+        sys.stderr.close()
+        return 0
     return 0
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -115,6 +116,10 @@ class _Observer:
 def run_case(case, out_dir, *, overwrite=False, progress=None) -> tuple[dict, int]:
     """Run ``case`` into ``out_dir``; returns (summary, exit status 0 or 1)."""
     t_start = time.perf_counter()
+    out = Path(out_dir)
+    if out.exists() and not overwrite and (not out.is_dir() or any(out.iterdir())):
+        raise CaseError(f"output folder {str(out)!r} exists and is not empty "
+                        "(use --overwrite to reuse it)", key="--out")
     built = build(case)  # CaseError (exit 2) before any output is made
     t_build = time.perf_counter() - t_start
     sc = built.scene

@@ -146,6 +146,8 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
                          "alpha": 0.0, "changes": info.get("changes", 0)})
             return NewtonResult(u, True, it, "converged", rows, info)
         if it == opts.max_iterations:
+            rows.append({"iteration": it, "residual": rn, "ref": ref, "energy": e_last or 0.0,
+                         "alpha": 0.0, "changes": info.get("changes", 0)})
             break
         du = -solver.solve(K, R)
         energy = abs(float(du @ R))

@@ -120,6 +120,7 @@ class ContactInterface:
         self.xi_c = np.zeros(S)  # committed projection on it
         # for the modified variant: neighbouring slave nodes (S, 2): previous, next (or -1)
         self.slave_neighbours = slave_neighbours
+        self.seg_bond = -np.ones(S, dtype=np.int64)
         self._pieces = None
         # trial values of the last evaluation (committed by commit())
         self._trial_state = None
@@ -138,14 +139,31 @@ class ContactInterface:
     def set_bonds(self, bonded):
         """Bond the slave nodes in ``bonded`` (S,) bool: their initial gap becomes the
         stress-free reference ``g_0`` and the law's history starts bonded (DESIGN 1.5)."""
-        g = self.initial_gaps()
+        U0 = np.zeros(int(self.dofs.max()) + 1)
+        seg, xi, g, found = self._closest(self.X[self.slaves], self._seg_coords(U0))
+        g = np.where(found, g, np.nan)
         bonded = np.asarray(bonded, dtype=bool) & np.isfinite(g)
         self.bonded = bonded
+        # an intact bond ties the node to a master location: it keeps this segment (its
+        # extended line, if the node drifts past an end) instead of searching; on a curved
+        # master a node with a finite initial gap would otherwise jump between segments
+        # (or into the dead zone at a convex vertex), and its gap with it
+        self.seg_bond = np.where(bonded, seg, -1)
+        self.seg_c = np.where(bonded, seg, self.seg_c)
+        self.xi_c = np.where(bonded, xi, self.xi_c)
         self.g0 = np.where(bonded, g, 0.0)
         self.state = self.law.initial_state(len(self.slaves), bonded)
         log.info("contact %s: %d of %d slave nodes bonded", self.name, int(bonded.sum()),
                  len(bonded))
         return bonded
+
+    def intact_bonds(self):
+        """(S,) bool: bonded slave nodes whose bond has not broken."""
+        broken = self.state.get("broken")
+        intact = self.bonded.copy()
+        if broken is not None:
+            intact &= broken == 0
+        return intact
 
     # ------------------------------------------------------------------ geometry
     def _current(self, U, idx):
@@ -317,8 +335,13 @@ class ContactInterface:
         seg_x = self._seg_coords(U)
         xs_all = self._current(U, self.slaves)
         seg, xi, g, found = self._closest(xs_all, seg_x)
-        near = found & (np.abs(g) < self.search_distance)
-        near |= found & (self.bonded & (self.state.get("broken", np.zeros(len(g))) == 0))
+        tied = self.intact_bonds()
+        if tied.any():
+            sb = self.seg_bond[tied]
+            seg[tied] = sb
+            xi[tied], g[tied] = nts.project(xs_all[tied], seg_x[sb, 0], seg_x[sb, 1])
+            found[tied] = True
+        near = found & ((np.abs(g) < self.search_distance) | tied)
 
         # trial history: every slave node starts "open"; pairs in contact overwrite it
         trial = {k: v.copy() for k, v in self.state.items()}

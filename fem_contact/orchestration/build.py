@@ -11,10 +11,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from fem_contact.errors import CaseError
 from scipy.spatial import cKDTree
 
+from fem_contact.errors import CaseError
 from fem_contact.kernels.laws import CoulombPenalty, FrictionlessPenalty, TiedPenalty
 from fem_contact.kernels.newton import NewtonOptions
 from fem_contact.model import meshing
@@ -188,6 +187,20 @@ def build(case) -> Built:
     return Built(scene, prescribed, nopts, sopts, groups, contacts, materials, loads)
 
 
+def _contact_points(Xs, g, seeds, radius):
+    """One centre per cluster of seeds: the seed of smallest gap, clusters taken greedily
+    (seeds within ``radius`` of a chosen centre belong to it)."""
+    idx = np.nonzero(seeds)[0]
+    idx = idx[np.argsort(g[idx])]
+    centres = []
+    left = np.ones(len(idx), dtype=bool)
+    while left.any():
+        i = idx[np.argmax(left)]
+        centres.append(Xs[i])
+        left &= np.linalg.norm(Xs[idx] - Xs[i], axis=1) > radius
+    return np.array(centres)
+
+
 def _bond(case, scene, iface, bond, key):
     """Bond seeds (initial gap <= tolerance) and, for disk slaves, every slave node within
     ``radius_factor * R`` of a seed: the bond's extent is geometric, not a mesh property."""
@@ -202,7 +215,18 @@ def _bond(case, scene, iface, bond, key):
     b = case.bodies[body_name]
     bonded = seeds.copy()
     if b.type == "disk":
+        # the bond is centred on the initial contact point (the node of smallest gap; for
+        # seeds in several separate places, the nearest such point). Each node's tributary
+        # length [d - L/2, d + L/2] (d: distance to the centre) is cut at the bond radius
+        # lambda R; a node partly inside carries that fraction of its area, so the bonded
+        # area is 2 lambda R t whatever the mesh
         Xs = iface.X[iface.slaves]
-        dist, _ = cKDTree(Xs[seeds]).query(Xs, k=1)
-        bonded |= dist <= bond.radius_factor * b.radius
+        centres = _contact_points(Xs, g, seeds, bond.radius_factor * b.radius)
+        dist, _ = cKDTree(centres).query(Xs, k=1)
+        L = iface.weights / case.model.thickness
+        lam_r = bond.radius_factor * b.radius
+        frac = np.clip((lam_r - (dist - 0.5 * L)) / L, 0.0, 1.0)
+        frac[seeds] = 1.0
+        bonded = frac > 0.0
+        iface.weights = np.where(bonded, iface.weights * frac, iface.weights)
     iface.set_bonds(bonded)
