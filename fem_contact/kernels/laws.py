@@ -156,28 +156,34 @@ class CoulombPenalty(ContactLaw):
 
 @dataclass(frozen=True)
 class TiedPenalty(ContactLaw):
-    """Bilateral linear penalty (glue): ``sigma_n = E_n eps_n``, ``tau = E_t eps_t``.
+    """Glue: bonded points are a bilateral linear penalty, the others unilateral.
 
-    Carries tension and shear without limit: for bodies glued together or to a platen
-    (e.g. a platen that must pull a specimen). Intended for bonded nodes (``g_0`` = initial
-    gap); with ``l_n = l_t = 1`` the stiffnesses are penalties in Pa/m.
+    Bonded (``state["bonded"] == 1``): ``sigma_n = E_n eps_n``, ``tau = E_t eps_t`` in both
+    signs and without limit, for bodies glued together or to a platen that must pull them.
+    Unbonded points: frictionless unilateral penalty. With ``l_n = l_t = 1`` the
+    stiffnesses are penalties in Pa/m.
     """
 
     E_n: float
     E_t: float
     l_n: float = 1.0
     l_t: float = 1.0
+    state_fields: tuple[str, ...] = ("eps_t", "eps_t_p", "bonded")
 
     def update(self, eps_n, eps_t, state_old, area=None):
         eps_n = np.asarray(eps_n, dtype=float)
         eps_t = np.asarray(eps_t, dtype=float)
         n = eps_n.shape[0]
+        b = state_old["bonded"] > 0
+        closed = b | (eps_n > 0.0)
         D = np.zeros((n, 2, 2))
-        D[:, 0, 0] = self.E_n
-        D[:, 1, 1] = self.E_t
+        D[:, 0, 0] = np.where(closed, self.E_n, 0.0)
+        D[:, 1, 1] = np.where(b, self.E_t, 0.0)
         state = {k: v.copy() for k, v in state_old.items()}
         state["eps_t"] = eps_t.copy()
-        state["eps_t_p"] = np.zeros(n)
-        flags = np.full(n, FLAG_CLOSED | FLAG_BONDED, dtype=np.uint8)
-        return LawResult(self.E_n * eps_n, self.E_t * eps_t, D, state, flags,
-                         np.zeros(n, dtype=bool))
+        state["eps_t_p"] = np.where(b, 0.0, eps_t)
+        sigma = np.where(closed, self.E_n * eps_n, 0.0)
+        tau = np.where(b, self.E_t * eps_t, 0.0)
+        flags = (np.where(closed, FLAG_CLOSED, np.uint8(0))
+                 | np.where(b, FLAG_BONDED, np.uint8(0))).astype(np.uint8)
+        return LawResult(sigma, tau, D, state, flags, np.zeros(n, dtype=bool))

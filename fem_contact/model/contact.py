@@ -105,7 +105,19 @@ class ContactInterface:
         if np.any(seg_len <= 0):
             raise ValueError(f"contact {name}: master segment of zero length")
         self.seg_len0 = seg_len
-        self.search_distance = float(search_distance) if search_distance else float(seg_len.max())
+        if search_distance:
+            self.search_distance = float(search_distance)
+        elif len(self.segments) > 1:  # the master's longest segment
+            self.search_distance = float(seg_len.max())
+        else:  # a platen: the slave surface's longest facet (not the platen's length)
+            nb = slave_neighbours
+            Xs = X[self.slaves]
+            if nb is not None and np.any(nb[:, 1] >= 0):
+                has = nb[:, 1] >= 0
+                self.search_distance = float(
+                    np.linalg.norm(Xs[nb[has, 1]] - Xs[has], axis=1).max())
+            else:
+                self.search_distance = float(seg_len.max())
         self.k = int(min(k_nearest, len(self.segments)))
         # master chains: order, arc coordinates (reference), closed loops
         (self.chain_order, self.chain_id, self.chain_closed) = _order_chains(self.segments)

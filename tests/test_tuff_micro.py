@@ -1,0 +1,95 @@
+"""The paper's micromechanical model (section 2.1): two bonded Tage tuff disks.
+
+Compression: a linear ascending branch with the contact stiffness, a peak at the value the
+law implies (sigma_c, less at most one load increment on the softening slope), a softening
+branch down to the strength's exhaustion near 2.96 peak strains, and quadratic Newton
+convergence on the plastic steps. Tension: the paper's set has c < sigma_t, so the
+failure criterion's shear limit eta (c + sigma_n) vanishes at sigma_n = -c before the
+tensile yield: the bond breaks (brittle) below sigma_t, all of it, and carries nothing after.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fem_contact.interfaces.config import load_case
+from fem_contact.interfaces.output import read_history
+from fem_contact.interfaces.runner import run_case
+
+CASES = Path(__file__).resolve().parents[1] / "cases"
+SIGMA_C, SIGMA_T, C = 1.13e6, 1.17e6, 1.0e6
+E_N, H_C = 3.6e9, -1.216e9
+SOFT = E_N * H_C / (E_N + H_C)  # softening slope in contact strain
+
+
+def _run(tmp_path_factory, name):
+    case = load_case(CASES / f"{name}.toml", ["output.vtk=false"])
+    out = tmp_path_factory.mktemp(name) / "out"
+    summary, code = run_case(case, out)
+    assert code == 0, summary["message"]
+    return summary, read_history(out / "history.csv"), read_history(out / "newton.csv")
+
+
+@pytest.fixture(scope="module")
+def compression(tmp_path_factory):
+    return _run(tmp_path_factory, "tuff_micro_compression")
+
+
+@pytest.fixture(scope="module")
+def tension(tmp_path_factory):
+    return _run(tmp_path_factory, "tuff_micro_tension")
+
+
+def test_compression_ascending_branch_is_linear(compression):
+    _, h, _ = compression
+    e, s = h["specimen.strain"], h["specimen.stress"]
+    up = s < 0.9 * SIGMA_C
+    up &= np.arange(len(s)) < np.argmax(s)
+    slope, icpt = np.polyfit(e[up], s[up], 1)
+    fit = slope * e[up] + icpt
+    assert np.abs(fit - s[up]).max() < 1e-3 * SIGMA_C  # linear
+    # the contact stiffness in series with the stiff grains: never above E_n (measured
+    # 0.949 E_n with E_grain = 360 GPa, R = 0.5 mm)
+    assert 0.9 * E_N < slope <= E_N
+
+
+def test_compression_peak_and_softening(compression):
+    summary, h, _ = compression
+    e, s = h["specimen.strain"], h["specimen.stress"]
+    de = np.diff(e).max()
+    peak = summary["specimen"]["peak_stress"]
+    assert peak <= SIGMA_C * (1 + 1e-6)
+    assert peak >= SIGMA_C + SOFT * de - 0.005 * SIGMA_C
+    i = int(np.argmax(s))
+    soft = (np.arange(len(s)) > i + 1) & (s > 0.1 * SIGMA_C)
+    assert soft.sum() >= 5
+    slope = np.polyfit(e[soft], s[soft], 1)[0]
+    assert slope == pytest.approx(SOFT, rel=0.03)
+    # the strength is exhausted near 2.96 peak strains (DESIGN 1.6)
+    assert s[-1] < 0.01 * SIGMA_C
+    assert h["bond.yield_n"][-1] == h["bond.closed"][-1] > 10
+
+
+def test_compression_newton_is_quadratic_on_plastic_steps(compression):
+    _, h, nw = compression
+    plastic_steps = h["step"][h["bond.yield_n"] > 0]
+    orders = []
+    for st in plastic_steps:
+        r = nw["rel_residual"][(nw["step"] == st) & (nw["attempt"] == 0)]
+        r = r[r > 1e-13]  # above round-off
+        if len(r) >= 3 and r[-2] < 0.1:  # plastic steps take ~3 iterations
+            orders.append(np.log(r[-1] / r[-2]) / np.log(r[-2] / r[-3]))
+    assert len(orders) >= 3
+    assert np.median(orders) >= 1.8
+
+
+def test_tension_is_brittle_below_sigma_t(tension):
+    summary, h, _ = tension
+    s = h["specimen.stress"]
+    peak = summary["specimen"]["peak_stress"]
+    assert 0.7 * C < peak < SIGMA_T
+    i = int(np.argmax(s))
+    assert np.all(np.abs(s[i + 1:]) < 1e-6 * C)  # nothing carried after the break
+    assert h["bond.broken"][-1] > 10
+    assert h["bond.closed"][-1] == 0
