@@ -6,6 +6,11 @@ uniform meshes at three refinements each, and prints one Markdown table: DOFs, w
 relative errors of the contact half-width and peak pressure against Hertz. Quote medians
 and ratios from one run of this command: the machine is shared and noisy.
 
+``tuff`` runs the tuff micro cases and uniform_block (steps, Newton iterations, cut-backs,
+wall time, peak stress, strain reached after the peak), then tuff_micro_compression under
+mesh and step refinement: DOFs, time, and the deviation of the peak and of the whole
+curve (max over the finest run's strains) from the finest run.
+
 ``nts`` times the batched NTS kinematics + element vectors per pair (the contact kernel).
 """
 
@@ -67,6 +72,57 @@ def bench_hertz(repeat=3, quick=False, case_path=CASE):
     return rows
 
 
+def _run_variant(case_path, sets, repeat):
+    from fem_contact.interfaces.config import load_case
+    from fem_contact.interfaces.output import read_history
+    from fem_contact.interfaces.runner import run_case
+
+    case = load_case(case_path, list(sets) + ["output.vtk=false"])
+    times, summ, hist = [], None, None
+    for k in range(repeat + 1):  # the first run also meshes: not timed
+        with tempfile.TemporaryDirectory() as d:
+            t0 = time.perf_counter()
+            summ, _ = run_case(case, Path(d) / "out")
+            times.append(time.perf_counter() - t0)
+            if k == 0:
+                hist = read_history(Path(d) / "out" / "history.csv")
+    return summ, hist, statistics.median(times[1:]) if repeat else times[0]
+
+
+def bench_tuff(repeat=1, quick=False):
+    """The tuff micro cases, and speed against error of tuff_micro_compression."""
+    cases = CASE.parent
+    rows = []
+    for name in ("tuff_micro_compression", "tuff_micro_tension", "uniform_block"):
+        s, h, t = _run_variant(cases / f"{name}.toml", [], repeat)
+        sp_ = s.get("specimen", {})
+        rows.append({"case": name, "status": s["status"], "dofs": s["dofs"],
+                     "steps": s["steps"], "newton_mean": s["iterations_per_step"]["mean"],
+                     "newton_max": s["iterations_per_step"]["max"], "cutbacks": s["cutbacks"],
+                     "time_s": t, "peak_MPa": sp_.get("peak_stress", np.nan) / 1e6,
+                     "post_peak_strain": sp_.get("post_peak_strain", np.nan)})
+    study = []
+    sizes = (1e-5, 5e-6) if quick else (1e-5, 5e-6, 2.5e-6)
+    steps = (40, 100) if quick else (40, 100, 200)
+    runs = {}
+    for hc in sizes:
+        for n in steps:
+            sets = [f"bodies.upper.refine.0.h={hc}", f"bodies.lower.refine.0.h={hc}",
+                    f"loading.steps={n}"]
+            runs[(hc, n)] = _run_variant(cases / "tuff_micro_compression.toml", sets, repeat)
+    ref_s, ref_h, _ = runs[(sizes[-1], steps[-1])]
+    e_ref, s_ref = ref_h["specimen.strain"], ref_h["specimen.stress"]
+    peak_ref = ref_s["specimen"]["peak_stress"]
+    for (hc, n), (s, h, t) in runs.items():
+        curve = np.interp(e_ref, h["specimen.strain"], h["specimen.stress"])
+        pk = s["specimen"]["peak_stress"]
+        study.append({"h_contact": hc, "steps": n, "dofs": s["dofs"], "time_s": t,
+                      "newton": s["newton_iterations"], "peak_MPa": pk / 1e6,
+                      "peak_dev_pct": 100 * (pk / peak_ref - 1),
+                      "curve_dev_pct": 100 * np.abs(curve - s_ref).max() / peak_ref})
+    return rows, study
+
+
 def bench_nts(repeat=5, n=20000):
     from fem_contact.kernels import nts
     from fem_contact.kernels.laws import CoulombPenalty
@@ -99,10 +155,12 @@ def _table(rows):
 
 def main(args) -> int:
     if args.name == "hertz":
-        rows = bench_hertz(repeat=args.repeat, quick=args.quick)
+        text = _table(bench_hertz(repeat=args.repeat, quick=args.quick))
+    elif args.name == "tuff":
+        rows, study = bench_tuff(repeat=args.repeat, quick=args.quick)
+        text = _table(rows) + "\n\n" + _table(study)
     else:
-        rows = bench_nts(repeat=args.repeat)
-    text = _table(rows)
+        text = _table(bench_nts(repeat=args.repeat))
     print(text)
     if args.out:
         Path(args.out).write_text(text + "\n")

@@ -34,7 +34,7 @@ def _parser():
     c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     c.add_argument("--json", action="store_true", help="print JSON instead of TOML")
     b = sub.add_parser("bench", help="benchmarks (speed against error)")
-    b.add_argument("name", choices=["hertz", "nts"], help="which benchmark")
+    b.add_argument("name", choices=["hertz", "tuff", "nts"], help="which benchmark")
     b.add_argument("--repeat", type=int, default=3)
     b.add_argument("--out", type=Path, default=None, help="also write the table (Markdown)")
     b.add_argument("--quick", action="store_true", help="fewer refinements")
