@@ -116,6 +116,13 @@ class Scene:
         """
         sb, sbnd = slave
         body = self.bodies[self.body_index(sb)]
+        if algorithm == "modified" and getattr(body, "order", 1) == 2:
+            # the area split distributes reactions linearly along the master's straight
+            # sub-segments, which is not consistent with quadratic loads: on Hertz it makes
+            # the nodal pressures alternate by +-15% (p0 -3.3%), where one-pass is smooth
+            # (p0 -0.4%). Like Zavarise & De Lorenzis (2009), the split is for P1 only.
+            log.info("contact %s: P2 slave, 'modified' falls back to one-pass", name)
+            algorithm = "one_pass"
         loc_nodes, w = body.tributary_weights(sbnd)
         slaves = self.body_nodes(sb, loc_nodes)
         # neighbours of each slave node along its own surface (for area splitting)
