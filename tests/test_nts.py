@@ -215,3 +215,34 @@ def test_platen_master_is_rigid_translation():
     assert R[pd[1]] == pytest.approx(-R[sd[1::2]].sum())
     assert R[sd[1::2]].sum() > 0  # internal force: the slave is pushed down (-y)
     assert R[pd[1]] < 0
+
+
+@pytest.mark.parametrize("algorithm", ["one_pass", "modified"])
+def test_bonded_interface_tangent_fd(algorithm):
+    """Intact bonds use the fixed bond frame: assembled tangent = FD, elastic and yielding."""
+    from fem_contact.kernels.elastoplastic import ElastoPlastic
+
+    law = ElastoPlastic.from_paper("micro")
+    sc = _two_surfaces(algorithm, law, curved=True)
+    iface = sc.interfaces[0]
+    iface.set_bonds(np.ones(len(iface.slaves), dtype=bool))
+    assert iface.bonded.any() and np.any(iface.bond_n != 0)
+    U0 = np.zeros(sc.n_dofs)
+    sc.begin_step(U0)
+    rng = np.random.default_rng(7)
+    for scale in (1e-9, 1e-7):  # elastic, then yielding (contact displacement ~ 6e-8 m)
+        U = scale * rng.normal(size=sc.n_dofs)
+        R, K, _ = sc.residual(U)
+        flags = iface.last.law.flags
+        K = K.toarray()
+        h = 1e-12 if scale < 1e-8 else 1e-11
+        J = np.zeros_like(K)
+        for j in range(sc.n_dofs):
+            e = np.zeros(sc.n_dofs)
+            e[j] = h
+            rp = sc.residual(U + e, tangent=False)[0]
+            rm = sc.residual(U - e, tangent=False)[0]
+            J[:, j] = (rp - rm) / (2 * h)
+        assert np.allclose(K, J, rtol=1e-4, atol=1e-5 * np.abs(K).max()), scale
+        if scale > 1e-8:
+            assert np.any(flags & 4)  # some bond yielded in the normal direction

@@ -62,6 +62,7 @@ class Kinematics:
     ds: np.ndarray
     d2g: np.ndarray
     d2s: np.ndarray
+    fixed: np.ndarray | None = None  # (n,) bool: pairs whose frame (normal, tangent) is fixed
 
 
 def _outer(a, b):

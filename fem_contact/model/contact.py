@@ -163,11 +163,67 @@ class ContactInterface:
         self.seg_bond = np.where(bonded, seg, -1)
         self.seg_c = np.where(bonded, seg, self.seg_c)
         self.xi_c = np.where(bonded, xi, self.xi_c)
+        # bond frame: each bond measures its gap and slip along one fixed frame, the
+        # reference normal/tangent of the master segment under the bond's centre (its
+        # smallest-gap node), and ties the slave node to a fixed master material point
+        # (xi_0). Per-node normals on a curved interface would couple the (large) shear slip
+        # into normal strain at the bond's edges (l_t/G >> l_n/E_n for the paper's law).
+        Xseg = self._seg_coords(U0)
+        d = Xseg[:, 1] - Xseg[:, 0]
+        t_seg = d / np.linalg.norm(d, axis=1)[:, None]
+        n_seg = np.stack([t_seg[:, 1], -t_seg[:, 0]], axis=1)
+        self.bond_xi0 = np.where(bonded, xi, 0.0)
+        self.bond_n = np.zeros((len(bonded), 2))
+        self.bond_t = np.zeros((len(bonded), 2))
+        if bonded.any():
+            ib = np.nonzero(bonded)[0]
+            centres = self.bond_centres if getattr(self, "bond_centres", None) is not None \
+                else self.X[self.slaves][ib[np.argmin(g[ib])]][None]
+            _, which = cKDTree(centres).query(self.X[self.slaves][ib], k=1)
+            cnode = np.array([ib[np.argmin(np.linalg.norm(self.X[self.slaves][ib] - c, axis=1))]
+                              for c in centres])  # setup only: one per bond
+            cseg = seg[cnode[which]]
+            self.bond_n[ib] = n_seg[cseg]
+            self.bond_t[ib] = t_seg[cseg]
+            # reference gap and slip in the bond frame: the stress-free state
+            xm = (1 - xi[ib, None]) * Xseg[seg[ib], 0] + xi[ib, None] * Xseg[seg[ib], 1]
+            rel = self.X[self.slaves][ib] - xm
+            g = g.copy()
+            g[ib] = np.einsum("ij,ij->i", rel, self.bond_n[ib])
+        self.bond_s0 = np.zeros(len(bonded))
+        if bonded.any():
+            self.bond_s0[ib] = np.einsum("ij,ij->i", rel, self.bond_t[ib])
         self.g0 = np.where(bonded, g, 0.0)
         self.state = self.law.initial_state(len(self.slaves), bonded)
         log.info("contact %s: %d of %d slave nodes bonded", self.name, int(bonded.sum()),
                  len(bonded))
         return bonded
+
+    def _bond_kinematics(self, kin, m, p_sl, r, d):
+        """Replace the pairs ``m`` (intact bonds) by the linear bond-frame kinematics.
+
+        ``g = (x_s - x_m(xi_0)) . n_b`` and ``s = (x_s - x_m(xi_0)) . t_b - s_0``, with
+        ``x_m(xi_0) = x_1 + xi_0 d``: linear in the pair's DOFs (Hessians zero).
+        """
+        sl = p_sl[m]
+        xi0 = self.bond_xi0[sl]
+        nb, tb = self.bond_n[sl], self.bond_t[sl]
+        rel = r[m] - xi0[:, None] * d[m]
+        coef = np.stack([np.ones_like(xi0), -(1 - xi0), -xi0], axis=1)  # (k, 3)
+        g, s = kin.g.copy(), kin.s.copy()
+        g[m] = np.einsum("ij,ij->i", rel, nb)
+        s[m] = np.einsum("ij,ij->i", rel, tb) - self.bond_s0[sl]
+        dg, ds = kin.dg.copy(), kin.ds.copy()
+        dg[m] = (coef[:, :, None] * nb[:, None, :]).reshape(-1, 6)
+        ds[m] = (coef[:, :, None] * tb[:, None, :]).reshape(-1, 6)
+        d2g, d2s = kin.d2g.copy(), kin.d2s.copy()
+        d2g[m] = 0.0
+        d2s[m] = 0.0
+        normal, tangent = kin.normal.copy(), kin.tangent.copy()
+        normal[m] = nb
+        tangent[m] = tb
+        return nts.Kinematics(g, kin.xi, s, normal, tangent, kin.length, dg, ds, d2g, d2s,
+                              fixed=m)
 
     def intact_bonds(self):
         """(S,) bool: bonded slave nodes whose bond has not broken."""
@@ -381,10 +437,15 @@ class ContactInterface:
         r = (self.X[nodes_s] - self.X[n1]) + (U[self.dofs[nodes_s]] - U[self.dofs[n1]])
         d = (self.X[n2] - self.X[n1]) + (U[self.dofs[n2]] - U[self.dofs[n1]])
         kin = nts.kinematics(r, np.zeros_like(r), d, xi_ref, second=tangent)
+        fixed_frame = tied[p_sl]
+        if fixed_frame.any():
+            kin = self._bond_kinematics(kin, fixed_frame, p_sl, r, d)
         law = self.law
         old = {k: v[p_sl] for k, v in self.state.items()}
         eps_n = -(kin.g - self.g0[p_sl]) / law.l_n
         eps_t = old["eps_t"] + kin.s / law.l_t
+        # intact bonds: kin.s is the total slip in the bond frame, not an increment
+        eps_t = np.where(fixed_frame, kin.s / law.l_t, eps_t)
         out = law.update(eps_n, eps_t, old, area=self.weights[p_sl])
         for k, v in out.state.items():
             trial[k][p_sl] = v
@@ -446,6 +507,8 @@ class ContactInterface:
         P = (np.eye(2)[None] - np.einsum("qi,qj->qij", tng, tng))
         P = P / kin.length[q_pair][:, None, None]
         dt = np.concatenate([np.zeros_like(P), -P, P], axis=2)  # (q, 2, 6)
+        if kin.fixed is not None:
+            dt[kin.fixed[q_pair]] = 0.0  # bond frames do not rotate
         dn = np.einsum("ij,qjk->qik", nts._R, dt)
         dF = (-np.einsum("qi,qj->qij", nrm, dsig) - sig[:, None, None] * dn
               + np.einsum("qi,qj->qij", tng, dtau) + tau[:, None, None] * dt)  # (q, 2, 6)
