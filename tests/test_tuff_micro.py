@@ -6,6 +6,7 @@ branch down to the strength's exhaustion near 2.96 peak strains, and quadratic N
 convergence on the plastic steps. Tension: the paper's set has c < sigma_t, so the
 failure criterion's shear limit eta (c + sigma_n) vanishes at sigma_n = -c before the
 tensile yield: the bond breaks (brittle) below sigma_t, all of it, and carries nothing after.
+Shear under a constant normal force (mixed control): slope G, brittle peak, then Coulomb.
 """
 
 from pathlib import Path
@@ -93,3 +94,28 @@ def test_tension_is_brittle_below_sigma_t(tension):
     assert np.all(np.abs(s[i + 1:]) < 1e-6 * C)  # nothing carried after the break
     assert h["bond.broken"][-1] > 10
     assert h["bond.closed"][-1] == 0
+
+
+@pytest.fixture(scope="module")
+def shear(tmp_path_factory):
+    return _run(tmp_path_factory, "tuff_micro_shear")
+
+
+def test_shear_under_constant_normal_force(shear):
+    """Mixed control: the normal force stays prescribed while the platen is sheared; the
+    elastic branch has the slope G, the peak is below eta (c + sigma_n) for the mean normal
+    stress, and the broken bond slides at mu sigma_n."""
+    summary, h, _ = shear
+    G, ETA, SIG = 1.0e9, 0.7, 0.1 / 2.0e-7  # mean normal stress on the bond
+    t = h["time"]
+    assert np.allclose(h["top.fy"][t >= 1.0], -0.1, rtol=1e-9)
+    e, s = h["specimen.strain"], h["specimen.stress"]
+    i = int(np.argmax(s))
+    el = (t > 1.0) & (np.arange(len(s)) <= i)
+    assert el.sum() >= 3
+    assert np.polyfit(e[el], s[el], 1)[0] == pytest.approx(G, rel=0.01)
+    peak = summary["specimen"]["peak_stress"]
+    assert 0.8 * ETA * (C + SIG) < peak <= ETA * (C + SIG)
+    assert h["bond.broken"][-1] == h["bond.closed"][-1] > 10
+    assert s[-1] == pytest.approx(ETA * SIG, rel=0.02)
+    assert summary["cutbacks"] == 0

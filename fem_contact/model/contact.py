@@ -164,8 +164,9 @@ class ContactInterface:
         self.seg_c = np.where(bonded, seg, self.seg_c)
         self.xi_c = np.where(bonded, xi, self.xi_c)
         # bond frame: each bond measures its gap and slip along one fixed frame, the
-        # reference normal/tangent of the master segment under the bond's centre (its
-        # smallest-gap node), and ties the slave node to a fixed master material point
+        # area-weighted mean of the reference master normals over the bond (for a symmetric
+        # bond, the line between the grains' centres; not the tilt of whichever segment lies
+        # under the centre node), and ties the slave node to a fixed master material point
         # (xi_0). Per-node normals on a curved interface would couple the (large) shear slip
         # into normal strain at the bond's edges (l_t/G >> l_n/E_n for the paper's law).
         Xseg = self._seg_coords(U0)
@@ -180,11 +181,11 @@ class ContactInterface:
             centres = self.bond_centres if getattr(self, "bond_centres", None) is not None \
                 else self.X[self.slaves][ib[np.argmin(g[ib])]][None]
             _, which = cKDTree(centres).query(self.X[self.slaves][ib], k=1)
-            cnode = np.array([ib[np.argmin(np.linalg.norm(self.X[self.slaves][ib] - c, axis=1))]
-                              for c in centres])  # setup only: one per bond
-            cseg = seg[cnode[which]]
-            self.bond_n[ib] = n_seg[cseg]
-            self.bond_t[ib] = t_seg[cseg]
+            nsum = np.zeros((len(centres), 2))
+            np.add.at(nsum, which, self.weights[ib, None] * n_seg[seg[ib]])
+            nb = nsum / np.linalg.norm(nsum, axis=1)[:, None]
+            self.bond_n[ib] = nb[which]
+            self.bond_t[ib] = np.stack([-nb[which, 1], nb[which, 0]], axis=1)
             # reference gap and slip in the bond frame: the stress-free state
             xm = (1 - xi[ib, None]) * Xseg[seg[ib], 0] + xi[ib, None] * Xseg[seg[ib], 1]
             rel = self.X[self.slaves][ib] - xm
@@ -403,7 +404,10 @@ class ContactInterface:
         seg_x = self._seg_coords(U)
         xs_all = self._current(U, self.slaves)
         seg, xi, g, found = self._closest(xs_all, seg_x)
-        tied = self.intact_bonds()
+        # bonded nodes, intact or broken, stay on their bond segment and frame: a broken bond
+        # is a matching crack whose faces keep the bond's frame (small sliding; sliding
+        # beyond the bond's extent after a break is not modelled)
+        tied = self.bonded.copy()
         if tied.any():
             sb = self.seg_bond[tied]
             seg[tied] = sb
