@@ -220,6 +220,12 @@ def test_case_vtk_series_open_with_pyvista(case_runs, path):
                 a = np.asarray(grid.point_data[name])
                 assert a.shape[0] == grid.n_points
                 assert np.all(np.isfinite(a)), f"{series}.{name} not finite"
+            if series == "contacts" and any(
+                    law.type == "elastoplastic" for law in run.case.laws.values()):
+                # the law's history per contact point (issue 3: written to VTK)
+                for name in ("eps_n_p", "alpha_c", "alpha_tn", "alpha_s", "eps_t_p",
+                             "bonded", "broken", "flags"):
+                    assert name in grid.point_data, f"{run.name} contacts lack {name!r}"
             if series == "bodies":
                 assert grid.n_points == n_nodes
                 assert grid.point_data["displacement"].shape == (n_nodes, 3)

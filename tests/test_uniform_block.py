@@ -65,3 +65,23 @@ def test_peak_at_the_law_value(run):
     # yield stress and never above it
     assert summary["specimen"]["peak_stress"] <= 1.13e6 * (1 + 1e-9)
     assert summary["specimen"]["peak_stress"] > 0.97 * 1.13e6
+
+
+def test_unload_reload_cycles_follow_the_law(tmp_path):
+    """Unload-reload cycles in compression (past the peak, back to ~zero stress, beyond the
+    previous maximum strain), then a reversal into tension: still the 1D law."""
+    prog = ("[[0.0, 0.0], [1.0, -7.0], [1.5, -4.0], [2.5, -8.5], [3.0, -5.5], [4.0, -9.5],"
+            " [5.0, 3.0]]")
+    case = load_case(CASE, ["output.vtk=false", f"loading.amplitudes.programme={prog}",
+                            "loading.steps=100"])
+    summary, code = run_case(case, tmp_path / "out")
+    assert code == 0, summary["message"]
+    h = read_history(tmp_path / "out" / "history.csv")
+    eps, sigma = _contact_strain(case, h)
+    law = law_from_config(case.laws["tuff"])
+    ref = uniaxial_path_normal(law, np.concatenate([[0.0], eps]), bonded=True).sigma_n[1:]
+    assert np.abs(sigma - ref).max() <= 0.005 * np.abs(ref).max()
+    # the cycles really unloaded elastically and reloaded past the previous maximum
+    de = np.diff(eps)
+    assert (de < 0).sum() > 10 and (de > 0).sum() > 10
+    assert (h["glue.yield_n"] > 0).sum() >= 3

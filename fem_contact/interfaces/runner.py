@@ -92,23 +92,31 @@ class _Observer:
                  "von_mises": st["von_mises"]}))
         if grids:
             self.w.write_vtk("bodies", step, t, merge_grids(grids))
-        pts, data = [], {}
+        parts = []
         for passes in self.b.contacts.values():
             for p in passes:
                 pdict = p.point_data(U)
-                if pdict is None:
-                    continue
-                pts.append(pdict["x"])
-                for k in ("gap", "sigma_n", "tau", "force", "flags"):
-                    data.setdefault(k, []).append(pdict[k])
-                for k, v in pdict["state"].items():
-                    data.setdefault(k, []).append(v)
-        if pts:
-            P = np.concatenate(pts)
-            pdata = {k: np.concatenate(v) for k, v in data.items()
-                     if sum(len(a) for a in v) == len(P)}
+                if pdict is not None:
+                    d = {k: pdict[k] for k in ("gap", "sigma_n", "tau", "force", "flags")}
+                    d.update(pdict["state"])  # the law's history (plastic strains, bonds)
+                    parts.append((pdict["x"], d))
+        # every field on every point: a contact whose law lacks a history field gets NaN
+        names = sorted({k for _, d in parts for k in d} | {"gap", "sigma_n", "tau", "flags"})
+        if parts:
+            P = np.concatenate([x for x, _ in parts])
+            pdata = {}
+            for k in names:
+                cols = []
+                for x, d in parts:
+                    if k in d:
+                        cols.append(np.asarray(d[k], dtype=float))
+                    else:
+                        cols.append(np.full((len(x), 2) if k == "force" else len(x), np.nan))
+                pdata[k] = np.concatenate(cols)
         else:
-            P, pdata = np.zeros((0, 2)), {}
+            P = np.zeros((0, 2))
+            pdata = {k: np.zeros(0) for k in names}
+            pdata["force"] = np.zeros((0, 2))
         self.w.write_vtk("contacts", step, t,
                          VtkGrid(P, [("vertex", np.arange(len(P)).reshape(-1, 1))], pdata))
 
