@@ -88,6 +88,23 @@ class ContactLaw(ABC):
         """Stresses, trial history and consistent tangent; see the module docstring."""
 
 
+def _unilateral(E_n, eps_n, eps_t, state_old):
+    """The unilateral linear normal part shared by the penalty laws.
+
+    Returns (eps_n, eps_t, closed, sigma_n, D with D[:, 0, 0] set, a copy of the state with
+    the new total eps_t).
+    """
+    eps_n = np.asarray(eps_n, dtype=float)
+    eps_t = np.asarray(eps_t, dtype=float)
+    closed = eps_n > 0.0
+    sigma_n = np.where(closed, E_n * eps_n, 0.0)
+    D = np.zeros((eps_n.shape[0], 2, 2))
+    D[:, 0, 0] = np.where(closed, E_n, 0.0)
+    state = {k: v.copy() for k, v in state_old.items()}
+    state["eps_t"] = eps_t.copy()
+    return eps_n, eps_t, closed, sigma_n, D, state
+
+
 @dataclass(frozen=True)
 class FrictionlessPenalty(ContactLaw):
     """Unilateral linear penalty: ``sigma_n = E_n <eps_n>``, ``tau = 0``.
@@ -100,17 +117,10 @@ class FrictionlessPenalty(ContactLaw):
     l_t: float = 1.0
 
     def update(self, eps_n, eps_t, state_old, area=None):
-        eps_n = np.asarray(eps_n, dtype=float)
-        eps_t = np.asarray(eps_t, dtype=float)
-        n = eps_n.shape[0]
-        closed = eps_n > 0.0
-        sigma_n = np.where(closed, self.E_n * eps_n, 0.0)
-        D = np.zeros((n, 2, 2))
-        D[:, 0, 0] = np.where(closed, self.E_n, 0.0)
-        state = {k: v.copy() for k, v in state_old.items()}
-        state["eps_t"] = eps_t.copy()
+        eps_n, eps_t, closed, sigma_n, D, state = _unilateral(self.E_n, eps_n, eps_t, state_old)
         state["eps_t_p"] = eps_t.copy()
         flags = np.where(closed, FLAG_CLOSED, np.uint8(0)).astype(np.uint8)
+        n = eps_n.shape[0]
         return LawResult(sigma_n, np.zeros(n), D, state, flags, np.zeros(n, dtype=bool))
 
 
@@ -130,11 +140,8 @@ class CoulombPenalty(ContactLaw):
     l_t: float = 1.0
 
     def update(self, eps_n, eps_t, state_old, area=None):
-        eps_n = np.asarray(eps_n, dtype=float)
-        eps_t = np.asarray(eps_t, dtype=float)
+        eps_n, eps_t, closed, sigma_n, D, state = _unilateral(self.E_n, eps_n, eps_t, state_old)
         n = eps_n.shape[0]
-        closed = eps_n > 0.0
-        sigma_n = np.where(closed, self.E_n * eps_n, 0.0)
         tau_trial = self.E_t * (eps_t - state_old["eps_t_p"])
         limit = self.mu * sigma_n
         slip = closed & (np.abs(tau_trial) > limit)
@@ -143,12 +150,8 @@ class CoulombPenalty(ContactLaw):
         tau = np.where(closed, tau, 0.0)
         eps_t_p = np.where(slip, eps_t - tau / self.E_t, state_old["eps_t_p"])
         eps_t_p = np.where(closed, eps_t_p, eps_t)  # open: elastic slip released
-        D = np.zeros((n, 2, 2))
-        D[:, 0, 0] = np.where(closed, self.E_n, 0.0)
         D[:, 1, 1] = np.where(closed & ~slip, self.E_t, 0.0)
         D[:, 1, 0] = np.where(slip, self.mu * self.E_n * sgn, 0.0)
-        state = {k: v.copy() for k, v in state_old.items()}
-        state["eps_t"] = eps_t.copy()
         state["eps_t_p"] = eps_t_p
         flags = np.where(closed, FLAG_CLOSED, np.uint8(0)) | np.where(slip, FLAG_SLIP, np.uint8(0))
         return LawResult(sigma_n, tau, D, state, flags.astype(np.uint8), np.zeros(n, dtype=bool))
