@@ -41,7 +41,10 @@ def _hertz_variants(quick: bool):
             sets = [f"bodies.disk.order={order}", f"bodies.block.order={order}",
                     f"bodies.disk.refine.0.h={h_el}", f"bodies.block.refine.0.h={h_el}"]
             out.append((f"P{order} graded h_c={h_el:.3g}", sets))
-        for label, h in uniform:
+        for label, h in (uniform if order == 1 else ()):
+            # P2 on uniform meshes: the contact half-width is below one element, the active
+            # set cycles and runs take minutes before failing (measured: h = 0.8 mm, 632
+            # Newton iterations, failed at step 13): left out
             sets = [f"bodies.disk.order={order}", f"bodies.block.order={order}",
                     "bodies.disk.refine=[]", "bodies.block.refine=[]",
                     f"bodies.disk.h={h}", f"bodies.block.h={h}"]
