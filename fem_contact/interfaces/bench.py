@@ -96,7 +96,8 @@ def bench_tuff(repeat=1, quick=False):
     """The tuff micro cases, and speed against error of tuff_micro_compression."""
     cases = CASE.parent
     rows = []
-    for name in ("tuff_micro_compression", "tuff_micro_tension", "uniform_block"):
+    for name in ("tuff_micro_compression", "tuff_micro_tension", "tuff_micro_shear",
+                 "uniform_block"):
         s, h, t = _run_variant(cases / f"{name}.toml", [], repeat)
         sp_ = s.get("specimen", {})
         rows.append({"case": name, "status": s["status"], "dofs": s["dofs"],

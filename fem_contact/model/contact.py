@@ -152,9 +152,13 @@ class ContactInterface:
         """Bond the slave nodes in ``bonded`` (S,) bool: their initial gap becomes the
         stress-free reference ``g_0`` and the law's history starts bonded (DESIGN 1.5)."""
         U0 = np.zeros(int(self.dofs.max()) + 1)
-        seg, xi, g, found = self._closest(self.X[self.slaves], self._seg_coords(U0))
-        g = np.where(found, g, np.nan)
-        bonded = np.asarray(bonded, dtype=bool) & np.isfinite(g)
+        # closest segment by distance (projection clipped): a bonded node above a convex
+        # master vertex projects onto neither neighbouring segment (the NTS dead zone), and
+        # would drop out of the bond, its area lost (measured: 2.5 % of the bond at 2.5 um)
+        seg, xi, _, _ = self._closest(self.X[self.slaves], self._seg_coords(U0), clip=True)
+        Xseg0 = self._seg_coords(U0)
+        _, g = nts.project(self.X[self.slaves], Xseg0[seg, 0], Xseg0[seg, 1])
+        bonded = np.asarray(bonded, dtype=bool)
         self.bonded = bonded
         # an intact bond ties the node to a master location: it keeps this segment (its
         # extended line, if the node drifts past an end) instead of searching; on a curved
