@@ -119,3 +119,19 @@ def test_shear_under_constant_normal_force(shear):
     assert h["bond.broken"][-1] == h["bond.closed"][-1] > 10
     assert s[-1] == pytest.approx(ETA * SIG, rel=0.02)
     assert summary["cutbacks"] == 0
+
+
+def test_bond_area_is_a_model_property_not_a_mesh_property():
+    """DESIGN 1.5: the bond's extent is geometric (half-width lambda R): the bonded area is
+    2 lambda R t at every mesh, including nodes above convex master vertices."""
+    from fem_contact.orchestration.build import build
+
+    areas = []
+    for h in (1e-5, 5e-6, 2.5e-6):
+        b = build(load_case(CASES / "tuff_micro_compression.toml",
+                            [f"bodies.upper.refine.0.h={h}", f"bodies.lower.refine.0.h={h}"]))
+        iface = b.contacts["bond"][0]
+        areas.append(iface.weights[iface.bonded].sum())
+    areas = np.array(areas)
+    assert np.allclose(areas, 2 * 0.2 * 5e-4 * 1e-3, rtol=5e-3)
+    assert np.ptp(areas) < 1e-4 * areas.mean()
