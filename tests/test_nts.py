@@ -171,6 +171,17 @@ def _two_surfaces(algorithm, law, curved=False):
     return sc
 
 
+def _fd_global(sc, U, h):
+    """Central finite differences of a scene's assembled residual, (n_dofs, n_dofs)."""
+    J = np.zeros((sc.n_dofs, sc.n_dofs))
+    for j in range(sc.n_dofs):
+        e = np.zeros(sc.n_dofs)
+        e[j] = h
+        J[:, j] = (sc.residual(U + e, tangent=False)[0]
+                   - sc.residual(U - e, tangent=False)[0]) / (2 * h)
+    return J
+
+
 @pytest.mark.parametrize("algorithm", ["one_pass", "modified"])
 @pytest.mark.parametrize("lawname", ["frictionless", "coulomb"])
 @pytest.mark.parametrize("curved", [False, True])
@@ -187,14 +198,7 @@ def test_interface_tangent_fd(algorithm, lawname, curved):
     R, K, _ = sc.residual(U)
     K = K.toarray()
     assert np.abs(R).max() > 0
-    h = 1e-7
-    J = np.zeros_like(K)
-    for j in range(sc.n_dofs):
-        e = np.zeros(sc.n_dofs)
-        e[j] = h
-        rp = sc.residual(U + e, tangent=False)[0]
-        rm = sc.residual(U - e, tangent=False)[0]
-        J[:, j] = (rp - rm) / (2 * h)
+    J = _fd_global(sc, U, 1e-7)
     assert np.allclose(K, J, rtol=1e-5, atol=1e-6 * np.abs(K).max())
 
 
@@ -235,14 +239,7 @@ def test_bonded_interface_tangent_fd(algorithm):
         R, K, _ = sc.residual(U)
         flags = iface.last.law.flags
         K = K.toarray()
-        h = 1e-12 if scale < 1e-8 else 1e-11
-        J = np.zeros_like(K)
-        for j in range(sc.n_dofs):
-            e = np.zeros(sc.n_dofs)
-            e[j] = h
-            rp = sc.residual(U + e, tangent=False)[0]
-            rm = sc.residual(U - e, tangent=False)[0]
-            J[:, j] = (rp - rm) / (2 * h)
+        J = _fd_global(sc, U, 1e-12 if scale < 1e-8 else 1e-11)
         assert np.allclose(K, J, rtol=1e-4, atol=1e-5 * np.abs(K).max()), scale
         if scale > 1e-8:
             assert np.any(flags & 4)  # some bond yielded in the normal direction

@@ -234,7 +234,7 @@ def test_output_folder_not_writable(tmp_path, monkeypatch):
     assert info.value.key == "--out"
 
 
-@pytest.mark.parametrize("bad", ["../escape", "a/b", "..", "", ".hidden", "/tmp/x", "a\\b"])
+@pytest.mark.parametrize("bad", ["../escape", "a/b", "..", "", ".hidden", "/abs/x", "a\\b"])
 def test_names_escaping_out_dir_rejected(writer, tmp_path, bad):
     grid = VtkGrid.from_points(np.zeros((1, 2)))
     with pytest.raises(ValueError, match="invalid"):

@@ -111,11 +111,6 @@ class DirectSolver:
         return x
 
 
-def linear_solve(K, b, method: str = "superlu"):
-    """One solve of K x = b (see :class:`DirectSolver`)."""
-    return DirectSolver(method).solve(K, b)
-
-
 def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
            solver: DirectSolver | None = None) -> NewtonResult:
     """Solve R(u) = 0 from u0. Never raises on non-convergence: see ``result.reason``.

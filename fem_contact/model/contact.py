@@ -41,7 +41,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from fem_contact.kernels import nts
-from fem_contact.kernels.laws import FLAG_CLOSED, ContactLaw, LawResult
+from fem_contact.kernels.laws import ContactLaw, LawResult
 
 log = logging.getLogger(__name__)
 
@@ -229,14 +229,6 @@ class ContactInterface:
         tangent[m] = tb
         return nts.Kinematics(g, kin.xi, s, normal, tangent, kin.length, dg, ds, d2g, d2s,
                               fixed=m)
-
-    def intact_bonds(self):
-        """(S,) bool: bonded slave nodes whose bond has not broken."""
-        broken = self.state.get("broken")
-        intact = self.bonded.copy()
-        if broken is not None:
-            intact &= broken == 0
-        return intact
 
     # ------------------------------------------------------------------ geometry
     def _current(self, U, idx):
@@ -546,12 +538,6 @@ class ContactInterface:
             "flags": out.flags,
             "state": {k: v[sl] for k, v in self._trial_state.items()},
         }
-
-    def n_closed(self) -> int:
-        ev = self.last
-        if ev is None or ev.law is None:
-            return 0
-        return int(np.count_nonzero(ev.law.flags & FLAG_CLOSED))
 
 
 def _order_chains(segments):
