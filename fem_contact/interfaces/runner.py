@@ -39,7 +39,7 @@ class _Observer:
         self.w.append_newton({"step": step, "attempt": attempt, "time": t,
                               "iteration": row["iteration"], "residual": row["residual"],
                               "rel_residual": rel, "energy": row["energy"],
-                              "alpha": row["alpha"]})
+                              "alpha": row["alpha"], "state_changes": row["changes"]})
 
     def history_row(self, step, t, U, R, nr):
         row = {"step": step, "time": t}

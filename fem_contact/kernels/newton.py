@@ -42,6 +42,11 @@ class NewtonOptions:
     line_search: bool = True
     ls_max: int = 8
     ls_beta: float = 1e-4
+    # stop an attempt that stagnates (e.g. a cycling active set): from iteration
+    # stall_after on, when the last stall_window residuals are no better than half the
+    # best one before them, so that the stepper cuts back instead of iterating on
+    stall_after: int = 10
+    stall_window: int = 5
     linear_solver: str = "auto"
 
 
@@ -140,6 +145,14 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
             rows.append({"iteration": it, "residual": rn, "ref": ref, "energy": e_last or 0.0,
                          "alpha": 0.0, "changes": info.get("changes", 0)})
             return NewtonResult(u, True, it, "converged", rows, info)
+        hist = [r["residual"] for r in rows] + [rn]
+        w = opts.stall_window
+        if it >= opts.stall_after and len(hist) > w and min(hist[-w:]) > 0.5 * min(hist[:-w]):
+            rows.append({"iteration": it, "residual": rn, "ref": ref, "energy": e_last or 0.0,
+                         "alpha": 0.0, "changes": info.get("changes", 0)})
+            return NewtonResult(u, False, it, f"stagnated: no residual decrease in {w} "
+                                f"iterations (|R| = {rn:.3e}; contact states changing: "
+                                f"{info.get('changes', 0)})", rows, info)
         if it == opts.max_iterations:
             rows.append({"iteration": it, "residual": rn, "ref": ref, "energy": e_last or 0.0,
                          "alpha": 0.0, "changes": info.get("changes", 0)})

@@ -139,6 +139,8 @@ class ContactInterface:
         self._trial_seg = None
         self._trial_xi = None
         self.last: ContactEvaluation | None = None
+        self._last_flags = np.zeros(S, dtype=np.uint8)  # per slave, previous evaluation
+        self.changes = 0  # slave nodes whose state flags changed since the last evaluation
 
     # ------------------------------------------------------------------ bonds
     def initial_gaps(self):
@@ -449,6 +451,10 @@ class ContactInterface:
         out = law.update(eps_n, eps_t, old, area=self.weights[p_sl])
         for k, v in out.state.items():
             trial[k][p_sl] = v
+        flags = np.zeros(len(self.slaves), dtype=np.uint8)
+        flags[p_sl] = out.flags
+        self.changes = int(np.count_nonzero(flags != self._last_flags))
+        self._last_flags = flags
         pdofs = np.concatenate([self.dofs[nodes_s], self.dofs[n1], self.dofs[n2]], axis=1)
 
         if self.algorithm == "one_pass" or self._pieces is None:

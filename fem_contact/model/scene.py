@@ -166,7 +166,8 @@ class Scene:
                 K = self.K_bodies + Kc
             else:
                 K = self.K_bodies.copy()
-        return R, K, {"failed": failed}
+        changes = sum(i.changes for i in self.interfaces)
+        return R, K, {"failed": failed, "changes": changes}
 
     def begin_step(self, U):
         for iface in self.interfaces:

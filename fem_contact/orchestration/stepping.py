@@ -147,8 +147,11 @@ class Stepper:
                 log.info("step %d at t=%.6g failed (%s); cutting back", step + 1, t_new, reason)
                 if consecutive > s.max_cutbacks or dt * 0.5 < s.dt_min:
                     res.status = "failed"
-                    res.message = (f"no convergence after {consecutive - 1} cut-backs at "
-                                   f"t={t_new:.6g} (dt={dt:.3g}): {reason}")
+                    why = (f"after {consecutive - 1} cut-backs in a row"
+                           if consecutive > s.max_cutbacks
+                           else f"the step would fall below loading.min_step ({s.dt_min:.3g})")
+                    res.message = (f"no convergence at t={t_new:.6g} (dt={dt:.3g}, {why}; "
+                                   f"{cutbacks} cut-backs in all): {reason}")
                     break
                 dt *= 0.5
                 continue
