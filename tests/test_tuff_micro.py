@@ -135,3 +135,22 @@ def test_bond_area_is_a_model_property_not_a_mesh_property():
     areas = np.array(areas)
     assert np.allclose(areas, 2 * 0.2 * 5e-4 * 1e-3, rtol=5e-3)
     assert np.ptp(areas) < 1e-4 * areas.mean()
+
+
+def test_shear_with_normal_force_dependent_shear_modulus(tmp_path):
+    """The paper's G = (F_N^(1/3) - R) m end to end (the contact passes each point's area
+    to the law): the shear test still converges in few iterations, breaks below the peak
+    and slides at mu sigma_n."""
+    text = (CASES / "tuff_micro_shear.toml").read_text()
+    assert "\nG = 1.0e9\n" in text
+    text = text.replace("\nG = 1.0e9\n",
+                        "\nG_FN = { R = 0.0, m = 7.5e9, G_min = 1.0e7, F_reg = 1.0e-6 }\n")
+    (tmp_path / "shear_gfn.toml").write_text(text)
+    case = load_case(tmp_path / "shear_gfn.toml", ["output.vtk=false"])
+    summary, code = run_case(case, tmp_path / "out")
+    assert code == 0, summary["message"]
+    assert summary["cutbacks"] == 0
+    assert summary["iterations_per_step"]["max"] <= 4
+    ETA, SIG = 0.7, 0.1 / 2.0e-7
+    assert 0.8 * ETA * (C + SIG) < summary["specimen"]["peak_stress"] <= ETA * (C + SIG)
+    assert summary["specimen"]["final_stress"] == pytest.approx(ETA * SIG, rel=0.02)
