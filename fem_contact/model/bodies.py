@@ -104,6 +104,11 @@ def _von_mises(sxx, syy, sxy, szz):
     return np.sqrt(0.5 * ((sxx - syy) ** 2 + (syy - szz) ** 2 + (szz - sxx) ** 2) + 3.0 * sxy**2)
 
 
+def _stress_dict(sxx, syy, sxy, szz) -> dict[str, np.ndarray]:
+    return {"sigma_xx": sxx, "sigma_yy": syy, "sigma_xy": sxy, "sigma_zz": szz,
+            "von_mises": _von_mises(sxx, syy, sxy, szz)}
+
+
 class ElasticBody:
     """A plane-strain linear elastic body discretised with P1 or P2 triangles.
 
@@ -433,14 +438,7 @@ class ElasticBody:
         Keys: sigma_xx, sigma_yy, sigma_xy, sigma_zz (= nu (sigma_xx + sigma_yy)), von_mises.
         """
         comps = self._stress_at(u, self._dN_avg)
-        sxx, syy, sxy, szz = ((c * self._w_avg).sum(axis=1) for c in comps)
-        return {
-            "sigma_xx": sxx,
-            "sigma_yy": syy,
-            "sigma_xy": sxy,
-            "sigma_zz": szz,
-            "von_mises": _von_mises(sxx, syy, sxy, szz),
-        }
+        return _stress_dict(*((c * self._w_avg).sum(axis=1) for c in comps))
 
     def nodal_stress(self, u: np.ndarray) -> dict[str, np.ndarray]:
         """Nodal stresses, each (n_nodes,) [Pa]: each element's stress at its own nodes,
@@ -449,18 +447,10 @@ class ElasticBody:
         comps = self._stress_at(u, self._dN_nodal)  # (nel, nloc) each
         idx = self.conn.ravel()
         wa = self.area[:, None]
-        out = [
+        return _stress_dict(*(
             np.bincount(idx, (c * wa).ravel(), minlength=self.n_nodes) / self._node_wsum
             for c in comps
-        ]
-        sxx, syy, sxy, szz = out
-        return {
-            "sigma_xx": sxx,
-            "sigma_yy": syy,
-            "sigma_xy": sxy,
-            "sigma_zz": szz,
-            "von_mises": _von_mises(sxx, syy, sxy, szz),
-        }
+        ))
 
     # ------------------------------------------------------------------ output / copies
     def vtk_cells(self) -> tuple[str, np.ndarray]:

@@ -143,23 +143,27 @@ class ContactInterface:
         self.changes = 0  # slave nodes whose state flags changed since the last evaluation
 
     # ------------------------------------------------------------------ bonds
-    def initial_gaps(self):
-        """Gap of every slave node in the reference configuration (nan where it does not
-        project onto the master)."""
+    def _reference_projection(self):
+        """(seg, xi, g, Xseg) of every slave node in the reference configuration.
+
+        Closest segment by distance (projection clipped): a node above a convex master
+        vertex projects onto neither neighbouring segment (the NTS dead zone) and would
+        otherwise have no reference gap (measured: 2.5 % of a bond's area lost at 2.5 um).
+        """
         U0 = np.zeros(int(self.dofs.max()) + 1)
-        _, _, g, found = self._closest(self.X[self.slaves], self._seg_coords(U0))
-        return np.where(found, g, np.nan)
+        Xseg = self._seg_coords(U0)
+        seg, xi, _, _ = self._closest(self.X[self.slaves], Xseg, clip=True)
+        _, g = nts.project(self.X[self.slaves], Xseg[seg, 0], Xseg[seg, 1])
+        return seg, xi, g, Xseg
+
+    def initial_gaps(self):
+        """Gap of every slave node in the reference configuration."""
+        return self._reference_projection()[2]
 
     def set_bonds(self, bonded):
         """Bond the slave nodes in ``bonded`` (S,) bool: their initial gap becomes the
         stress-free reference ``g_0`` and the law's history starts bonded (DESIGN 1.5)."""
-        U0 = np.zeros(int(self.dofs.max()) + 1)
-        # closest segment by distance (projection clipped): a bonded node above a convex
-        # master vertex projects onto neither neighbouring segment (the NTS dead zone), and
-        # would drop out of the bond, its area lost (measured: 2.5 % of the bond at 2.5 um)
-        seg, xi, _, _ = self._closest(self.X[self.slaves], self._seg_coords(U0), clip=True)
-        Xseg0 = self._seg_coords(U0)
-        _, g = nts.project(self.X[self.slaves], Xseg0[seg, 0], Xseg0[seg, 1])
+        seg, xi, g, Xseg = self._reference_projection()
         bonded = np.asarray(bonded, dtype=bool)
         self.bonded = bonded
         # an intact bond ties the node to a master location: it keeps this segment (its
@@ -175,7 +179,6 @@ class ContactInterface:
         # under the centre node), and ties the slave node to a fixed master material point
         # (xi_0). Per-node normals on a curved interface would couple the (large) shear slip
         # into normal strain at the bond's edges (l_t/G >> l_n/E_n for the paper's law).
-        Xseg = self._seg_coords(U0)
         d = Xseg[:, 1] - Xseg[:, 0]
         t_seg = d / np.linalg.norm(d, axis=1)[:, None]
         n_seg = np.stack([t_seg[:, 1], -t_seg[:, 0]], axis=1)

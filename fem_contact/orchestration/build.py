@@ -205,10 +205,10 @@ def _bond(case, scene, iface, bond, key):
     """Bond seeds (initial gap <= tolerance) and, for disk slaves, every slave node within
     ``radius_factor * R`` of a seed: the bond's extent is geometric, not a mesh property."""
     g = iface.initial_gaps()
-    seeds = np.isfinite(g) & (g <= bond.tolerance)
+    seeds = g <= bond.tolerance
     if not seeds.any():
         raise CaseError(f"no slave node of contact {iface.name!r} is closed at the start "
-                        f"(smallest gap {np.nanmin(g):.3g} m > tolerance {bond.tolerance:g} m)",
+                        f"(smallest gap {g.min():.3g} m > tolerance {bond.tolerance:g} m)",
                         key=key)
     body_name = scene.body_names[int(np.searchsorted(scene.node_offset, iface.slaves[0],
                                                      side="right") - 1)]
