@@ -162,11 +162,45 @@ def test_csv_append_after_close_continues_the_file(tmp_path):
     assert read_history(w.out_dir / "history.csv")["step"].tolist() == [1, 2]
 
 
-@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
-def test_csv_disk_full_raises_output_error(writer):
-    (writer.out_dir / "history.csv").symlink_to("/dev/full")
-    with pytest.raises(OutputError, match="history.csv"):
-        writer.append_history({"step": 1, "load": 0.5})
+@pytest.mark.parametrize("fail", ["replace", "fsync"])
+def test_csv_disk_full_raises_output_error_and_keeps_the_table(writer, monkeypatch, fail):
+    """A CSV table is replaced atomically at every row: a failed write (disk full) leaves the
+    file as it was, every earlier row complete, and the next row goes on from there."""
+    writer.append_history({"step": 1, "load": 0.5})
+    path = writer.out_dir / "history.csv"
+    before = path.read_bytes()
+
+    def boom(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, fail, boom)
+    with pytest.raises(OutputError, match=r"disk full: .*history\.csv") as info:
+        writer.append_history({"step": 2, "load": 1.0})
+    monkeypatch.undo()
+    assert info.value.path == path
+    assert path.read_bytes() == before
+    assert not _tmp_files(writer.out_dir)
+    writer.append_history({"step": 3, "load": 1.5})
+    assert read_history(path)["step"].tolist() == [1, 3]
+
+
+def test_csv_is_replaced_never_appended_in_place(writer, monkeypatch):
+    """Each row renames a complete new table onto history.csv (write then rename)."""
+    replaced = []
+    real = os.replace
+
+    def spy(src, dst, *args, **kwargs):
+        replaced.append((Path(src).name, Path(dst).name, Path(src).read_bytes()))
+        return real(src, dst, *args, **kwargs)
+
+    monkeypatch.setattr(os, "replace", spy)
+    writer.append_history({"step": 1, "load": 0.5})
+    writer.append_history({"step": 2, "load": 1.0})
+    assert [(d, data) for _, d, data in replaced] == [
+        ("history.csv", b"step,load\n1,0.5\n"),
+        ("history.csv", b"step,load\n1,0.5\n2,1.0\n"),
+    ]
+    assert all(src.startswith(".history.csv.") and src.endswith(".tmp") for src, _, _ in replaced)
 
 
 # --------------------------------------------------------------------------- folder
@@ -499,6 +533,9 @@ def test_module_exports():
         "OutputError",
         "ResultWriter",
         "VtkGrid",
+        "check_out_dir",
+        "draw_curve",
+        "draw_newton",
         "merge_grids",
         "read_history",
         "render_curve",

@@ -1,8 +1,12 @@
-"""Command line: ``fem-contact run|check|bench``.
+"""Command line: ``fem-contact run|check|show|plot|bench``.
 
 Exit status (DESIGN 3): 0 completed; 1 ran but did not complete (results up to the last
 converged step kept, ``summary.json`` says why); 2 bad input (one line naming the key or
 file, no traceback).
+
+This is the only module that prints. ``run`` shows one updating progress line (rich) on
+stderr when stderr is a terminal and ``--quiet`` is not given; the run's log records go to
+``run.log`` in the output folder (:func:`fem_contact.interfaces.runner.run_case`).
 """
 
 from __future__ import annotations
@@ -10,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 from pathlib import Path
 
@@ -18,8 +23,44 @@ from fem_contact.errors import CaseError, FemContactError
 log = logging.getLogger("fem_contact")
 
 
+def _step_arg(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+
+
+def _scale_arg(text: str) -> float | str:
+    if text == "auto":
+        return text
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a number or 'auto', got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"a finite number or 'auto', got {text!r}")
+    return v
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage errors on one line, like every other bad input (exit 2, DESIGN 3)."""
+
+    def error(self, message):
+        self.exit(2, f"fem-contact: error: {message} (see {self.prog} --help)\n")
+
+
+def _region_arg(text: str) -> tuple[float, float, float, float]:
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        v = ()
+    if len(v) != 4 or not all(math.isfinite(x) for x in v):
+        raise argparse.ArgumentTypeError(f"four numbers XMIN,XMAX,YMIN,YMAX, got {text!r}")
+    return v
+
+
 def _parser():
-    p = argparse.ArgumentParser(prog="fem-contact", description=__doc__.splitlines()[0])
+    p = _Parser(prog="fem-contact", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run a case")
     r.add_argument("case", type=Path)
@@ -28,31 +69,83 @@ def _parser():
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a case value, e.g. bodies.top.radius=2e-3 (repeatable)")
     r.add_argument("--overwrite", action="store_true", help="reuse an existing output folder")
-    r.add_argument("--quiet", action="store_true", help="no progress output")
+    r.add_argument("--quiet", action="store_true",
+                   help="no progress line and no information messages (warnings only)")
     c = sub.add_parser("check", help="validate a case and print it resolved")
     c.add_argument("case", type=Path)
     c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     c.add_argument("--json", action="store_true", help="print JSON instead of TOML")
+    s = sub.add_parser("show", help="render a step of a result folder (PNG or a window)")
+    s.add_argument("result_dir", type=Path, metavar="RESULT_DIR")
+    s.add_argument("--step", type=_step_arg, default=None, metavar="N",
+                   help="step to show (default: the last written; -1 the last, -2 ...)")
+    s.add_argument("--field", default="von_mises", metavar="NAME",
+                   help="colour field (default von_mises; displacement, displacement_x, "
+                        "stress_xx, ...; --list shows them)")
+    s.add_argument("--scale", type=_scale_arg, default=1.0, metavar="S",
+                   help="deformation scale, a number or 'auto' (default 1: the true shape)")
+    s.add_argument("--out", type=Path, default=None, metavar="FILE.png",
+                   help="write a PNG (default without a display: "
+                        "RESULT_DIR/show_<field>_step<N>.png)")
+    s.add_argument("--region", type=_region_arg, default=None, metavar="XMIN,XMAX,YMIN,YMAX",
+                   help="view window [m]; write --region=-1e-3,1e-3,-5e-4,5e-4 when it "
+                        "starts with a minus")
+    s.add_argument("--backend", choices=["auto", "matplotlib", "pyvista"], default="auto",
+                   help="auto: matplotlib for a PNG, pyvista for a window")
+    s.add_argument("--size", type=int, nargs=2, default=(900, 700), metavar=("W", "H"),
+                   help="picture size in pixels (default 900 700)")
+    s.add_argument("--edges", action="store_true", help="draw the mesh edges")
+    s.add_argument("--no-forces", dest="forces", action="store_false",
+                   help="do not draw the contact forces")
+    s.add_argument("--list", action="store_true", help="list the steps and fields, draw nothing")
+    pl = sub.add_parser("plot", help="plot the main curve and the Newton history of a result")
+    pl.add_argument("result_dir", type=Path, metavar="RESULT_DIR")
+    pl.add_argument("--out", type=Path, default=None, metavar="FILE.png",
+                    help="default RESULT_DIR/plot.png")
+    pl.add_argument("--x", default=None, metavar="COLUMN", help="history.csv column for x")
+    pl.add_argument("--y", default=None, metavar="COLUMN", help="history.csv column for y")
     b = sub.add_parser("bench", help="benchmarks (speed against error)")
-    b.add_argument("name", choices=["hertz", "tuff", "nts"], help="which benchmark")
+    b.add_argument("name", choices=["hertz", "tuff", "nts", "hard"], help="which benchmark")
     b.add_argument("--repeat", type=int, default=3)
     b.add_argument("--out", type=Path, default=None, help="also write the table (Markdown)")
     b.add_argument("--quick", action="store_true", help="fewer refinements")
     return p
 
 
-def _setup_logging(quiet: bool, logfile: Path | None = None):
+class _NotFileOnly(logging.Filter):
+    """Leave out the records meant for run.log only (one per step, the run's end): those
+    with the attribute ``runner.FILE_ONLY`` (not imported here: it would load numpy)."""
+
+    def filter(self, record):
+        return not getattr(record, "fem_contact_file_only", False)
+
+
+class _ConsoleHandler(logging.Handler):
+    """Log records printed through rich's console, above the progress line."""
+
+    def __init__(self, console):
+        super().__init__()
+        self.console = console
+
+    def emit(self, record):
+        try:
+            self.console.print(self.format(record), markup=False, highlight=False,
+                               soft_wrap=True)
+        except Exception:  # pragma: no cover (as logging.StreamHandler does)
+            self.handleError(record)
+
+
+def _setup_logging(quiet: bool, console=None):
+    """The 'fem_contact' logger at INFO; its console handler on stderr (through ``console``,
+    a rich Console, while a progress line is shown), warnings only with ``--quiet``."""
     root = logging.getLogger("fem_contact")
     root.setLevel(logging.INFO)
     root.handlers.clear()
-    h = logging.StreamHandler(sys.stderr)
+    h = _ConsoleHandler(console) if console is not None else logging.StreamHandler(sys.stderr)
     h.setLevel(logging.WARNING if quiet else logging.INFO)
     h.setFormatter(logging.Formatter("%(message)s"))
+    h.addFilter(_NotFileOnly())
     root.addHandler(h)
-    if logfile is not None:
-        fh = logging.FileHandler(logfile)
-        fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-        root.addHandler(fh)
 
 
 def main(argv=None) -> int:
@@ -63,6 +156,10 @@ def main(argv=None) -> int:
             return _check(args)
         if args.command == "run":
             return _run(args)
+        if args.command == "show":
+            return _show(args)
+        if args.command == "plot":
+            return _plot(args)
         if args.command == "bench":
             from fem_contact.interfaces.bench import main as bench_main
 
@@ -83,12 +180,90 @@ def main(argv=None) -> int:
 
 
 def _check(args) -> int:
-    from fem_contact.interfaces.config import case_to_dict, dump_toml, load_case
+    from fem_contact.interfaces.config import case_to_dict, check_runnable, dump_toml, load_case
 
     case = load_case(args.case, args.set)
+    check_runnable(case)
     d = case_to_dict(case)
     print(json.dumps(d, indent=2) if args.json else dump_toml(d))
     return 0
+
+
+def _clock(seconds: float) -> str:
+    s = int(round(max(seconds, 0.0)))
+    h, rest = divmod(s, 3600)
+    return f"{h}:{rest // 60:02d}:{rest % 60:02d}" if h else f"{rest // 60}:{rest % 60:02d}"
+
+
+class _ProgressLine:
+    """One updating line on stderr (rich's Live display): step, load level (pseudo-time),
+    Newton iterations, cut-backs, elapsed and estimated remaining time; shortened to fit
+    the terminal. The estimate is the pseudo-time rate over the last minute of steps."""
+
+    WINDOW = 60.0  # [s] of wall time the rate is measured over
+
+    def __init__(self, name: str):
+        import time
+
+        from rich.console import Console
+        from rich.live import Live
+
+        self._clock = time.perf_counter
+        self.name = name
+        self.console = Console(stderr=True)
+        self.live = Live(self, console=self.console, refresh_per_second=4, transient=False)
+        self.p = None
+        self.t0 = self._clock()
+        self.samples: list[tuple[float, float]] = []  # (wall, pseudo-time) per step
+
+    def __enter__(self):
+        self.live.start()
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is not None:  # bad input (or Ctrl-C): leave no half line behind the
+            self.live.transient = True  # one-line message that follows
+        self.live.stop()
+
+    def __call__(self, p) -> None:
+        now = self._clock()
+        self.p = p
+        if p.event == "step":
+            self.samples.append((now, p.time))
+            while len(self.samples) > 2 and now - self.samples[1][0] > self.WINDOW:
+                self.samples.pop(0)
+        self.live.refresh()
+
+    def _remaining(self) -> str:
+        p = self.p
+        if p is None or len(self.samples) < 2 or p.time >= p.end_time:
+            return "?" if p is None or p.time < p.end_time else "0:00"
+        (w0, t0), (w1, t1) = self.samples[0], self.samples[-1]
+        if t1 <= t0 or w1 <= w0:
+            return "?"
+        return _clock((p.end_time - p.time) * (w1 - w0) / (t1 - t0))
+
+    def text(self, width: int) -> str:
+        elapsed = _clock(self._clock() - self.t0)
+        p = self.p
+        if p is None:
+            return f"{self.name}: meshing ({elapsed})"
+        step = p.step + 1 if p.event == "attempt" else p.step
+        what = "retrying step" if p.event == "attempt" else "step"
+        pct = 100.0 * p.fraction
+        eta = self._remaining()
+        full = (f"{what} {step}  t {p.time:.4g}/{p.end_time:.4g} ({pct:3.0f}%)  Newton "
+                f"{p.iterations} ({p.total_iterations} in all)  cut-backs {p.cutbacks}  "
+                f"{elapsed} elapsed, ~{eta} left")
+        if len(full) + 2 <= width:
+            return full
+        return (f"{'retry ' if p.event == 'attempt' else ''}step {step} {pct:.0f}% it "
+                f"{p.iterations}/{p.total_iterations} cut {p.cutbacks} {elapsed} ~{eta}")[:width]
+
+    def __rich__(self):
+        from rich.text import Text
+
+        return Text(self.text(self.console.width), no_wrap=True, overflow="ellipsis")
 
 
 def _run(args) -> int:
@@ -97,15 +272,19 @@ def _run(args) -> int:
 
     case = load_case(args.case, args.set)
     out = args.out or Path("results") / case.case.name
-
-    def progress(step, t, nr):
-        if not args.quiet:
-            print(f"\rstep {step:4d}  t = {t:.4g}  iterations {nr.iterations:2d}", end="",
-                  file=sys.stderr, flush=True)
-
-    summary, code = run_case(case, out, overwrite=args.overwrite, progress=progress)
-    if not args.quiet:
-        print(file=sys.stderr)
+    line = None
+    if not args.quiet and sys.stderr.isatty():
+        line = _ProgressLine(case.case.name)
+        _setup_logging(args.quiet, line.console)
+    try:
+        if line is None:
+            summary, code = run_case(case, out, overwrite=args.overwrite)
+        else:
+            with line:
+                summary, code = run_case(case, out, overwrite=args.overwrite, progress=line)
+    finally:
+        if line is not None:
+            _setup_logging(args.quiet)
     msg = (f"{case.case.name}: {summary['status']} in {summary.get('steps', 0)} steps, "
            f"{summary.get('newton_iterations', 0)} Newton iterations, "
            f"{summary['wall_time']:.2f} s -> {out}")
@@ -118,6 +297,35 @@ def _run(args) -> int:
     if code != 0:
         print(f"fem-contact: did not complete: {summary['message']}", file=sys.stderr)
     return code
+
+
+def _show(args) -> int:
+    from fem_contact.interfaces.show import ResultFolder, available_fields, show_results
+
+    if args.list:
+        folder = ResultFolder(args.result_dir)
+        steps = folder.series("bodies")
+        frame = folder.frame(args.step)
+        print(f"steps: {', '.join(f'{s} (t = {t:.6g})' for s, t, _ in steps)}")
+        print(f"fields: {', '.join(available_fields(frame.point_data))}")
+        if frame.contact_data:
+            print(f"contact fields: {', '.join(sorted(frame.contact_data))}")
+        return 0
+    path = show_results(args.result_dir, step=args.step, field_name=args.field,
+                        scale=args.scale, out=args.out, region=args.region,
+                        backend=args.backend, size=tuple(args.size), edges=args.edges,
+                        forces=args.forces)
+    if path is not None:
+        print(f"wrote {path}")
+    return 0
+
+
+def _plot(args) -> int:
+    from fem_contact.interfaces.show import plot_results
+
+    path = plot_results(args.result_dir, out=args.out, x=args.x, y=args.y)
+    print(f"wrote {path}")
+    return 0
 
 
 if __name__ == "__main__":  # pragma: no cover

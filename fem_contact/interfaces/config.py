@@ -73,9 +73,11 @@ __all__ = [
     "arc_length",
     "case_from_dict",
     "case_to_dict",
+    "check_runnable",
     "dump_toml",
     "load_case",
     "parse_ref",
+    "read_toml",
 ]
 
 #: relative tolerance of the overlap checks: bodies touching within 1e-9 of their size pass
@@ -401,6 +403,8 @@ class Specimen(_Model):
     area: Positive
     length: Positive
     sign: Literal[-1, 1] = -1
+    # stop once the stress has fallen below this fraction of its peak (after the peak)
+    stop_fraction: _F(gt=0, lt=1) | None = None
 
 
 @dataclass(frozen=True)
@@ -461,8 +465,36 @@ class Loading(_Model):
         return self
 
 
+class PathControl(_Model):
+    """``[solver.path]``: path following through limit points and snap-back.
+
+    ``method``: ``"arc_length"`` (the step's length in the space of all displacements,
+    free and prescribed, is held: traces snap-back), ``"indirect"`` (the combination
+    ``control`` of displacement columns, or ``<contact>.opening``, the mean opening of a
+    bonded contact's intact bonds, grows by ``step`` [m] per step: for localised failure),
+    or ``"auto"`` (displacement control until a step cannot be completed or jumps, then
+    path following: indirect if ``control`` is given, else arc length).
+    """
+
+    method: Literal["arc_length", "indirect", "auto"] = "arc_length"
+    control: dict[str, Real] = {}
+    step: Positive | None = None
+    max_steps: _I(ge=1) = 1000
+
+    @model_validator(mode="after")
+    def _check(self) -> PathControl:
+        if self.method == "indirect" and not self.control:
+            raise ValueError("method 'indirect' needs control = { \"<column>\" = coefficient }"
+                             " (history displacement columns, e.g. \"upper.load.uy\")")
+        for k in self.control:
+            if not k.endswith((".ux", ".uy", ".opening")):
+                raise ValueError(f"control {k!r} must be a displacement column ending in "
+                                 ".ux or .uy, or <contact>.opening")
+        return self
+
+
 class Solver(_Model):
-    """``[solver]``: Newton, line search, cut-back, linear solver."""
+    """``[solver]``: Newton, line search, cut-back, linear solver, path following."""
 
     max_iterations: _I(ge=1) = 25
     rtol: Positive = 1e-8
@@ -473,6 +505,17 @@ class Solver(_Model):
     growth: _F(gt=1) = 1.5
     easy_iterations: _I(ge=1) = 4
     linear_solver: Literal["auto", "superlu", "umfpack", "pardiso"] = "auto"
+    path: PathControl | None = None
+    # the first iterate of a load-controlled step (see docs/solver.md)
+    predictor: Literal["auto", "tangent", "secant", "none"] = "auto"
+    # displacement control: a step whose driving force falls by more than this fraction of
+    # its peak is refined jump_refinements times, then reported as an unstable jump
+    jump_tolerance: _F(ge=0, lt=1) = 0.25
+    jump_refinements: _I(ge=0) = 3
+    # bodies without Dirichlet conditions and bonds: springs of stiffness factor * K_ii at
+    # four extreme nodes, to their start-of-step position (0 disables; the springs' force
+    # is the history.csv column stabilisation.force)
+    stabilisation: _F(ge=0, lt=1) = 1e-8
 
 
 class Curve(_Model):
@@ -571,6 +614,20 @@ def load_case(path: str | Path, overrides: Iterable[str] = ()) -> Case:
         raise CaseError(f"malformed TOML: {e}", key=str(path)) from None
     path = path.resolve()
     return case_from_dict(data, base_dir=path.parent, overrides=overrides, path=path)
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """The plain data of a TOML file, not validated (e.g. the ``case.toml`` a run stores in
+    its output folder). A missing or malformed file raises CaseError naming it."""
+    path = Path(path)
+    try:
+        return tomllib.loads(path.read_bytes().decode("utf-8"))
+    except OSError as e:
+        raise CaseError(f"cannot read ({e.strerror or e})", key=str(path)) from None
+    except UnicodeDecodeError as e:
+        raise CaseError(f"not valid UTF-8 ({e.reason})", key=str(path)) from None
+    except tomllib.TOMLDecodeError as e:
+        raise CaseError(f"malformed TOML: {e}", key=str(path)) from None
 
 
 def case_from_dict(
@@ -846,7 +903,10 @@ def _error_message(err: dict) -> tuple[str, str]:
     if etype == "missing":
         return key, "missing required key"
     if etype in ("float_type", "float_parsing"):
-        return key, f"expected a number, got {_describe(value)}"
+        hint = ""
+        if isinstance(value, str) and re.match(r"\s*[-+]?(\d|\.\d)", value):
+            hint = " (case files are SI numbers without units or quotes, e.g. E = 2.1e11)"
+        return key, f"expected a number, got {_describe(value)}{hint}"
     if etype in ("int_type", "int_parsing", "int_from_float"):
         return key, f"expected an integer, got {_describe(value)}"
     if etype in ("string_type", "string_sub_type"):
@@ -905,6 +965,7 @@ def _error_message(err: dict) -> tuple[str, str]:
 
 
 def _cross_check(case: Case) -> None:
+    _check_mesh_cache(case)
     amplitudes = case.loading.amplitudes
     for name, pairs in amplitudes.items():
         key = f"loading.amplitudes.{name}"
@@ -1037,6 +1098,80 @@ def _cross_check(case: Case) -> None:
             f"unknown contact {hz.contact!r}{_suggest(hz.contact, case.contacts)}",
             key="verification.hertz.contact",
         )
+
+
+def _check_mesh_cache(case: Case) -> None:
+    """A case is data: it may not make the program write files outside its own folder. The
+    mesh cache it names must lie inside the case file's folder (a shared cache elsewhere is
+    the user's choice, set by the environment variable FEM_CONTACT_MESH_CACHE)."""
+    mc = case.model.mesh_cache
+    if mc is None:
+        return
+    if mc.strip() == "" or mc.startswith("~"):
+        raise CaseError(f"must be a folder inside the case file's folder, got {mc!r}",
+                        key="model.mesh_cache")
+    base = case.base_dir.resolve()
+    where = (base / mc).resolve()
+    if not where.is_relative_to(base):
+        raise CaseError(
+            f"{mc!r} lies outside the case file's folder {base}: a case may write only "
+            "inside its own folder (set FEM_CONTACT_MESH_CACHE for a cache elsewhere)",
+            key="model.mesh_cache",
+        )
+
+
+def check_runnable(case: Case) -> None:
+    """Checks that only a run needs (``fem-contact check`` and ``run`` make them; a case
+    used for its data alone need not pass): every body must be held.
+
+    A body is held by a ``dirichlet`` condition, or through a chain of contacts that leads
+    to a body with one or to a platen with a displacement-controlled direction (a body held
+    only by contacts is fine). A body that nothing holds, or a group of bodies held only by
+    each other, can move as a rigid body: the stiffness matrix is singular. A
+    force-controlled platen must touch something. Raises one CaseError naming the body or
+    platen.
+    """
+    neighbours: dict[str, set[str]] = {n: set() for n in (*case.bodies, *case.platens)}
+    for c in case.contacts.values():
+        a, b = c.slave_ref.name, c.master_ref.name
+        if a in neighbours and b in neighbours:
+            neighbours[a].add(b)
+            neighbours[b].add(a)
+    held = {n for n, b in case.bodies.items() if b.dirichlet}
+    held |= {n for n, p in case.platens.items()
+             if "displacement" in (p.control(0)[0], p.control(1)[0])}
+    for pname in case.platens:
+        if not neighbours[pname] and pname not in held:
+            raise CaseError(
+                "is force-controlled in x and y but no contact names it: nothing resists "
+                "its force", key=f"platens.{pname}")
+    seen: set[str] = set()
+    for start in (*case.bodies, *case.platens):
+        if start in seen:
+            continue
+        group, todo = [], [start]
+        seen.add(start)
+        while todo:
+            n = todo.pop()
+            group.append(n)
+            for m in sorted(neighbours[n] - seen):
+                seen.add(m)
+                todo.append(m)
+        if held.intersection(group):
+            continue
+        body = next((n for n in case.bodies if n in group), None)
+        if body is None:
+            continue  # only force-controlled platens: reported with their bodies
+        if not neighbours[body]:
+            raise CaseError(
+                "is held by nothing: it has no dirichlet condition and no contact names it, "
+                "so it can move freely (give it a dirichlet condition or a contact)",
+                key=f"bodies.{body}")
+        others = ", ".join(repr(n) for n in sorted(group) if n != body)
+        raise CaseError(
+            f"is not connected to any support: it has no dirichlet condition, and its "
+            f"contacts lead only to {others}, none of which has one or is a "
+            "displacement-controlled platen", key=f"bodies.{body}")
 
 
 def _check_arcs(body: DiskBody, bkey: str) -> None:

@@ -14,15 +14,17 @@ Guarantees that users and their scripts rely on:
 
 * Every file lands inside the output folder; names with path separators, ``..`` or a
   leading dot are rejected with ``ValueError``.
-* ``summary.json``, ``*.pvd``, ``*.vtu`` and ``*.png`` are replaced atomically (a temporary
-  file ``.NAME.*.tmp`` in the same folder, fsync, ``os.replace``): a reader or a crash sees
-  the old file or the new one, never half of one.
-* CSV rows are flushed as they come, so a crash keeps every row already appended. Floats are
-  written with ``repr`` (shortest string that round-trips exactly), so a result read back is
-  bit-identical to the one computed.
-* An I/O failure mid-run (disk full, permissions changed) raises :class:`OutputError`; files
-  written before stay as they were. A bad output folder at start-up raises
-  :class:`~fem_contact.errors.CaseError` with ``key="--out"``.
+* Every file (``summary.json``, ``case.toml``, ``history.csv``, ``newton.csv``, ``*.pvd``,
+  ``*.vtu``, ``*.png``) is replaced atomically (a temporary file ``.NAME.*.tmp`` in the same
+  folder, fsync, ``os.replace``): a reader, a kill or a crash sees the old file or the new
+  one, never half of one.
+* The CSV tables are rewritten that way at every row, so a crash keeps every row already
+  appended, each complete. Floats are written with ``repr`` (shortest string that
+  round-trips exactly), so a result read back is bit-identical to the one computed.
+* An I/O failure mid-run (disk full, permissions changed) raises :class:`OutputError`
+  (``"disk full: ..."`` when it is one); files written before stay as they were. A bad
+  output folder at start-up raises :class:`~fem_contact.errors.CaseError` with
+  ``key="--out"`` (:func:`check_out_dir` checks one without touching it).
 
 meshio (``.vtu``) and matplotlib (PNG, Agg canvas, no display and no pyplot state) are
 imported only when first used.
@@ -58,6 +60,9 @@ __all__ = [
     "OutputError",
     "ResultWriter",
     "VtkGrid",
+    "check_out_dir",
+    "draw_curve",
+    "draw_newton",
     "merge_grids",
     "read_history",
     "render_curve",
@@ -68,10 +73,11 @@ SUMMARY = "summary.json"
 HISTORY = "history.csv"
 NEWTON = "newton.csv"
 RUN_LOG = "run.log"
+CASE = "case.toml"
 VTK_DIR = "vtk"
 
 # files a ResultWriter knows it wrote (removed by overwrite=True); everything else is kept
-_KNOWN_FILES = (SUMMARY, HISTORY, NEWTON, RUN_LOG)
+_KNOWN_FILES = (SUMMARY, HISTORY, NEWTON, RUN_LOG, CASE)
 _KNOWN_PATTERNS = ("*.png", "*.pvd", ".*.tmp")
 _KNOWN_VTK_PATTERNS = ("*.vtu", ".*.tmp")
 
@@ -134,6 +140,17 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
+#: errno values that mean "no room left" (a full disk, an exhausted quota)
+_FULL = {errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC), errno.EFBIG}
+
+
+def _write_failure(path: Path, exc: OSError) -> str:
+    """The message of an :class:`OutputError`; says so plainly when the disk is full."""
+    if exc.errno in _FULL:
+        return f"disk full: cannot write {path} ({exc.strerror or exc})"
+    return f"cannot write {path}: {exc.strerror or exc}"
+
+
 def _tmp_name(final: Path) -> Path:
     return final.with_name(f".{final.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
 
@@ -160,7 +177,7 @@ def _atomic_path(final: Path):
         except OSError:
             logger.warning("could not remove temporary file %s", tmp)
         if isinstance(exc, OSError):
-            raise OutputError(f"cannot write {final}: {exc}", path=final) from exc
+            raise OutputError(_write_failure(final, exc), path=final) from exc
         raise
     _fsync_dir(final.parent)
     logger.debug("wrote %s", final)
@@ -233,59 +250,62 @@ def _csv_cell(value: Any, column: str) -> str:
 
 
 class _CsvLog:
-    """An append-only CSV file whose columns are fixed by its first row.
+    """A CSV table whose columns are fixed by its first row, replaced atomically on disk at
+    every row (write then rename, like the other result files).
 
-    The file is opened unbuffered: each row is one ``write`` to the OS, so a row appended is
-    a row kept if the process dies, and a failed write leaves nothing pending in memory.
+    The file's bytes are kept in memory; each :meth:`append` writes them, plus the new row, to
+    a temporary file, fsyncs it and renames it onto the table. A crash or a kill at any
+    moment leaves the previous table or the new one, every row complete; a failed write
+    (disk full) leaves the file and this object as they were before the row. The cost of a
+    row is a rewrite of the table (about 2 ms for 1 MB here), small next to a Newton
+    iteration.
     """
 
     def __init__(self, path: Path):
         self.path = path
         self.columns: tuple[str, ...] | None = None
-        self._fh: IO[bytes] | None = None
+        self._data = bytearray()
 
     def append(self, row: Mapping[str, Any]) -> None:
-        if not isinstance(row, Mapping) or not row:
-            raise ValueError(f"{self.path.name}: a row must be a non-empty mapping")
-        for key in row:
-            if not isinstance(key, str) or not key:
-                raise ValueError(f"{self.path.name}: column names must be non-empty strings")
-        first = self.columns is None
-        columns = tuple(row) if first else self.columns
-        if not first:
-            new = [k for k in row if k not in columns]
-            if new:
-                raise ValueError(
-                    f"{self.path.name}: new column(s) {new} after the header {list(columns)}"
-                )
-        lines = [columns] if first else []
-        lines.append([_csv_cell(row.get(c), c) for c in columns])  # validate before writing
+        self.extend([row])
+
+    def extend(self, rows: Iterable[Mapping[str, Any]]) -> None:
+        """Append rows in one atomic rewrite; all are validated before anything is written
+        (a bad row raises ``ValueError``/``TypeError`` and writes none of them)."""
+        columns = self.columns
+        lines: list[Sequence[str]] = []
+        for row in rows:
+            if not isinstance(row, Mapping) or not row:
+                raise ValueError(f"{self.path.name}: a row must be a non-empty mapping")
+            for key in row:
+                if not isinstance(key, str) or not key:
+                    raise ValueError(f"{self.path.name}: column names must be non-empty strings")
+            if columns is None:
+                columns = tuple(row)
+                lines.append(columns)
+            else:
+                new = [k for k in row if k not in columns]
+                if new:
+                    raise ValueError(
+                        f"{self.path.name}: new column(s) {new} after the header {list(columns)}"
+                    )
+            lines.append([_csv_cell(row.get(c), c) for c in columns])
+        if not lines:
+            return
         buf = io.StringIO()
         csv.writer(buf, lineterminator="\n").writerows(lines)
-        data = memoryview(buf.getvalue().encode("utf-8"))
-        try:
-            if first:
-                self._fh = open(self.path, "wb", buffering=0)
-                self.columns = columns
-            elif self._fh is None:  # appending after close(): carry on where it stopped
-                self._fh = open(self.path, "ab", buffering=0)
-            while data:
-                data = data[self._fh.write(data) :]
-        except OSError as exc:
-            raise OutputError(f"cannot write {self.path}: {exc}", path=self.path) from exc
+        added = buf.getvalue().encode("utf-8")
+
+        def write(fh: IO[bytes]) -> None:
+            fh.write(self._data)
+            fh.write(added)
+
+        _atomic_write_bytes(self.path, write)  # OutputError: nothing changed
+        self._data += added
+        self.columns = columns
 
     def close(self) -> None:
-        if self._fh is None:
-            return
-        fh, self._fh = self._fh, None
-        try:
-            os.fsync(fh.fileno())
-        except OSError as exc:
-            if exc.errno in (errno.EINVAL, errno.ENOTSUP, errno.EROFS):
-                return  # not a regular file (a pipe, a device): nothing to make durable
-            raise OutputError(f"cannot write {self.path}: {exc}", path=self.path) from exc
-        finally:
-            fh.close()
+        """Nothing to do: every row is on disk (fsynced) when :meth:`append` returns."""
 
 
 def _parse_column(values: list[str]) -> np.ndarray:
@@ -450,9 +470,11 @@ def merge_grids(
         raise ValueError(f"merge_grids: {len(ids)} ids for {len(grids)} grids")
     if not grids:
         return VtkGrid(np.zeros((0, 3)), [], {}, {id_name: []})
-    pnames, cnames = set(grids[0].point_data), set(grids[0].cell_data)
+    # names in the first grid's order (not a set's: its order changes with the hash seed,
+    # and so would the bytes of the .vtu)
+    pnames, cnames = list(grids[0].point_data), list(grids[0].cell_data)
     for g in grids[1:]:
-        if set(g.point_data) != pnames or set(g.cell_data) != cnames:
+        if set(g.point_data) != set(pnames) or set(g.cell_data) != set(cnames):
             raise ValueError("merge_grids: all grids need the same point_data and cell_data names")
     if id_name in cnames:
         raise ValueError(f"merge_grids: the grids already have a cell field {id_name!r}")
@@ -504,6 +526,37 @@ def _save_png(fig, path: Path) -> Path:
     return path
 
 
+def draw_curve(
+    ax,
+    x: Any,
+    y: Any,
+    *,
+    xlabel: str,
+    ylabel: str,
+    title: str,
+    marker_peak: bool = False,
+    what: str = "plot",
+) -> None:
+    """Draw ``y(x)`` on the matplotlib axes ``ax``; ``marker_peak`` marks and labels the
+    maximum of ``y``. The drawing of :func:`render_curve` and of ``fem-contact plot``."""
+    x = np.asarray(x, dtype=np.float64).ravel()
+    y = np.asarray(y, dtype=np.float64).ravel()
+    if x.shape != y.shape:
+        raise ValueError(f"plot: x has {x.size} values, y {y.size}")
+    ax.plot(x, y, "-", color="C0", lw=1.5, marker="." if x.size < 50 else None)
+    finite = np.isfinite(x) & np.isfinite(y)
+    if not finite.any():
+        logger.warning("%s: no finite data", what)
+    elif marker_peak:
+        i = int(np.flatnonzero(finite)[np.argmax(y[finite])])
+        ax.plot([x[i]], [y[i]], "o", color="C3", ms=7, label=f"peak {y[i]:.4g} at {x[i]:.4g}")
+        ax.legend(loc="best")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+
+
 def render_curve(
     path: str | os.PathLike,
     x: Any,
@@ -515,26 +568,19 @@ def render_curve(
     marker_peak: bool = False,
 ) -> Path:
     """Plot ``y(x)`` to the PNG file ``path`` (atomically). ``marker_peak`` marks and labels
-    the maximum of ``y``. Used by :meth:`ResultWriter.plot_curve` and ``fem-contact show``."""
+    the maximum of ``y``. Used by :meth:`ResultWriter.plot_curve`."""
     path = Path(path)
-    x = np.asarray(x, dtype=np.float64).ravel()
-    y = np.asarray(y, dtype=np.float64).ravel()
-    if x.shape != y.shape:
-        raise ValueError(f"plot: x has {x.size} values, y {y.size}")
     fig = _new_figure()
-    ax = fig.add_subplot()
-    ax.plot(x, y, "-", color="C0", lw=1.5, marker="." if x.size < 50 else None)
-    finite = np.isfinite(x) & np.isfinite(y)
-    if not finite.any():
-        logger.warning("plot %s: no finite data", path.name)
-    elif marker_peak:
-        i = int(np.flatnonzero(finite)[np.argmax(y[finite])])
-        ax.plot([x[i]], [y[i]], "o", color="C3", ms=7, label=f"peak {y[i]:.4g} at {x[i]:.4g}")
-        ax.legend(loc="best")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.grid(True, alpha=0.3)
+    draw_curve(
+        fig.add_subplot(),
+        x,
+        y,
+        xlabel=xlabel,
+        ylabel=ylabel,
+        title=title,
+        marker_peak=marker_peak,
+        what=f"plot {path.name}",
+    )
     return _save_png(fig, path)
 
 
@@ -553,22 +599,9 @@ def _newton_columns(rows: Any) -> dict[str, np.ndarray]:
     return {k: np.array([r.get(k, np.nan) for r in rows]) for k in names}
 
 
-def render_newton(
-    path: str | os.PathLike,
-    newton: Any,
-    *,
-    residual: str | None = None,
-) -> Path:
-    """Plot the Newton residual norm per iteration (log scale), one line per step (and per
-    attempt, if an ``attempt`` column is present), to the PNG file ``path``.
-
-    ``newton``: a path to ``newton.csv``, a ``{column: array}`` mapping (as from
-    :func:`read_history`) or a sequence of row dicts. Columns ``step`` and ``iteration`` are
-    required; ``residual`` names the residual column (default: the first of
-    ``residual, residual_norm, res_norm, norm_r, rnorm`` present, else the first column whose
-    name contains ``res``). Non-positive and non-finite residuals are left out.
-    """
-    path = Path(path)
+def draw_newton(fig, ax, newton: Any, *, residual: str | None = None, what: str = "plot") -> None:
+    """Draw the Newton residual norm per iteration (log scale) on ``ax`` of ``fig``, one
+    line per step and attempt; see :func:`render_newton` for ``newton`` and ``residual``."""
     cols = _newton_columns(newton)
     if residual is None:
         residual = next((k for k in _RESIDUAL_KEYS if k in cols), None)
@@ -579,8 +612,6 @@ def render_newton(
         raise ValueError(
             f"plot_newton: columns step, iteration and a residual needed, have {list(cols)}"
         )
-    fig = _new_figure()
-    ax = fig.add_subplot()
     groups: list[tuple[Any, Any, np.ndarray, np.ndarray]] = []
     if cols and len(cols["step"]):
         step = np.asarray(cols["step"])
@@ -594,7 +625,7 @@ def render_newton(
             groups.append((s, a, it[ok], res[ok]))
     groups = [g for g in groups if len(g[2])]
     if not groups:
-        logger.warning("plot %s: no Newton residuals to plot", path.name)
+        logger.warning("%s: no Newton residuals to plot", what)
         ax.text(0.5, 0.5, "no Newton iterations", ha="center", va="center", transform=ax.transAxes)
     else:
         from matplotlib import colormaps
@@ -617,10 +648,78 @@ def render_newton(
     ax.set_ylabel(f"{residual or 'residual'} norm")
     ax.set_title("Newton convergence")
     ax.grid(True, which="both", alpha=0.3)
+
+
+def render_newton(
+    path: str | os.PathLike,
+    newton: Any,
+    *,
+    residual: str | None = None,
+) -> Path:
+    """Plot the Newton residual norm per iteration (log scale), one line per step (and per
+    attempt, if an ``attempt`` column is present), to the PNG file ``path``.
+
+    ``newton``: a path to ``newton.csv``, a ``{column: array}`` mapping (as from
+    :func:`read_history`) or a sequence of row dicts. Columns ``step`` and ``iteration`` are
+    required; ``residual`` names the residual column (default: the first of
+    ``residual, residual_norm, res_norm, norm_r, rnorm`` present, else the first column whose
+    name contains ``res``). Non-positive and non-finite residuals are left out.
+    """
+    path = Path(path)
+    fig = _new_figure()
+    draw_newton(fig, fig.add_subplot(), newton, residual=residual, what=f"plot {path.name}")
     return _save_png(fig, path)
 
 
 # --------------------------------------------------------------------------- the writer
+
+
+def check_out_dir(out_dir: str | os.PathLike, *, overwrite: bool = False) -> Path:
+    """Check, creating and changing nothing, that a run can write its results to ``out_dir``.
+
+    The folder must be a folder or not exist yet; if it exists it must be empty, unless
+    ``overwrite``; and it (or, if it does not exist yet, its nearest existing parent) must
+    accept a new file (tried with a temporary file, removed at once: this works as root
+    too, where permission bits do not stop writes). Raises
+    :class:`~fem_contact.errors.CaseError` with ``key="--out"``; returns the absolute path.
+    Used before meshing, so that a bad folder is reported (exit 2) before any work is done.
+    """
+    out = Path(out_dir).absolute()
+    if out.exists() or out.is_symlink():
+        if not out.is_dir():
+            raise CaseError(f"output folder {out} exists and is not a folder", key="--out")
+        try:
+            non_empty = any(out.iterdir())
+        except OSError as exc:
+            raise CaseError(
+                f"cannot read output folder {out}: {exc.strerror or exc}", key="--out"
+            ) from exc
+        if non_empty and not overwrite:
+            raise CaseError(
+                f"output folder {out} exists and is not empty (use --overwrite to reuse it)",
+                key="--out",
+            )
+        where = out
+    else:
+        where = out.parent
+        while not (where.exists() or where.is_symlink()) and where != where.parent:
+            where = where.parent
+        if not where.is_dir():
+            raise CaseError(
+                f"cannot create output folder {out}: {where} is not a folder", key="--out"
+            )
+    probe = _tmp_name(where / "write-probe")
+    try:
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+        probe.unlink()
+    except OSError as exc:
+        what = (
+            f"output folder {out} is not writable"
+            if where == out
+            else (f"cannot create output folder {out}: {where} is not writable")
+        )
+        raise CaseError(f"{what} ({exc.strerror or exc})", key="--out") from exc
+    return out
 
 
 class ResultWriter:
@@ -629,11 +728,15 @@ class ResultWriter:
     ``ResultWriter(out_dir, overwrite=False)`` creates ``out_dir`` (and its parents). An
     existing folder must be empty, unless ``overwrite=True``: then only the files a writer
     produces are removed (``summary.json``, ``history.csv``, ``newton.csv``, ``run.log``,
-    ``*.png``, ``*.pvd``, stale ``.*.tmp``, and ``*.vtu`` in ``vtk/``, ``vtk/`` itself if it
-    is then empty); other files are kept and logged. Folder problems raise
-    :class:`~fem_contact.errors.CaseError` with ``key="--out"``.
+    ``case.toml``, ``*.png``, ``*.pvd``, stale ``.*.tmp``, and ``*.vtu`` in ``vtk/``,
+    ``vtk/`` itself if it is then empty); other files are kept and logged. Folder problems
+    raise :class:`~fem_contact.errors.CaseError` with ``key="--out"``.
 
-    Use it as a context manager (or call :meth:`close`) to close the CSV files.
+    Every file is replaced atomically (write a temporary file, fsync, rename), the CSV tables
+    at every row: a kill at any moment leaves readable files. ``run.log`` (written by
+    :func:`fem_contact.interfaces.runner.run_case`, not here) is the one exception: a log,
+    appended a record at a time. Use the writer as a context manager or call :meth:`close`
+    (kept for symmetry: the CSV files are complete on disk after every row).
     """
 
     def __init__(self, out_dir: str | os.PathLike, *, overwrite: bool = False):
@@ -716,6 +819,13 @@ class ResultWriter:
         """Where the CLI should attach its log file handler (``run.log``)."""
         return self.out_dir / RUN_LOG
 
+    def write_text(self, name: str, text: str) -> Path:
+        """Write the text file ``out_dir/name`` (UTF-8) atomically; e.g. ``case.toml``."""
+        path = self.path(name)
+        data = text.encode("utf-8")
+        _atomic_write_bytes(path, lambda fh: fh.write(data))
+        return path
+
     # ---- JSON
     def write_summary(self, summary: Mapping[str, Any]) -> Path:
         """Write ``summary.json`` atomically: sorted keys, indent 2, numpy types, Paths,
@@ -737,6 +847,11 @@ class ResultWriter:
         """Append one Newton iteration to ``newton.csv`` (same rules as ``append_history``;
         expected columns: step, attempt, iteration, residual norm(s), line-search factor)."""
         self._newton.append(row)
+
+    def append_newton_rows(self, rows: Iterable[Mapping[str, Any]]) -> None:
+        """Append several rows to ``newton.csv`` in one atomic rewrite (e.g. the iterations
+        of one Newton attempt); all are checked before any is written."""
+        self._newton.extend(rows)
 
     @property
     def history_columns(self) -> tuple[str, ...] | None:
@@ -766,7 +881,7 @@ class ResultWriter:
         try:
             vtk_dir.mkdir(exist_ok=True)
         except OSError as exc:
-            raise OutputError(f"cannot create {vtk_dir}: {exc}", path=vtk_dir) from exc
+            raise OutputError(_write_failure(vtk_dir, exc), path=vtk_dir) from exc
         name = f"{series}_{step:06d}.vtu"
         vtu = vtk_dir / name
         mesh = grid.to_meshio()

@@ -85,7 +85,10 @@ def _read_meshio(path: Path):
             key=str(path),
         ) from None
     except Exception as exc:
-        msg = " ".join(str(exc).split()) or type(exc).__name__
+        msg = " ".join(str(exc).split())
+        if not msg:  # e.g. a bare AssertionError from the reader of the deduced format
+            msg = (f"not a valid {path.suffix or 'mesh'} file (the reader meshio picked for "
+                   f"{path.suffix or 'it'} failed: {type(exc).__name__})")
         raise MeshError(f"cannot read mesh file: {msg}", key=str(path)) from exc
     captured = out.getvalue().strip()
     if captured:

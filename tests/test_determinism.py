@@ -1,0 +1,68 @@
+"""Determinism (issue 6, item 4): the same case gives identical outputs, timings aside.
+
+Each case runs twice: once in this process (``run_case``) and once in a real process (the
+CLI, so a fresh interpreter, a fresh hash seed and a new mesh read from the cache). Every
+result file is compared byte for byte (``history.csv``, ``newton.csv``, ``case.toml``,
+``*.pvd``, every ``.vtu``, the PNG plots), ``summary.json`` as data apart from its timing
+keys. ``run.log`` carries timestamps and is left out.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from fem_contact.interfaces.config import load_case
+from fem_contact.interfaces.runner import run_case
+
+REPO = Path(__file__).resolve().parents[1]
+TIMING_KEYS = {"wall_time", "time_build", "time_output"}
+CASES = {
+    # bonded contact, the paper's law: plastic history fields in contacts.vtu
+    "uniform_block": ("uniform_block.toml", []),
+    # two meshed bodies, contact search, Hertz fit in summary.json
+    "hertz_coarse": ("hertz_disk_on_block.toml",
+                     ["bodies.disk.refine.0.h=1e-4", "bodies.block.refine.0.h=1e-4",
+                      "loading.steps=2"]),
+}
+
+
+def _files(folder: Path) -> list[str]:
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*")
+                  if p.is_file() and p.name != "run.log")
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_same_case_same_outputs(name, tmp_path):
+    file, overrides = CASES[name]
+    case_path = REPO / "cases" / file
+    a, b = tmp_path / "a", tmp_path / "b"
+    summary, code = run_case(load_case(case_path, overrides), a)
+    assert code == 0, summary["message"]
+    sets = [x for o in overrides for x in ("--set", o)]
+    p = subprocess.run([sys.executable, "-m", "fem_contact.interfaces.cli", "run",
+                        str(case_path), "--out", str(b), "--quiet", *sets],
+                       capture_output=True, text=True, cwd=tmp_path, timeout=600,
+                       env=dict(os.environ, PYTHONHASHSEED="12345"))
+    assert p.returncode == 0, p.stderr
+
+    files = _files(a)
+    assert files == _files(b)
+    assert {"history.csv", "newton.csv", "case.toml", "summary.json", "bodies.pvd",
+            "contacts.pvd", "curve.png", "newton.png"} <= set(files)
+    assert sum(f.endswith(".vtu") for f in files) >= 4
+    for f in files:
+        if f == "summary.json":
+            continue
+        assert (a / f).read_bytes() == (b / f).read_bytes(), f"{f} differs between two runs"
+    sa, sb = (json.loads((o / "summary.json").read_text()) for o in (a, b))
+    assert TIMING_KEYS <= set(sa)
+    for k in TIMING_KEYS:
+        sa.pop(k), sb.pop(k)
+    assert sa == sb
+    assert sa["status"] == "completed"
