@@ -17,6 +17,7 @@ import pytest
 from fem_contact.interfaces.config import load_case
 from fem_contact.interfaces.output import read_history
 from fem_contact.interfaces.runner import run_case
+from fem_contact.orchestration.build import build
 
 CASES = Path(__file__).resolve().parents[1] / "cases"
 SIGMA_C, SIGMA_T, C = 1.13e6, 1.17e6, 1.0e6
@@ -24,8 +25,8 @@ E_N, H_C = 3.6e9, -1.216e9
 SOFT = E_N * H_C / (E_N + H_C)  # softening slope in contact strain
 
 
-def _run(tmp_path_factory, name):
-    case = load_case(CASES / f"{name}.toml", ["output.vtk=false"])
+def _run(tmp_path_factory, name, sets=()):
+    case = load_case(CASES / f"{name}.toml", ["output.vtk=false", *sets])
     out = tmp_path_factory.mktemp(name) / "out"
     summary, code = run_case(case, out)
     assert code == 0, summary["message"]
@@ -72,8 +73,10 @@ def test_compression_peak_and_softening(compression):
     assert h["bond.yield_n"][-1] == h["bond.closed"][-1] > 10
 
 
-def test_compression_newton_is_quadratic_on_plastic_steps(compression):
-    _, h, nw = compression
+def test_compression_newton_is_quadratic_on_plastic_steps(tmp_path_factory):
+    """The consistent tangent on the softening branch: quadratic convergence. From u_n (no
+    predictor), so that the plastic steps take enough iterations to measure the order."""
+    _, h, nw = _run(tmp_path_factory, "tuff_micro_compression", ["solver.predictor=none"])
     plastic_steps = h["step"][h["bond.yield_n"] > 0]
     orders = []
     for st in plastic_steps:
@@ -124,7 +127,6 @@ def test_shear_under_constant_normal_force(shear):
 def test_bond_area_is_a_model_property_not_a_mesh_property():
     """DESIGN 1.5: the bond's extent is geometric (half-width lambda R): the bonded area is
     2 lambda R t at every mesh, including nodes above convex master vertices."""
-    from fem_contact.orchestration.build import build
 
     areas = []
     for h in (1e-5, 5e-6, 2.5e-6):
@@ -150,7 +152,25 @@ def test_shear_with_normal_force_dependent_shear_modulus(tmp_path):
     summary, code = run_case(case, tmp_path / "out")
     assert code == 0, summary["message"]
     assert summary["cutbacks"] == 0
-    assert summary["iterations_per_step"]["max"] <= 4
+    # few iterations per step, except the steps in which the bond breaks (all but a node
+    # or two of it at once)
+    h = read_history(tmp_path / "out" / "history.csv")
+    breaking = np.diff(np.concatenate([[0], h["bond.broken"]])) > 0
+    assert 1 <= breaking.sum() <= 3
+    assert h["iterations"][~breaking].max() <= 4
+    assert h["iterations"][breaking].max() <= 12
     ETA, SIG = 0.7, 0.1 / 2.0e-7
-    assert 0.8 * ETA * (C + SIG) < summary["specimen"]["peak_stress"] <= ETA * (C + SIG)
+    # at the peak the per-node limits eta (c + sigma_i) sum to eta (c A_b + F_n) in the bond
+    # frame (A_b the bonded area, F_n the normal force across the bond); the frame is the
+    # mean master normal over the bond, here tilted by a few mrad from the vertical
+    # (the bond's centre node is not on the axis), so F_n is not exactly the 0.1 N applied
+    iface = build(case).contacts["bond"][0]
+    a_b = float(iface.weights[iface.bonded].sum())
+    n_b = iface.bond_n[iface.bonded].mean(axis=0)
+    n_b /= np.linalg.norm(n_b)
+    i = int(np.argmax(h["specimen.stress"]))
+    F = np.array([h["top.fx"][i], h["top.fy"][i]])
+    f_n, f_t = abs(F @ n_b), abs(F @ np.array([-n_b[1], n_b[0]]))
+    assert f_t <= ETA * (C * a_b + f_n) * (1 + 1e-9)
+    assert 0.8 * ETA * (C + SIG) < summary["specimen"]["peak_stress"]
     assert summary["specimen"]["final_stress"] == pytest.approx(ETA * SIG, rel=0.02)

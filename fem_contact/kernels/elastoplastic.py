@@ -517,6 +517,11 @@ class ElastoPlastic(ContactLaw):
     bond broke). A point is an *intact bond* when ``bonded == 1 and broken == 0``.
     """
 
+    # softening (H < 0) makes a displacement-controlled Newton able to converge to the
+    # unstable, softened branch from a poor start: the stepper then uses its tangent
+    # predictor (orchestration/stepping.py)
+    can_soften = True
+
     E_n: float
     l_n: float = 1.0
     l_t: float = 1.0

@@ -73,6 +73,23 @@ def _nested_dissection(K):
     return np.asarray(perm, dtype=np.int64)
 
 
+PIVOT_RATIO_MIN = 1e-12
+
+
+def _check_pivots(lu):
+    """SuperLU factorises an exactly singular matrix without complaint once round-off has
+    touched it (a free rigid-body mode gives a pivot of eps |K|), and the solve returns a
+    huge, meaningless correction. A pivot below PIVOT_RATIO_MIN of the largest is taken as
+    singular: measured, a floating disk gives 1e-20, the stiffest legitimate contrast in
+    the hard cases (1e-8 stabilising springs against a 1e13 Pa/m penalty) 1e-12."""
+    d = np.abs(lu.U.diagonal())
+    if d.size and d.min() < PIVOT_RATIO_MIN * d.max():
+        raise SingularTangentError(
+            f"singular tangent (smallest pivot {d.min():.2e} of the largest {d.max():.2e}): "
+            "a rigid-body mode is free; a body without Dirichlet conditions needs closed "
+            "contacts or bonds, or solver.stabilisation > 0")
+
+
 class DirectSolver:
     """Sparse direct solves of the Newton systems, ordering kept between calls.
 
@@ -101,19 +118,35 @@ class DirectSolver:
                         self._perm = _nested_dissection(K)
                     p = self._perm
                     if p is None:
-                        x = spla.splu(K).solve(b)
+                        lu = spla.splu(K)
+                        x = lu.solve(b)
                     else:
                         lu = spla.splu(K[p][:, p].tocsc(), permc_spec="NATURAL",
                                        diag_pivot_thresh=0.01)
                         x = np.empty_like(b)
                         x[p] = lu.solve(b[p])
+                    _check_pivots(lu)
                 else:
-                    x = spla.splu(K).solve(b)
+                    lu = spla.splu(K)
+                    x = lu.solve(b)
+                    _check_pivots(lu)
             except (RuntimeError, spla.MatrixRankWarning) as exc:
                 raise SingularTangentError(f"singular tangent ({exc})") from exc
         if not np.all(np.isfinite(x)):
             raise SingularTangentError("singular tangent (non-finite solution)")
         return x
+
+
+def _cycling(sigs, hist, changes) -> str | None:
+    """Active-set cycling: the contact states alternate A B A B over the last four
+    iterations while the residual does not fall (a plain Newton would go on forever)."""
+    if len(sigs) < 4 or None in sigs[-4:]:
+        return None
+    a, b, c, d = sigs[-4:]
+    if a == c and b == d and a != b and hist[-1] > 0.5 * hist[-3]:
+        return (f"active-set cycling: the contact states alternate between two sets "
+                f"while |R| stays at {hist[-1]:.3e}")
+    return None
 
 
 def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
@@ -129,19 +162,25 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
     e0 = None
     e_last = None  # energy norm |du . R| of the last correction
     ref = max(ref_norm, float(np.linalg.norm(R)))
+    sigs: list = []
     for it in range(opts.max_iterations + 1):
         rn = float(np.linalg.norm(R))
+        sigs.append(info.get("signature"))
         if "force_scale" in info:
             ref = max(ref_norm, float(info["force_scale"]))
         if info.get("failed", False):
-            return NewtonResult(u, False, it, "local return mapping failed", rows, info)
+            rows.append({"iteration": it, "residual": rn, "ref": ref, "energy": e_last or 0.0,
+                         "alpha": 0.0, "changes": info.get("changes", 0)})
+            return NewtonResult(u, False, it, info.get("failed_reason",
+                                                       "local return mapping failed"),
+                                rows, info)
         if not np.isfinite(rn):
             return NewtonResult(u, False, it, "non-finite residual", rows, info)
-        res_ok = rn <= max(opts.rtol * ref, opts.atol)
+        res_ok = rn <= max(opts.rtol * ref, opts.atol, info.get("noise_floor", 0.0))
         # converged on the residual and on the energy norm of the last correction: no
         # further factorisation is needed to find out
         if (res_ok and e_last is not None and e_last <= opts.etol * e0) or rn == 0.0 or (
-                res_ok and rn <= opts.atol):
+                res_ok and rn <= max(opts.atol, info.get("noise_floor", 0.0))):
             rows.append({"iteration": it, "residual": rn, "ref": ref, "energy": e_last or 0.0,
                          "alpha": 0.0, "changes": info.get("changes", 0)})
             return NewtonResult(u, True, it, "converged", rows, info)
@@ -153,6 +192,11 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
             return NewtonResult(u, False, it, f"stagnated: no residual decrease in {w} "
                                 f"iterations (|R| = {rn:.3e}; contact states changing: "
                                 f"{info.get('changes', 0)})", rows, info)
+        cyc = _cycling(sigs, hist, info.get("changes", 0))
+        if cyc and not res_ok:
+            rows.append({"iteration": it, "residual": rn, "ref": ref, "energy": e_last or 0.0,
+                         "alpha": 0.0, "changes": info.get("changes", 0)})
+            return NewtonResult(u, False, it, cyc, rows, info)
         if it == opts.max_iterations:
             rows.append({"iteration": it, "residual": rn, "ref": ref, "energy": e_last or 0.0,
                          "alpha": 0.0, "changes": info.get("changes", 0)})
@@ -190,3 +234,140 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
     return NewtonResult(u, False, opts.max_iterations, "no convergence in "
                         f"{opts.max_iterations} iterations (|R| = {np.linalg.norm(R):.3e})",
                         rows, info)
+
+
+def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float = 0.0,
+                solver: DirectSolver | None = None) -> NewtonResult:
+    """Newton on the extended system R(u, t) = 0, g(u, t) = 0 (path following).
+
+    ``fun(u, t, tangent)`` returns ``(R, K, q, info)`` with ``q = dR/dt`` (n,) (None when
+    ``tangent=False``); ``constraint(u, t)`` returns ``(g, g_u, g_t)``: the path constraint
+    (arc length, or an indirectly controlled displacement) and its gradient. Each
+    iteration solves the bordered system
+
+        [K    q  ] [du]   [-R]
+        [g_u  g_t] [dt] = [-g]
+
+    by two solves with one factorisation (Batoz & Dhatt): ``K a = -R``, ``K b = -q``,
+    ``dt = -(g + g_u.a) / (g_u.b + g_t)``, ``du = a + b dt``. It stays regular at limit
+    points, where K alone is singular. A constraint object may instead offer candidate
+    values of ``dt`` (``constraint.roots(u, t, a, b)``): the spherical arc length solves
+    its quadratic exactly (Crisfield), so that every iterate lies on the sphere, and the
+    root with the smaller residual is taken. Convergence is judged on R exactly as in
+    :func:`newton` (the constraint only selects the point on the path; it is satisfied
+    to round-off after a few iterations). The line search backtracks on ``|R| + F |g|``
+    (``F``: the current force scale over the constraint's scale, so that both count).
+
+    Returns a :class:`NewtonResult` whose ``info["t"]`` is the converged load factor.
+    """
+    solver = solver or DirectSolver(opts.linear_solver)
+    u = np.array(u0, dtype=float)
+    t = float(t0)
+    R, K, q, info = fun(u, t, True)
+    g, g_u, g_t = constraint(u, t)
+    rows: list[dict] = []
+    e0 = None
+    e_last = None
+    ref = max(ref_norm, float(np.linalg.norm(R)))
+    sigs: list = []
+
+    def merit(R_, g_):
+        return float(np.linalg.norm(R_)) + scale * abs(g_)
+
+    for it in range(opts.max_iterations + 1):
+        rn = float(np.linalg.norm(R))
+        sigs.append(info.get("signature"))
+        if "force_scale" in info:
+            ref = max(ref_norm, float(info["force_scale"]))
+        gs = info.get("constraint_scale", 1.0)
+        scale = max(ref, opts.atol) / gs
+        row = {"iteration": it, "residual": rn, "ref": ref, "energy": e_last or 0.0,
+               "alpha": 0.0, "changes": info.get("changes", 0), "t": t, "constraint": g}
+        if info.get("failed", False):
+            rows.append(row)
+            return NewtonResult(u, False, it, info.get("failed_reason",
+                                                       "local return mapping failed"),
+                                rows, {**info, "t": t})
+        if not np.isfinite(rn) or not np.isfinite(t):
+            rows.append(row)
+            return NewtonResult(u, False, it, "non-finite residual", rows, {**info, "t": t})
+        res_ok = rn <= max(opts.rtol * ref, opts.atol, info.get("noise_floor", 0.0))
+        g_ok = abs(g) <= 1e-6 * gs
+        if res_ok and g_ok and ((e_last is not None and e_last <= opts.etol * e0)
+                                or rn <= max(opts.atol, info.get("noise_floor", 0.0))
+                                or rn == 0.0):
+            rows.append(row)
+            return NewtonResult(u, True, it, "converged", rows, {**info, "t": t})
+        hist = [r["residual"] + scale * abs(r["constraint"]) for r in rows] + [merit(R, g)]
+        w = opts.stall_window
+        if it >= opts.stall_after and len(hist) > w and min(hist[-w:]) > 0.5 * min(hist[:-w]):
+            rows.append(row)
+            return NewtonResult(u, False, it, f"stagnated: no residual decrease in {w} "
+                                f"iterations (|R| = {rn:.3e}; contact states changing: "
+                                f"{info.get('changes', 0)})", rows, {**info, "t": t})
+        cyc = _cycling(sigs, hist, info.get("changes", 0))
+        if cyc and not res_ok:
+            rows.append(row)
+            return NewtonResult(u, False, it, cyc, rows, {**info, "t": t})
+        if it == opts.max_iterations:
+            rows.append(row)
+            break
+        ab = solver.solve(K, -np.column_stack([R, q]))
+        a, b = ab[:, 0], ab[:, 1]
+        dt = None
+        pre = None  # (dt, R, K, q, info) evaluated while choosing a root
+        if hasattr(constraint, "roots"):  # e.g. the spherical constraint solved exactly
+            roots = constraint.roots(u, t, a, b)
+            if roots:
+                # both roots are on the sphere; the one nearer the path is the one whose
+                # residual is smaller (at a yield corner the root "most along the last
+                # direction" is the one that unloads, and Newton then cycles: measured)
+                best = None
+                for r_ in roots:
+                    ev = fun(u + a + b * r_, t + r_, True)
+                    rn_ = float(np.linalg.norm(ev[0]))
+                    if np.isfinite(rn_) and (best is None or rn_ < best[0]):
+                        best = (rn_, r_, ev)
+                if best is not None:
+                    dt, pre = best[1], best[2]
+        if dt is None:
+            den = float(g_u @ b) + g_t
+            if den == 0.0 or not np.isfinite(den):
+                raise SingularTangentError("singular bordered system: the path constraint "
+                                           "does not control the load factor here")
+            dt = -(g + float(g_u @ a)) / den
+        du = a + b * dt
+        energy = abs(float(du @ R))
+        if e0 is None:
+            e0 = max(energy, 1e-300)
+        e_last = energy
+        row["energy"] = energy
+        alpha = 1.0
+        m0 = merit(R, g)
+        u_new, t_new = u + du, t + dt
+        R_new, K_new, q_new, info_new = pre if pre is not None else fun(u_new, t_new, True)
+        g_new, gu_new, gt_new = constraint(u_new, t_new)
+        m_new = merit(R_new, g_new)
+        if opts.line_search and not (m_new <= (1.0 - opts.ls_beta) * m0) and m0 > 0:
+            best = (m_new, alpha, u_new, t_new, R_new, K_new, q_new, info_new,
+                    g_new, gu_new, gt_new)
+            for _ in range(opts.ls_max):
+                alpha *= 0.5
+                u_try, t_try = u + alpha * du, t + alpha * dt
+                R_try, K_try, q_try, info_try = fun(u_try, t_try, True)
+                g_try, gu_try, gt_try = constraint(u_try, t_try)
+                m_try = merit(R_try, g_try)
+                if np.isfinite(m_try) and m_try < best[0]:
+                    best = (m_try, alpha, u_try, t_try, R_try, K_try, q_try, info_try,
+                            g_try, gu_try, gt_try)
+                if m_try <= (1.0 - opts.ls_beta * alpha) * m0:
+                    break
+            (m_new, alpha, u_new, t_new, R_new, K_new, q_new, info_new,
+             g_new, gu_new, gt_new) = best
+        row["alpha"] = alpha
+        rows.append(row)
+        u, t, R, K, q, info = u_new, t_new, R_new, K_new, q_new, info_new
+        g, g_u, g_t = g_new, gu_new, gt_new
+    return NewtonResult(u, False, opts.max_iterations, "no convergence in "
+                        f"{opts.max_iterations} iterations (|R| = {np.linalg.norm(R):.3e})",
+                        rows, {**info, "t": t})

@@ -141,6 +141,8 @@ class ContactInterface:
         self.last: ContactEvaluation | None = None
         self._last_flags = np.zeros(S, dtype=np.uint8)  # per slave, previous evaluation
         self.changes = 0  # slave nodes whose state flags changed since the last evaluation
+        self.freeze_breakage = False  # see evaluate(); set by the stepper against cycling
+        self.broke_in_step = np.zeros(len(self.slaves), dtype=bool)
 
     # ------------------------------------------------------------------ bonds
     def _reference_projection(self):
@@ -294,6 +296,7 @@ class ContactInterface:
         seg_x = self._seg_coords(U)
         xs = self._current(U, self.slaves)
         seg, xi, g, found = self._closest(xs, seg_x)
+        self.broke_in_step = np.zeros(len(self.slaves), dtype=bool)
         new = (self.seg_c < 0) & found
         self.seg_c[new] = seg[new]
         self.xi_c[new] = xi[new]
@@ -428,6 +431,9 @@ class ContactInterface:
         if m == 0:
             ev = ContactEvaluation(np.zeros(0, np.int64), np.zeros(0), None, None, None,
                                    p_sl, p_sl, None, None)
+            flags = np.zeros(len(self.slaves), dtype=np.uint8)
+            self.changes = int(np.count_nonzero(flags != self._last_flags))
+            self._last_flags = flags
             self.last = ev
             return ev
         p_seg = seg[p_sl]
@@ -447,6 +453,10 @@ class ContactInterface:
             kin = self._bond_kinematics(kin, fixed_frame, p_sl, r, d)
         law = self.law
         old = {k: v[p_sl] for k, v in self.state.items()}
+        if self.freeze_breakage and "broken" in old and self.broke_in_step[p_sl].any():
+            # remedy for active-set cycling: a bond that broke in an earlier iteration of
+            # this attempt stays broken (breakage is irreversible within the step too)
+            old["broken"] = np.where(self.broke_in_step[p_sl], 1.0, old["broken"])
         eps_n = -(kin.g - self.g0[p_sl]) / law.l_n
         eps_t = old["eps_t"] + kin.s / law.l_t
         # intact bonds: kin.s is the total slip in the bond frame, not an increment
@@ -454,6 +464,8 @@ class ContactInterface:
         out = law.update(eps_n, eps_t, old, area=self.weights[p_sl])
         for k, v in out.state.items():
             trial[k][p_sl] = v
+        if self.freeze_breakage and "broken" in out.state:
+            self.broke_in_step[p_sl] |= np.asarray(out.state["broken"]) > 0
         flags = np.zeros(len(self.slaves), dtype=np.uint8)
         flags[p_sl] = out.flags
         self.changes = int(np.count_nonzero(flags != self._last_flags))

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from fem_contact.kernels.laws import ContactLaw
+from fem_contact.kernels.laws import FLAG_SLIP, FLAG_YIELD_N, ContactLaw
 from fem_contact.model.contact import ContactInterface
 
 log = logging.getLogger(__name__)
@@ -63,6 +63,40 @@ class Scene:
 
     def __post_init__(self):
         self._finalised = False
+        self.stabilisation = None  # (k (m,), dofs (m,), U at the start of the step)
+
+    def stabilise(self, names, factor: float):
+        """Hold bodies that only contacts hold (no Dirichlet condition) with weak springs.
+
+        The four extreme nodes of each named body (smallest and largest x and y) get
+        springs of stiffness ``factor * K_ii`` to where they were at the start of the step
+        (static stabilisation, like Abaqus' *Stabilize*, but on the body's rigid modes only,
+        not on its deformation): the tangent is regular while the contacts are open, and
+        the springs' force ``k (u - u_start)`` is reported (:meth:`stabilisation_force`) so
+        that its effect on the equilibrium is measured, not assumed. (Springs on every DOF
+        were measured to change the peak of a stiff-grain shear test by 4 %: the sum of
+        many small springs is not small.) ``begin_step`` moves the anchors.
+        """
+        if not names or factor <= 0:
+            self.stabilisation = None
+            return
+        idx = []
+        for n in names:
+            b = self.bodies[self.body_index(n)]
+            nodes = np.unique([np.argmin(b.X[:, 0]), np.argmax(b.X[:, 0]),
+                               np.argmin(b.X[:, 1]), np.argmax(b.X[:, 1])])
+            idx.append(self.body_offset[self.body_index(n)]
+                       + np.stack([2 * nodes, 2 * nodes + 1], axis=1).ravel())
+        idx = np.concatenate(idx)
+        k = factor * np.abs(self.K_bodies.diagonal()[idx])
+        self.stabilisation = (k, idx, np.zeros(self.n_dofs))
+
+    def stabilisation_force(self, U) -> float:
+        """Norm of the stabilising springs' forces at U (0 without stabilisation)."""
+        if self.stabilisation is None:
+            return 0.0
+        k, idx, U_n = self.stabilisation
+        return float(np.linalg.norm(k * (U[idx] - U_n[idx])))
 
     # ------------------------------------------------------------------ layout
     def finalise(self):
@@ -149,8 +183,14 @@ class Scene:
         R = self.K_bodies @ U
         rows, cols, vals = [], [], []
         failed = False
+        reasons = []
         for iface in self.interfaces:
             ev = iface.evaluate(U, tangent=tangent)
+            if ev.failed is not None and np.any(ev.failed):
+                bad = iface.slaves[ev.pair_slave[np.asarray(ev.failed, bool)]]
+                reasons.append(f"contact {iface.name!r} at node(s) "
+                               f"{', '.join(str(int(b)) for b in bad[:5])}"
+                               f"{' ...' if len(bad) > 5 else ''}")
             if len(ev.rows):
                 R += np.bincount(ev.rows, weights=ev.res, minlength=self.n_dofs)
                 if tangent:
@@ -166,12 +206,31 @@ class Scene:
                 K = self.K_bodies + Kc
             else:
                 K = self.K_bodies.copy()
+        if self.stabilisation is not None:
+            k, idx, U_n = self.stabilisation
+            R[idx] += k * (U[idx] - U_n[idx])
+            if tangent:
+                K = K + sp.csr_matrix((k, (idx, idx)), shape=K.shape)
         changes = sum(i.changes for i in self.interfaces)
-        return R, K, {"failed": failed, "changes": changes}
+        plastic = sum(int(np.count_nonzero(i._last_flags & (FLAG_YIELD_N | FLAG_SLIP)))
+                      for i in self.interfaces)
+        info = {"failed": failed, "changes": changes, "plastic": plastic,
+                "signature": hash(b"".join(i._last_flags.tobytes() for i in self.interfaces))}
+        if reasons:
+            info["failed_reason"] = "local return mapping failed at " + "; ".join(reasons)
+        return R, K, info
 
     def begin_step(self, U):
+        if self.stabilisation is not None:
+            self.stabilisation[2][:] = U
         for iface in self.interfaces:
             iface.begin_step(U)
+
+    def freeze_breakage(self, on: bool):
+        """While on, a bond that breaks in an iteration stays broken for the rest of the
+        attempt (the stepper's remedy for active-set cycling at bond breakage)."""
+        for iface in self.interfaces:
+            iface.freeze_breakage = on
 
     def commit(self):
         for iface in self.interfaces:

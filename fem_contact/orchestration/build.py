@@ -20,7 +20,7 @@ from fem_contact.model import meshing
 from fem_contact.model.bodies import ElasticBody
 from fem_contact.model.mesh_io import load_mesh, require_boundaries, translated
 from fem_contact.model.scene import Platen, Prescribed, Scene
-from fem_contact.orchestration.stepping import StepOptions
+from fem_contact.orchestration.stepping import PathOptions, StepOptions
 
 log = logging.getLogger(__name__)
 
@@ -180,11 +180,95 @@ def build(case) -> Built:
                           linear_solver={"umfpack": "umfpack", "superlu": "superlu"}.get(
                               sv.linear_solver, "auto"))
     bps = sorted({float(tt) for pairs in ld.amplitudes.values() for tt, _ in pairs})
+    path = None
+    if sv.path is not None:
+        ctrl = (_control_vector(case, scene, groups, contacts, sv.path.control)
+                if sv.path.control else None)
+        path = PathOptions(method=sv.path.method, control=ctrl, step=sv.path.step,
+                           max_steps=sv.path.max_steps)
     sopts = StepOptions(end_time=ld.end_time, dt0=ld.end_time / ld.steps, dt_min=ld.min_step,
                         dt_max=ld.max_step, growth=sv.growth,
                         easy_iterations=sv.easy_iterations, max_cutbacks=sv.max_cutbacks,
-                        breakpoints=tuple(b for b in bps if 0 < b < ld.end_time))
+                        breakpoints=tuple(b for b in bps if 0 < b < ld.end_time),
+                        path=path, predictor=sv.predictor, jump_tolerance=sv.jump_tolerance,
+                        jump_refinements=sv.jump_refinements)
+    # bodies that nothing holds at the start: no Dirichlet condition and no bond
+    bonded_bodies = set()
+    for cname, passes in contacts.items():
+        if any(p.bonded.any() for p in passes):
+            c = case.contacts[cname]
+            bonded_bodies |= {r.name for r in (c.slave_ref, c.master_ref) if r.kind == "body"}
+    floating = [n for n, b in case.bodies.items() if not b.dirichlet and n not in bonded_bodies]
+    if floating and sv.stabilisation > 0:
+        log.info("bodies without Dirichlet conditions (%s): stabilising springs %.1e K_ii",
+                 ", ".join(floating), sv.stabilisation)
+        scene.stabilise(floating, sv.stabilisation)
     return Built(scene, prescribed, nopts, sopts, groups, contacts, materials, loads)
+
+
+def _add_opening(c, passes, coef, key):
+    """Add ``coef`` times the mean normal opening of a contact's bonds to ``c``: the
+    area-weighted mean over bonded slave nodes of (u_s - u_m(xi_0)) . n_b, linear in U (the
+    bond frame is fixed), like a crack-mouth opening in fracture tests."""
+    if passes is None or not any(p.bonded.any() for p in passes):
+        raise CaseError("an opening control needs a bonded contact (<contact>.opening)",
+                        key=key)
+    # the bonds still intact at the start of the step, while there are any: the opening of
+    # already broken bonds can also grow by rigid rotation while the intact part unloads
+    # elastically, so it would not pick out the failure process (measured: the tension
+    # snap-back stalls at 15 of 21 broken nodes with it)
+    intact = [p.bonded & (p.state["broken"] == 0) if "broken" in p.state else p.bonded
+              for p in passes]
+    if not any(m.any() for m in intact):
+        intact = [p.bonded for p in passes]
+    wsum = sum(float(p.weights[m].sum()) for p, m in zip(passes, intact, strict=True))
+    for p, m in zip(passes, intact, strict=True):
+        ib = np.nonzero(m)[0]
+        if not len(ib):
+            continue
+        w = coef * p.weights[ib] / wsum
+        nb, xi0 = p.bond_n[ib], p.bond_xi0[ib]
+        seg = p.segments[p.seg_bond[ib]]
+        for nodes, f in ((p.slaves[ib], np.ones_like(xi0)), (seg[:, 0], -(1 - xi0)),
+                         (seg[:, 1], -xi0)):
+            for j in (0, 1):
+                np.add.at(c, p.dofs[nodes, j], w * f * nb[:, j])
+
+
+def _control_vector(case, scene, groups, contacts, control):
+    """``() -> (n_dofs,)`` coefficients of ``solver.path.control`` at the current state:
+    each column is the mean of a group's (Dirichlet boundary or platen) or of any body
+    boundary's x or y displacement, or ``<contact>.opening``, the mean opening of a bonded
+    contact's intact bonds. Checked once here (errors name the key)."""
+    _control_at(case, scene, groups, contacts, control)
+    return lambda: _control_at(case, scene, groups, contacts, control)
+
+
+def _control_at(case, scene, groups, contacts, control):
+    c = np.zeros(scene.n_dofs)
+    for col, coef in control.items():
+        key = f"solver.path.control.{col}"
+        name, comp = col.rsplit(".", 1)
+        j = 0 if comp == "ux" else 1
+        if comp == "opening":
+            _add_opening(c, contacts.get(name), float(coef), key)
+            continue
+        if name in groups:
+            dofs = groups[name][:, j]
+        else:
+            body, _, bnd = name.partition(".")
+            if body not in case.bodies or not bnd:
+                raise CaseError(f"{col!r} is neither a history group ({', '.join(groups)}) "
+                                "nor <body>.<boundary>.ux|uy", key=key)
+            b = scene.bodies[scene.body_index(body)]
+            try:
+                nodes = b.boundary_nodes(bnd)
+            except (KeyError, ValueError, CaseError) as exc:
+                raise CaseError(f"body {body!r} has no boundary {bnd!r}", key=key) from exc
+            dofs = scene.body_offset[scene.body_index(body)] + 2 * nodes + j
+        dofs = np.unique(dofs)
+        np.add.at(c, dofs, float(coef) / len(dofs))
+    return c
 
 
 def _contact_points(Xs, g, seeds, radius):

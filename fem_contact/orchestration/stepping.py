@@ -1,11 +1,31 @@
-"""Quasi-static load stepping: increments, cut-back, growth, commit after convergence.
+"""Quasi-static load stepping: increments, cut-back, growth, path following, commit.
 
-The pseudo-time runs from 0 to ``end_time``. Each step sets the prescribed DOFs to their
-values at the new time, solves for the free DOFs by Newton, and on convergence commits the
-contact history (never before). A failed step is retried from the last converged state
-with half the increment, up to ``max_cutbacks`` times in a row; an easy step (at most
-``easy_iterations`` Newton iterations) lets the next one grow by ``growth``. Steps never
-jump over a breakpoint of the amplitudes (load reversals are hit exactly).
+The pseudo-time (load factor) ``t`` runs from 0 to ``end_time``: the prescribed DOFs and
+the external forces are functions of it (amplitudes). Two ways of stepping:
+
+* **load / displacement control** (default): each step sets ``t`` and solves for the free
+  DOFs by Newton. A failed step is retried from the last converged state with half the
+  increment, up to ``max_cutbacks`` times in a row; an easy step (at most
+  ``easy_iterations`` Newton iterations) lets the next one grow by ``growth``. Steps never
+  jump over a breakpoint of the amplitudes (load reversals are hit exactly).
+* **path following** (``StepOptions.path``): ``t`` becomes an unknown and a constraint picks
+  the point on the equilibrium path: ``arc_length`` (the length of the step in the space of
+  all displacements, free and prescribed, equals ``dl``: Crisfield's spherical constraint,
+  consistently linearised) or ``indirect`` (a chosen combination of displacements, e.g. the
+  opening of a crack, grows by ``dl`` per step: indirect displacement control, for
+  localised failure). Either traces snap-back, where the prescribed displacement must
+  decrease. ``auto`` starts in displacement control and switches to arc length from the
+  last converged state when a step cannot be completed.
+
+Under displacement control a softening structure may jump to a distant equilibrium in one
+step (a snap-back, or a brittle drop of a contact law): the driving force falls by more
+than ``jump_tolerance`` of its peak. Such a step is refined ``jump_refinements`` times; a
+jump that persists is accepted and reported in ``RunResult.warnings`` (the curve after it
+is not a quasi-static path but a dynamic event), never silently.
+
+On convergence the contact history is committed (never before), and the observer's
+``on_step`` is called; it may return a string to stop the run (e.g. the specimen stress
+has fallen to a fraction of its peak).
 """
 
 from __future__ import annotations
@@ -17,9 +37,22 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fem_contact.errors import SingularTangentError
-from fem_contact.kernels.newton import DirectSolver, NewtonOptions, newton
+from fem_contact.kernels.newton import DirectSolver, NewtonOptions, newton, newton_path
 
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PathOptions:
+    """Path following. ``control``: (n_dofs,) coefficients of the controlled combination of
+    displacements (``indirect``), or a callable returning them at the start of each step;
+    ``step``: first step length (m), default from ``dt0``."""
+
+    method: str = "arc_length"  # "arc_length" | "indirect" | "auto"
+    control: object = None  # (n_dofs,) array or callable () -> array
+    step: float | None = None
+    max_steps: int = 1000
+    min_factor: float = 1e-4  # smallest step, as a fraction of the first
 
 
 @dataclass(frozen=True)
@@ -32,7 +65,20 @@ class StepOptions:
     easy_iterations: int = 4
     max_cutbacks: int = 10
     breakpoints: tuple[float, ...] = ()
-    predictor: bool = False  # secant extrapolation; measured slower on Hertz (27 vs 22 it.)
+    # first iterate of a step: "tangent" (the converged state's tangent response to the
+    # load increment: the contacts see the increment the bodies pass on, not all of it),
+    # "secant" (the last increment, scaled; measured slower on Hertz, 27 vs 22 it.), "none",
+    # or "auto": tangent where a contact law can soften, otherwise none, and tangent when a
+    # step has failed once. From u_n, a stiff softening contact on a soft body takes the
+    # whole increment, yields, and Newton can converge to the unstable softened branch
+    # (measured: a soft block jumps to 0.865 MPa at t = 0.633 where the stable answer is
+    # 0.977 MPa elastic; the jump check does not see a 9 % drop). The tangent predictor
+    # saves iterations but costs a factorisation: tuff compression 67 -> 39 iterations,
+    # 4.6 -> 5.2 s; Hertz 23 -> 23 iterations, 1.5 -> 2.2 s, hence not for hard laws.
+    predictor: str = "auto"
+    path: PathOptions | None = None
+    jump_tolerance: float = 0.25  # fraction of the peak driving force; 0 disables
+    jump_refinements: int = 3
 
 
 @dataclass
@@ -46,6 +92,57 @@ class RunResult:
     U: np.ndarray | None = None
     wall: float = 0.0
     step_iterations: list[int] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    path_from_step: int | None = None  # first step taken by path following
+    refinements: int = 0  # steps halved because the driving force jumped (not failures)
+    freeze_retries: int = 0  # steps retried with bond breakage frozen (cycling remedy)
+
+
+class _Sphere:
+    """Spherical arc-length constraint |U - U_n| = L over all DOFs (free and prescribed).
+
+    ``roots`` gives Crisfield's exact roots: with du = a + b dt the constraint is the
+    quadratic A dt^2 + B dt + C = 0 (Newton picks the root of smaller residual). Complex
+    roots (the correction left the sphere's reach) fall back to the linearised constraint.
+    """
+
+    def __init__(self, stepper, U_n, L, fstate):
+        self.s, self.U_n, self.L, self.fstate = stepper, U_n, L, fstate
+
+    def _parts(self, uf, tt):
+        st = self.s
+        dU_f = uf - self.U_n[st.free]
+        dUd = st.prescribed_values(tt) - self.U_n[st.fixed]
+        rate, _ = st._rates(tt, self.fstate["dir"])
+        return dU_f, dUd, rate
+
+    def __call__(self, uf, tt):
+        dU_f, dUd, rate = self._parts(uf, tt)
+        nrm = float(np.sqrt(dU_f @ dU_f + dUd @ dUd))
+        if nrm == 0.0:
+            return -self.L, np.zeros_like(dU_f), 0.0
+        return nrm - self.L, dU_f / nrm, float(dUd @ rate) / nrm
+
+    def roots(self, uf, tt, a, b):
+        dU_f, dUd, rate = self._parts(uf, tt)
+        w = dU_f + a
+        A = float(b @ b + rate @ rate)
+        B = 2.0 * float(w @ b + dUd @ rate)
+        C = float(w @ w + dUd @ dUd) - self.L ** 2
+        disc = B * B - 4 * A * C
+        if A <= 0 or disc < 0:
+            return None
+        sq = np.sqrt(disc)
+        return ((-B + sq) / (2 * A), (-B - sq) / (2 * A))
+
+
+@dataclass
+class _Converged:
+    """Stands for the Newton result of a step accepted after a failed refinement."""
+
+    iterations: int
+    converged: bool = True
+    rows: list = field(default_factory=list)
 
 
 class Stepper:
@@ -53,7 +150,8 @@ class Stepper:
 
     ``prescribed``: list of :class:`fem_contact.model.scene.Prescribed`;
     ``observer``: object with optional ``on_newton(step, attempt, t, row)`` and
-    ``on_step(step, t, U, R, result)`` methods (output, progress).
+    ``on_step(step, t, U, R, result)`` methods (output, progress); ``on_step`` may return
+    a message to stop the run there.
     """
 
     def __init__(self, scene, prescribed, newton_opts: NewtonOptions, step_opts: StepOptions,
@@ -71,7 +169,10 @@ class Stepper:
         self.fixed = np.nonzero(fixed)[0]
         self.free = np.nonzero(~fixed)[0]
         self.solver = DirectSolver(newton_opts.linear_solver)
+        self._kmax = None
+        self._softening = any(getattr(i.law, "can_soften", False) for i in scene.interfaces)
 
+    # ------------------------------------------------------------------ loading
     def prescribed_values(self, t: float) -> np.ndarray:
         Ud = np.zeros(self.scene.n_dofs)
         for p in self.prescribed:
@@ -87,6 +188,14 @@ class Stepper:
             np.add.at(F, p.dofs, p.ref * f)
         return F
 
+    def _rates(self, t: float, direction: float = 1.0):
+        """d(prescribed values)/dt and d(external forces)/dt at t, one-sided in the direction
+        of travel (the amplitudes are piecewise linear: exact within a piece)."""
+        h = 1e-6 * self.sopts.end_time * (1.0 if direction >= 0 else -1.0)
+        dUd = (self.prescribed_values(t + h) - self.prescribed_values(t)) / h
+        dF = (self.external_forces(t + h) - self.external_forces(t)) / h
+        return dUd, dF
+
     def _fun(self, Ud, F=None):
         scene, free, fixed = self.scene, self.free, self.fixed
         U = np.zeros(scene.n_dofs)
@@ -99,21 +208,148 @@ class Stepper:
             R, K, info = scene.residual(U, tangent=tangent)
             react = float(np.linalg.norm(R[fixed])) if len(fixed) else 0.0
             info["force_scale"] = max(react, f_scale)
+            info["noise_floor"] = self._noise_floor(U)
             Kff = K[free][:, free] if tangent else None
             return R[free] - Ff, Kff, info
 
         return fun
 
+    def _fun_path(self, constraint_scale):
+        """R(u_f, t) and q = dR/dt for path following."""
+        scene, free, fixed = self.scene, self.free, self.fixed
+        U = np.zeros(scene.n_dofs)
+        state = {"dir": 1.0}
+
+        def fun(uf, t, tangent=True):
+            U[fixed] = self.prescribed_values(t)
+            U[free] = uf
+            F = self.external_forces(t)
+            R, K, info = scene.residual(U, tangent=tangent)
+            react = float(np.linalg.norm(R[fixed])) if len(fixed) else 0.0
+            info["force_scale"] = max(react, float(np.linalg.norm(F[free])))
+            info["noise_floor"] = self._noise_floor(U)
+            info["constraint_scale"] = constraint_scale()
+            if not tangent:
+                return R[free] - F[free], None, None, info
+            dUd, dF = self._rates(t, state["dir"])
+            Kfree = K[free]
+            q = Kfree[:, fixed] @ dUd - dF[free]
+            return R[free] - F[free], Kfree[:, free], q, info
+
+        return fun, state
+
+    def _tangent_increment(self, U, t, t_new):
+        """Free-DOF increment of the linearised response at the converged state (U, t) to
+        the load increment t -> t_new: K_ff du = -(K_fd dUd - dF_f).
+
+        Starting Newton from u_n instead puts the whole prescribed increment into the
+        elements next to the prescribed DOFs: a stiff contact on a soft body then sees
+        several times its real strain increment, yields in the first iterate and Newton
+        wanders between branches (measured: a softening block under displacement control
+        stalls at 85 % of its strength that way; with this predictor it reaches the peak).
+        """
+        free, fixed = self.free, self.fixed
+        _, K, _ = self.scene.residual(U, tangent=True)
+        rhs = np.zeros(len(free))
+        if len(fixed):
+            dUd = self.prescribed_values(t_new) - U[fixed]
+            if np.any(dUd):
+                rhs += K[free][:, fixed] @ dUd
+        dF = self.external_forces(t_new) - self.external_forces(t)
+        rhs -= dF[free]
+        if not np.any(rhs):
+            return np.zeros(len(free))
+        return self.solver.solve(K[free][:, free], -rhs)
+
+    def _noise_floor(self, U) -> float:
+        """The residual that round-off alone leaves: a rigid motion u of a body of stiffness
+        K gives |K u| ~ eps |K| |u|, not 0. When the forces are tiny (a body pushed against
+        nothing but the stabilising springs) the relative tolerance falls below it; measured
+        on the floating disk: |R| stagnates at 1.7e-9 N with eps |K| |u| = 1.3e-10 N."""
+        if self._kmax is None:
+            self._kmax = float(np.abs(self.scene.K_bodies.diagonal()).max(initial=0.0))
+        return 100.0 * np.finfo(float).eps * self._kmax * float(np.abs(U).max(initial=0.0))
+
+    def _driving_force(self, R, direction):
+        """Reaction work-conjugate to the prescribed motion ``direction`` (a change of the
+        prescribed values), for jump detection."""
+        nrm = float(np.linalg.norm(direction))
+        if not len(self.fixed) or nrm == 0.0 or R is None:
+            return 0.0
+        return float(R[self.fixed] @ direction) / nrm
+
+    # ------------------------------------------------------------------ running
     def run(self, U0=None) -> RunResult:
         s = self.sopts
-        scene = self.scene
-        U = np.zeros(scene.n_dofs) if U0 is None else U0.copy()
-        t, dt = 0.0, s.dt0
-        step, total_it, cutbacks, consecutive = 0, 0, 0, 0
-        ref = 0.0
-        dU_last, dt_last = None, None  # last converged increment (secant predictor)
-        t0 = _time.perf_counter()
-        res = RunResult("completed", "completed")
+        U = np.zeros(self.scene.n_dofs) if U0 is None else U0.copy()
+        self._t_start = _time.perf_counter()
+        self._res = RunResult("completed", "completed")
+        self._ctr = {"step": 0, "it": 0, "cut": 0, "refine": 0, "freeze": 0, "ref": 0.0,
+                     "pmax": 0.0}
+        self._frozen = False
+        self._last_inc = None  # last converged increment of all DOFs
+        self._R_last = None
+        method = s.path.method if s.path is not None else None
+        if method in (None, "auto"):
+            U, t, done = self._run_control(U, 0.0, allow_switch=method == "auto")
+        else:
+            U, t, done = U, 0.0, False
+        if not done:
+            self._res.path_from_step = self._ctr["step"] + 1
+            auto = "indirect" if s.path.control is not None else "arc_length"
+            U, t = self._run_path(U, t, s.path.method if method != "auto" else auto)
+        res = self._res
+        c = self._ctr
+        res.steps, res.iterations, res.cutbacks = c["step"], c["it"], c["cut"]
+        res.refinements, res.freeze_retries = c["refine"], c["freeze"]
+        res.time, res.U, res.wall = t, U, _time.perf_counter() - self._t_start
+        return res
+
+    def _notify_newton(self, nr, step, attempt, t):
+        if self.observer is not None and nr is not None and hasattr(self.observer, "on_newton"):
+            for row in nr.rows:
+                self.observer.on_newton(step, attempt, row.get("t", t), row)
+
+    def _freeze_remedy(self, reason) -> bool:
+        """Active-set cycling: retry the same step once with bond breakage frozen (a bond
+        broken in one iteration stays broken). True when a retry is due."""
+        if self._frozen or not reason.startswith("active-set cycling"):
+            return False
+        self._frozen = True
+        self._ctr["freeze"] += 1
+        self.scene.freeze_breakage(True)
+        log.info("step %d: %s; retrying with bond breakage frozen", self._ctr["step"] + 1,
+                 reason)
+        return True
+
+    def _accept(self, U, t, R, nr):
+        """Commit a converged step, notify the observer; returns a stop message or None."""
+        self.scene.commit()
+        if self._frozen:
+            self._frozen = False
+            self.scene.freeze_breakage(False)
+        c = self._ctr
+        c["step"] += 1
+        if len(self.fixed):
+            c["ref"] = max(c["ref"], float(np.linalg.norm(R[self.fixed])))
+        self._res.step_iterations.append(nr.iterations)
+        stab = self.scene.stabilisation_force(U)
+        if stab > 0 and c["ref"] > 0 and stab > 1e-3 * c["ref"]:
+            log.info("step %d: stabilising springs carry %.2e of the reactions' norm",
+                     c["step"], stab / c["ref"])
+        if self.observer is not None and hasattr(self.observer, "on_step"):
+            return self.observer.on_step(c["step"], t, U, R, nr)
+        return None
+
+    def _run_control(self, U, t, allow_switch=False):
+        """Load/displacement control from (U, t). Returns (U, t, done); ``done`` is False
+        only when ``allow_switch`` and a step failed (continue with path following)."""
+        s, scene, c, res = self.sopts, self.scene, self._ctr, self._res
+        dt = s.dt0
+        consecutive, jumps = 0, 0
+        pending = None  # the first jumped solution: accepted if refining it fails
+        tangent_retry = False
+        dU_last, dt_last = None, None
         eps_t = 1e-12 * s.end_time
         while t < s.end_time - eps_t:
             t_new = min(t + dt, s.end_time)
@@ -126,51 +362,315 @@ class Stepper:
             scene.begin_step(U)
             Ud = self.prescribed_values(t_new)
             fun = self._fun(Ud, self.external_forces(t_new))
-            attempt = cutbacks
+            attempt = consecutive
             u_start = U[self.free]
-            if s.predictor and dU_last is not None and not nxt_was_break:
-                u_start = u_start + dU_last[self.free] * ((t_new - t) / dt_last)
             try:
-                nr = newton(fun, u_start, self.nopts, ref_norm=ref, solver=self.solver)
+                if s.predictor == "tangent" or (s.predictor == "auto"
+                                                and (tangent_retry or self._softening)):
+                    # the linearised response is the better start unless the contact set
+                    # changes on the way (e.g. an open contact about to close: the predicted
+                    # body runs through its obstacle, a penetration times a stiff penalty);
+                    # the start with the smaller residual is taken (measured both ways:
+                    # a softening block and a 1e19 Pa/m penalty sweep)
+                    u_pred = u_start + self._tangent_increment(U, t, t_new)
+                    r0 = float(np.linalg.norm(fun(u_start, tangent=False)[0]))
+                    r1 = float(np.linalg.norm(fun(u_pred, tangent=False)[0]))
+                    if np.isfinite(r1) and r1 < r0:
+                        u_start = u_pred
+                elif s.predictor == "secant" and dU_last is not None and not nxt_was_break:
+                    u_start = u_start + dU_last[self.free] * ((t_new - t) / dt_last)
+                nr = newton(fun, u_start, self.nopts, ref_norm=c["ref"], solver=self.solver)
             except SingularTangentError as exc:
                 nr = None
                 reason = str(exc)
             else:
                 reason = nr.reason
-            if self.observer is not None and nr is not None and hasattr(self.observer, "on_newton"):
-                for row in nr.rows:
-                    self.observer.on_newton(step + 1, attempt, t_new, row)
-            total_it += nr.iterations if nr is not None else 0
-            if nr is None or not nr.converged:
+            self._notify_newton(nr, c["step"] + 1, attempt, t_new)
+            c["it"] += nr.iterations if nr is not None else 0
+            U_try = None
+            if nr is not None and nr.converged:
+                U_try = U.copy()
+                U_try[self.fixed] = Ud
+                U_try[self.free] = nr.u
+                R, _, _ = scene.residual(U_try, tangent=False)
+                # a jump: the driving force falls by more than jump_tolerance of its peak
+                # both measured along this step's prescribed motion
+                direc = Ud - U[self.fixed]
+                P_old = self._driving_force(self._R_last, direc)
+                P_new = self._driving_force(R, direc)
+                drop = abs(P_old) - abs(P_new)
+                if (s.jump_tolerance > 0 and c["pmax"] > 0
+                        and drop > s.jump_tolerance * c["pmax"]):
+                    if jumps < s.jump_refinements and dt * 0.5 >= s.dt_min:
+                        if pending is None:
+                            pending = (t_new, U_try, dt, P_old, P_new)
+                        jumps += 1
+                        c["refine"] += 1
+                        log.info("step %d at t=%.6g: driving force drops by %.0f%% of its "
+                                 "peak in one step; refining", c["step"] + 1, t_new,
+                                 100 * drop / c["pmax"])
+                        dt *= 0.5
+                        continue
+                    msg = (f"t={t_new:.6g}: the driving force fell from {P_old:.4g} to "
+                           f"{P_new:.4g} in one step of {t_new - t:.3g} (refined {jumps} "
+                           "times): an unstable jump (snap-back or brittle failure); the "
+                           "curve across it is not a quasi-static path")
+                    if allow_switch:
+                        log.warning("%s; switching to arc-length path following", msg)
+                        scene.begin_step(U)  # discard the trial history of the jump
+                        return U, t, False
+                    log.warning(msg)
+                    res.warnings.append(msg)
+                jumps, pending = 0, None
+            if U_try is None and pending is not None:
+                # refining a jump does not converge (e.g. a brittle bond unzipping node by
+                # node, each a local snap-back): the jump is the answer; take the first one
+                t_j, U_try, dt, P_old, P_new = pending
+                msg = (f"t={t_j:.6g}: the driving force fell from {P_old:.4g} to {P_new:.4g} "
+                       f"in one step of {t_j - t:.3g}; smaller steps do not converge ({reason})"
+                       ": an unstable jump (snap-back or brittle failure); the curve across "
+                       "it is not a quasi-static path")
+                if allow_switch:
+                    log.warning("%s; switching to arc-length path following", msg)
+                    scene.begin_step(U)
+                    return U, t, False
+                log.warning(msg)
+                res.warnings.append(msg)
+                t_new = t_j
+                scene.begin_step(U)
+                R, _, _ = scene.residual(U_try, tangent=False)  # its trial history again
+                nr = _Converged(nr.iterations if nr is not None else 0)
+                jumps, pending, consecutive = 0, None, 0
+            if U_try is None and self._freeze_remedy(reason):
+                continue
+            if U_try is None:
                 consecutive += 1
-                cutbacks += 1
-                log.info("step %d at t=%.6g failed (%s); cutting back", step + 1, t_new, reason)
-                if consecutive > s.max_cutbacks or dt * 0.5 < s.dt_min:
-                    res.status = "failed"
+                c["cut"] += 1
+                retry = s.predictor == "auto" and not tangent_retry
+                log.info("step %d at t=%.6g failed (%s); %s", c["step"] + 1, t_new, reason,
+                         "retrying from the tangent predictor" if retry else "cutting back")
+                if consecutive > s.max_cutbacks or (not retry and dt * 0.5 < s.dt_min):
                     why = (f"after {consecutive - 1} cut-backs in a row"
                            if consecutive > s.max_cutbacks
                            else f"the step would fall below loading.min_step ({s.dt_min:.3g})")
+                    if allow_switch:
+                        log.warning("no convergence at t=%.6g (%s): switching to arc-length "
+                                    "path following", t_new, why)
+                        return U, t, False
+                    res.status = "failed"
                     res.message = (f"no convergence at t={t_new:.6g} (dt={dt:.3g}, {why}; "
-                                   f"{cutbacks} cut-backs in all): {reason}")
-                    break
+                                   f"{c['cut']} cut-backs in all): {reason}")
+                    return U, t, True
+                if retry:  # the same step again, from the tangent predictor
+                    tangent_retry = True
+                    continue
                 dt *= 0.5
                 continue
-            # converged: final evaluation at the converged point, then commit
-            U_prev = U.copy()
-            U[self.fixed] = Ud
-            U[self.free] = nr.u
-            dU_last, dt_last = U - U_prev, t_new - t
-            R, _, _ = scene.residual(U, tangent=False)
-            scene.commit()
-            step += 1
+            dU_last, dt_last = U_try - U, t_new - t
+            self._last_inc = dU_last
+            tangent_retry = False
+            U = U_try
             consecutive = 0
             t = t_new
-            ref = max(ref, float(np.linalg.norm(R[self.fixed])) if len(self.fixed) else 0.0)
-            res.step_iterations.append(nr.iterations)
-            if self.observer is not None and hasattr(self.observer, "on_step"):
-                self.observer.on_step(step, t, U, R, nr)
+            self._R_last = R
+            c["pmax"] = max(c["pmax"], abs(self._driving_force(R, dU_last[self.fixed])))
+            stop = self._accept(U, t, R, nr)
+            if stop:
+                res.message = f"stopped at t={t:.6g}: {stop}"
+                return U, t, True
             if nr.iterations <= s.easy_iterations:
                 dt = min(dt * s.growth, s.dt_max)
-        res.steps, res.iterations, res.cutbacks = step, total_it, cutbacks
-        res.time, res.U, res.wall = t, U, _time.perf_counter() - t0
-        return res
+        return U, t, True
+
+    def _run_path(self, U, t, method):
+        """Path following from the converged state (U, t)."""
+        s, scene, c, res = self.sopts, self.scene, self._ctr, self._res
+        po = s.path or PathOptions()
+        free, fixed = self.free, self.fixed
+        if method == "indirect" and po.control is None:
+            raise ValueError("indirect path control needs a control vector")
+        dl = [None]  # current step length (m), set from the first tangent
+        fun, fstate = self._fun_path(lambda: dl[0] if dl[0] else 1.0)
+        dl0 = po.step
+        consecutive = 0
+        n_path = 0
+        csign = None
+        flipped, flip_sign = False, 1.0
+        start_step = c["step"]
+        while t < s.end_time * (1 - 1e-12):
+            if n_path >= po.max_steps:
+                res.status = "failed"
+                res.message = (f"reached solver.path.max_steps = {po.max_steps} at "
+                               f"t={t:.6g} before the end of the loading")
+                break
+            scene.begin_step(U)
+            if method == "indirect":
+                cvec = np.asarray(po.control() if callable(po.control) else po.control,
+                                  dtype=float)
+            uf_n = U[free].copy()
+            # tangent predictor: K v = -q (du_f/dt), V = [v; dUd/dt]
+            fstate["dir"] = 1.0
+            try:
+                _, K0, q0, _ = fun(uf_n, t, True)
+                v = self.solver.solve(K0, -q0)
+            except SingularTangentError as exc:
+                res.status = "failed"
+                res.message = f"path following at t={t:.6g}: {exc}"
+                break
+            dUd, _ = self._rates(t, 1.0)
+            V = np.zeros(scene.n_dofs)
+            V[free], V[fixed] = v, dUd
+            if method == "indirect":
+                cv = float(cvec @ V)
+                if dl[0] is None:
+                    dl[0] = dl0 if dl0 else abs(cv) * s.dt0
+                    if dl[0] == 0.0:
+                        raise SingularTangentError(
+                            "solver.path.control does not respond to the loading at the "
+                            "start; give solver.path.step")
+                if csign is None:
+                    # the control is oriented by the way it first moved: it keeps growing
+                    # in that direction, whatever the load factor does
+                    ref_move = (float(cvec @ self._last_inc) if self._last_inc is not None
+                                else cv)
+                    csign = 1.0 if ref_move >= 0 else -1.0
+                dt_pred = csign * dl[0] / (cv if abs(cv) > 1e-300 else 1e-300)
+            else:
+                nV = float(np.linalg.norm(V))
+                if dl[0] is None:
+                    dl[0] = dl0 if dl0 else (
+                        float(np.linalg.norm(self._last_inc)) if self._last_inc is not None
+                        else nV * s.dt0)
+                sign = 1.0
+                if self._last_inc is not None and float(V @ self._last_inc) < 0:
+                    sign = -1.0
+                dt_pred = flip_sign * sign * dl[0] / max(nV, 1e-300)
+            if dl0 is None:
+                dl0 = dl[0]
+            step_len = dl[0]
+            if abs(dt_pred) > s.dt_max:  # the load factor moves at most loading.max_step
+                step_len *= s.dt_max / abs(dt_pred)
+                dt_pred = np.copysign(s.dt_max, dt_pred)
+                dl[0] = step_len  # cut-backs and growth act on the step actually taken
+            if t + dt_pred >= s.end_time * (1 - 1e-12):
+                # the last step ends exactly at end_time, under plain load control (beyond
+                # end_time the amplitudes are constant: the path constraint would not
+                # control the load factor there)
+                done = self._final_control_step(U, t)
+                if done is not None:
+                    U, t = done
+                    break
+                dl[0] *= 0.5
+                consecutive += 1
+                c["cut"] += 1
+                if consecutive > s.max_cutbacks:
+                    res.status = "failed"
+                    res.message = (f"path following: the last step to end_time from t={t:.6g} "
+                                   "does not converge")
+                    break
+                continue
+            fstate["dir"] = 1.0 if dt_pred >= 0 else -1.0
+            U_n = U.copy()
+
+            if method == "indirect":
+                def constraint(uf, tt, _U_n=U_n, _L=csign * step_len, cvec=cvec):
+                    dU_f = uf - _U_n[free]
+                    dUd_ = self.prescribed_values(tt) - _U_n[fixed]
+                    g = float(cvec[free] @ dU_f + cvec[fixed] @ dUd_) - _L
+                    rate, _ = self._rates(tt, fstate["dir"])
+                    return g, cvec[free], float(cvec[fixed] @ rate)
+            else:
+                constraint = _Sphere(self, U_n, step_len, fstate)
+
+            try:
+                nr = newton_path(fun, constraint, uf_n + v * dt_pred, t + dt_pred, self.nopts,
+                                 ref_norm=c["ref"], solver=self.solver)
+            except SingularTangentError as exc:
+                nr = None
+                reason = str(exc)
+            else:
+                reason = nr.reason
+            t_new = nr.info.get("t", t) if nr is not None else t
+            self._notify_newton(nr, c["step"] + 1, consecutive, t_new)
+            c["it"] += nr.iterations if nr is not None else 0
+            if (nr is None or not nr.converged) and self._freeze_remedy(reason):
+                continue
+            if nr is None or not nr.converged:
+                consecutive += 1
+                c["cut"] += 1
+                log.info("path step %d (dl=%.3g) failed (%s); cutting back", c["step"] + 1,
+                         dl[0], reason)
+                if consecutive > s.max_cutbacks or dl[0] * 0.5 < po.min_factor * dl0:
+                    res.status = "failed"
+                    res.message = (f"path following: no convergence from t={t:.6g} "
+                                   f"(step length {dl[0]:.3g} m, {consecutive - 1} cut-backs "
+                                   f"in a row): {reason}")
+                    break
+                dl[0] *= 0.5
+                continue
+            if (method == "arc_length" and t_new < t and self._last_inc is not None
+                    and nr.info.get("plastic", 1) == 0):
+                # the spherical constraint has a second root on the elastic unloading branch;
+                # with t falling and no contact point yielding or slipping, the step has
+                # turned back onto it instead of following the softening (snap-back) branch
+                if not flipped:
+                    flipped = True
+                    flip_sign = -1.0
+                    c["cut"] += 1
+                    log.info("path step %d turned back onto elastic unloading; retrying "
+                             "the other way", c["step"] + 1)
+                    continue
+                res.status = "failed"
+                res.message = (f"arc length turned back onto elastic unloading at t={t:.6g} "
+                               "(both directions); for localised softening use "
+                               "solver.path.method = \"indirect\" with a control such as "
+                               "<contact>.opening")
+                break
+            flipped, flip_sign = False, 1.0
+            U_new = U.copy()
+            U_new[fixed] = self.prescribed_values(t_new)
+            U_new[free] = nr.u
+            R, _, _ = scene.residual(U_new, tangent=False)
+            self._last_inc = U_new - U
+            U, t = U_new, t_new
+            consecutive = 0
+            n_path += 1
+            stop = self._accept(U, t, R, nr)
+            if stop:
+                res.message = f"stopped at t={t:.6g}: {stop}"
+                break
+            if nr.iterations <= s.easy_iterations:
+                # bounded by loading.max_step in the load factor (above), and here by a
+                # generous multiple of the first step
+                dl[0] = min(dl[0] * s.growth, 1e3 * dl0)
+            if t < -s.end_time:
+                res.status = "failed"
+                res.message = f"path following ran back past t = {-s.end_time:g}"
+                break
+        log.info("path following: %d steps from step %d", n_path, start_step + 1)
+        return U, t
+
+    def _final_control_step(self, U, t):
+        """One load-controlled step from (U, t) to end_time; (U, t) or None if it fails."""
+        s, c = self.sopts, self._ctr
+        t_new = s.end_time
+        Ud = self.prescribed_values(t_new)
+        fun = self._fun(Ud, self.external_forces(t_new))
+        try:
+            nr = newton(fun, U[self.free], self.nopts, ref_norm=c["ref"], solver=self.solver)
+        except SingularTangentError:
+            return None
+        self._notify_newton(nr, c["step"] + 1, 0, t_new)
+        c["it"] += nr.iterations
+        if not nr.converged:
+            self.scene.begin_step(U)
+            return None
+        U_new = U.copy()
+        U_new[self.fixed] = Ud
+        U_new[self.free] = nr.u
+        R, _, _ = self.scene.residual(U_new, tangent=False)
+        self._last_inc = U_new - U
+        stop = self._accept(U_new, t_new, R, nr)
+        if stop:
+            self._res.message = f"stopped at t={t_new:.6g}: {stop}"
+        return U_new, t_new

@@ -1,0 +1,189 @@
+"""Path following through snap-back, and the hard cases that need the stepper's remedies.
+
+* A block bonded to a rigid platen by the paper's softening law, soft enough that the
+  specimen snaps back (the block gives back more than the contact opens): arc length and
+  indirect (opening) control trace the exact series-spring path, the 1D law in the
+  contact strain, to round-off, down to where the load factor has fallen by more than half;
+  plain displacement control stops at the peak with a reason.
+* ``cases/hard/snapback_tension.toml``: two bonded soft disks, the bond unzips node by node.
+* ``cases/hard/floating_disk.toml``: a disk held only by initially open contacts.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fem_contact.interfaces.config import case_from_dict, load_case
+from fem_contact.interfaces.output import read_history
+from fem_contact.interfaces.runner import run_case
+from fem_contact.kernels.elastoplastic import law_from_config, uniaxial_path_normal
+from fem_contact.kernels.newton import NewtonOptions, newton
+
+REPO = Path(__file__).resolve().parents[1]
+BLOCK = REPO / "cases" / "uniform_block.toml"
+SNAP = REPO / "cases" / "hard" / "snapback_tension.toml"
+FLOAT = REPO / "cases" / "hard" / "floating_disk.toml"
+# E = 3 GPa: block stiffness E w t / H = 3e6 N/m < the softening slope of the bond,
+# E_n |H'| / (E_n + H') * A / l_n = 9.2e6 N/m: snap-back
+SOFT = ["materials.grain.E=3e9", "loading.amplitudes.programme=[[0.0,0.0],[1.0,-60.0]]",
+        "output.vtk=false"]
+SIGMA_Y = 1.13e6
+
+
+def _run(tmp_path, path, sets, name="out"):
+    case = load_case(path, sets)
+    summary, code = run_case(case, tmp_path / name)
+    return case, summary, code, read_history(tmp_path / name / "history.csv")
+
+
+def _law_deviation(case, h):
+    """Largest |sigma - law(eps_contact)| over the peak: the block is uniform (nu = 0), so
+    the contact strain is the specimen strain less the block's own shortening."""
+    b = case.bodies["block"]
+    E = case.materials[b.material].E
+    law = case.laws["tuff"]
+    sig = np.asarray(h["specimen.stress"])
+    eps = np.asarray(h["specimen.strain"]) - sig * b.height / (E * law.l_n)
+    ref = uniaxial_path_normal(law_from_config(law), np.concatenate([[0.0], eps]),
+                               bonded=True).sigma_n[1:]
+    return float(np.abs(sig - ref).max() / SIGMA_Y)
+
+
+@pytest.mark.parametrize("path", [
+    'solver.path={method="arc_length"}',
+    'solver.path={method="indirect",control={"glue.opening"=1.0}}',
+])
+def test_snap_back_of_a_softening_block_is_traced_exactly(tmp_path, path):
+    case, summary, code, h = _run(tmp_path, BLOCK, [*SOFT, path])
+    assert code == 0, summary["message"]
+    assert summary["path_following_from_step"] == 1
+    assert _law_deviation(case, h) < 1e-8
+    t, s = np.asarray(h["time"]), np.asarray(h["specimen.stress"])
+    i = int(np.argmax(s))
+    assert s[i] == pytest.approx(SIGMA_Y, rel=0.03)  # peak sampled by the steps
+    # snap-back: the prescribed displacement falls to less than half of its peak value
+    # while the contact softens to zero stress, then grows again (free separation)
+    assert t[i:].min() < 0.5 * t[i]
+    assert np.all(np.diff(t[i:int(np.argmin(t[i:])) + i]) <= 1e-12)
+    assert abs(s[-1]) < 1e-6 * SIGMA_Y and t[-1] == pytest.approx(1.0)
+
+
+def test_displacement_control_stops_at_the_snap_back_with_a_reason(tmp_path):
+    d = _drop_path(BLOCK)
+    case = case_from_dict(d, base_dir=BLOCK.parent, overrides=SOFT)
+    summary, code = run_case(case, tmp_path / "out")
+    h = read_history(tmp_path / "out" / "history.csv")
+    assert code == 1 and summary["status"] == "failed"
+    assert "no convergence" in summary["message"]
+    # every converged step is kept, and the last is at the peak
+    assert len(h["time"]) == summary["steps"] > 10
+    assert h["specimen.stress"][-1] == pytest.approx(SIGMA_Y, rel=1e-3)
+
+
+def _drop_path(path):
+    import tomllib
+
+    d = tomllib.loads(path.read_text())
+    d.get("solver", {}).pop("path", None)
+    return d
+
+
+@pytest.fixture(scope="module")
+def snap_indirect(tmp_path_factory):
+    return _run(tmp_path_factory.mktemp("snap"), SNAP, [])
+
+
+def test_two_disk_snap_back_unzips_the_bond(snap_indirect):
+    case, summary, code, h = snap_indirect
+    assert code == 0, summary["message"]
+    t, s = np.asarray(h["time"]), np.asarray(h["specimen.stress"])
+    i = int(np.argmax(s))
+    assert 0.6e6 < s[i] < 1.17e6  # the bond's edges yield before its centre
+    assert t[i:].min() < 0.35 * t[i]  # strong snap-back
+    bonded = summary["contact_slave_nodes"]["bond"]
+    assert h["bond.broken"][-1] > 0 and h["bond.broken"][-1] == h["bond.broken"].max()
+    assert bonded >= h["bond.broken"][-1] >= 15
+    assert abs(s[-1]) < 1e-9 * s[i] and t[-1] == pytest.approx(1.0)
+    # the crack runs: the number of broken nodes never decreases
+    assert np.all(np.diff(h["bond.broken"]) >= 0)
+
+
+def test_two_disk_snap_back_by_arc_length_agrees(tmp_path, snap_indirect):
+    _, _, _, h_ref = snap_indirect
+    case, summary, code, h = _run(tmp_path, SNAP, ['solver.path={method="arc_length"}'])
+    assert code == 0, summary["message"]
+    t, s = np.asarray(h["time"]), np.asarray(h["specimen.stress"])
+    tr, sr = np.asarray(h_ref["time"]), np.asarray(h_ref["specimen.stress"])
+    assert s.max() == pytest.approx(sr.max(), rel=0.01)
+    i, ir = int(np.argmax(s)), int(np.argmax(sr))
+    assert t[i:].min() == pytest.approx(tr[ir:].min(), rel=0.05)
+    assert h["bond.broken"][-1] == h_ref["bond.broken"][-1]
+
+
+def test_two_disk_snap_back_under_displacement_control_stops(tmp_path):
+    case = case_from_dict(_drop_path(SNAP), base_dir=SNAP.parent)
+    summary, code = run_case(case, tmp_path / "out")
+    assert code == 1, summary["message"]
+    h = read_history(tmp_path / "out" / "history.csv")
+    assert len(h["time"]) == summary["steps"] > 5
+
+
+@pytest.fixture(scope="module")
+def floating(tmp_path_factory):
+    return _run(tmp_path_factory.mktemp("float"), FLOAT, [])
+
+
+def test_floating_disk_is_held_by_measured_stabilisation(floating):
+    case, summary, code, h = floating
+    assert code == 0, summary["message"]
+    f_top, f_bot = np.asarray(h["upper.fy"]), np.asarray(h["lower.fy"])
+    stab = np.asarray(h["stabilisation.force"])
+    final = abs(f_top[-1])
+    assert final > 1e3
+    # while the disk floats (both gaps open, then pushed by the top platen alone) the
+    # platen force is only the springs' reaction
+    floating_steps = np.asarray(h["bottom.closed"]) == 0
+    assert floating_steps.sum() >= 5
+    assert np.abs(f_top[floating_steps]).max() < 1e-6 * final
+    # equilibrium of the disk: the platens' reactions balance up to the springs' force
+    assert abs(f_top[-1] + f_bot[-1]) < 1e-6 * final
+    assert stab[-1] < 1e-6 * final
+
+
+def test_floating_disk_without_stabilisation_names_the_singular_tangent(tmp_path):
+    case, summary, code, h = _run(tmp_path, FLOAT, ["solver.stabilisation=0"])
+    assert code == 1
+    assert "singular tangent" in summary["message"]
+    assert "rigid-body mode" in summary["message"]
+
+
+def test_tuff_tension_reports_the_brittle_jump(tmp_path):
+    """The paper's micro tension is brittle (c < sigma_t): displacement control completes
+    but says that the drop is an unstable jump, not a quasi-static path."""
+    case, summary, code, h = _run(tmp_path, REPO / "cases" / "tuff_micro_tension.toml",
+                                  ["output.vtk=false"])
+    assert code == 0, summary["message"]
+    assert any("unstable jump" in w for w in summary["warnings"])
+    assert summary["jump_refinements"] >= 1
+
+
+def test_newton_detects_active_set_cycling():
+    """A residual whose 'contact state' flips each iteration with no progress: Newton gives
+    up with the cycling reason instead of iterating to the limit."""
+    import scipy.sparse as sp
+
+    state = {"k": 0}
+
+    def fun(u, tangent=True):
+        state["k"] += 1
+        side = state["k"] % 2
+        # two linear branches whose solutions are each on the other's side
+        K = sp.csr_matrix([[1.0]])
+        R = np.array([u[0] - (1.0 if side else -1.0)])
+        return R, K, {"signature": side, "force_scale": 1.0}
+
+    res = newton(fun, np.array([0.0]), NewtonOptions(line_search=False, max_iterations=25))
+    assert not res.converged
+    assert res.reason.startswith("active-set cycling")
+    assert res.iterations < 10
