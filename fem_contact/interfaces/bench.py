@@ -12,6 +12,14 @@ mesh and step refinement: DOFs, time, and the deviation of the peak and of the w
 curve (max over the finest run's strains) from the finest run.
 
 ``nts`` times the batched NTS kinematics + element vectors per pair (the contact kernel).
+
+``hard`` runs every ``cases/hard/*.toml`` and its variants (the penalty sweep's decades,
+both stiffness limits, ...: :mod:`fem_contact.interfaces.hard`) once each, into a temporary
+directory, and prints one row per run: DOFs, steps, Newton iterations per step (mean/max),
+cut-backs, path following (``solver.path``; "no" without one), wall time of ``run_case``
+(VTK as the case asks; meshing included where a mesh is not cached yet), and the outcome:
+the summary status and the case's check (PASS/FAIL with its numbers); a last row judges
+the penalty sweep as a whole. ``--quick`` leaves out the extreme-penalty variant.
 """
 
 from __future__ import annotations
@@ -160,6 +168,10 @@ def _table(rows):
 def main(args) -> int:
     if args.name == "hertz":
         text = _table(bench_hertz(repeat=args.repeat, quick=args.quick))
+    elif args.name == "hard":
+        from fem_contact.interfaces.hard import bench_hard
+
+        text = _table(bench_hard(quick=args.quick))
     elif args.name == "tuff":
         rows, study = bench_tuff(repeat=args.repeat, quick=args.quick)
         text = _table(rows) + "\n\n" + _table(study)
