@@ -226,13 +226,10 @@ def test_many_bonds_break_in_one_step(run):
     _assert_bonds_break_together(run(_variant("bond_break_many", 0)))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "the paper's c = 1 MPa < sigma_t: at sigma_n <= -c the shear limit eta (c + sigma_n) is "
-    "<= 0 and a bond breaks iff |eps_t| exceeds round-off (~1e-15); under this pure pull "
-    "tau is round-off, so which nodes break is decided by round-off. Fails: 'no convergence "
-    "at t=0.596934 (dt=2.44e-06, below loading.min_step; 20 cut-backs)'. newton.csv step 13: "
-    "state_changes = 41 at every iteration, the full step rejected and alpha = 0.5 each time "
-    "(|R| halves: 0.95, 0.48, ... 2.3e-4), then a jump to 0.13; every cut-back ends alike"))
+# The paper's c = 1 MPa < sigma_t: a pure pull reaches sigma_n = -c, the apex of the Coulomb
+# envelope, first. This failed (strict xfail) while a bond at eta (c + sigma_n) <= 0 broke
+# only on |tau| > 0, i.e. on the round-off of tau under a pure pull: no convergence at
+# t = 0.597, 41 nodes flipping at every iteration. The law now breaks it there whatever tau.
 def test_many_bonds_break_in_one_step_paper_cohesion(run):
     _assert_bonds_break_together(run(_variant("bond_break_many", 1)))
 

@@ -784,7 +784,9 @@ def test_compression_path_linear_softening_closed_form():
 def test_tension_path_to_break_and_broken_reloading():
     """Bonded tension: elastic, linear softening, break at zero strength; then unilateral."""
     Hp = -2e9
-    law = dataclasses.replace(LAW, tension=YieldBranch(ST, Quadratic.linear(Hp)))
+    # c > sigma_t: the tension branch, not the apex of the Coulomb envelope (sigma_n = -c),
+    # decides where a pure pull breaks the bond
+    law = dataclasses.replace(LAW, tension=YieldBranch(ST, Quadratic.linear(Hp)), c=2.0e6)
     Et = E * Hp / (E + Hp)
     e_pk = -ST / E
     a_star = ST / -Hp  # plastic strain at exhaustion
@@ -813,7 +815,7 @@ def test_tension_residual_holds_until_exhaustion_then_drops():
     """With a positive tension residual the floor carries -RES_T until sigma_t + H = 0, where
     the bond breaks and the stress drops to 0 (a discontinuity chosen by the user)."""
     eps = np.linspace(0.0, -1.2e-3, 241)
-    p = uniaxial_path_normal(LAW_RES, eps, bonded=True)
+    p = uniaxial_path_normal(dataclasses.replace(LAW_RES, c=2.0e6), eps, bonded=True)  # c > st
     kb = int(np.argmax(p.state["broken"] > 0))
     floor = (p.state["alpha_tn"] > 4.98e-4) & (np.arange(len(eps)) < kb)
     assert floor.sum() > 3
@@ -825,7 +827,9 @@ def test_tension_residual_holds_until_exhaustion_then_drops():
 
 def test_compression_does_not_break_a_bond():
     law = MICRO
-    eps = np.concatenate([np.linspace(0, 1.5e-3, 151), np.linspace(1.5e-3, 1.0e-3, 51)[1:]])
+    # crushed to zero strength (eps_n_p = 1.5e-3), then unloaded into tension of about
+    # -0.5 MPa, within the cohesion c = 1 MPa (beyond -c the bond would break in tension)
+    eps = np.concatenate([np.linspace(0, 1.5e-3, 151), np.linspace(1.5e-3, 1.36e-3, 51)[1:]])
     p = uniaxial_path_normal(law, eps, bonded=True)
     assert np.all(p.state["broken"] == 0.0) and np.all(p.flags & FLAG_BONDED)
     # crushed to zero strength, then unloaded: the intact bond goes into tension
@@ -909,13 +913,20 @@ def test_bond_breaks_in_shear_under_tension_and_opens():
 
 
 def test_shear_strength_vanishes_when_tension_exceeds_cohesion():
-    """sigma_n <= -c: r = eta (c + sigma_n) <= 0, any slip breaks the bond (and opens it)."""
+    """sigma_n < -c: r = eta (c + sigma_n) < 0, past the apex of the Coulomb envelope: the
+    bond breaks (and opens) whatever its slip, exactly zero included. (It used to break
+    only on |tau| > 0, so that in a pure pull the round-off of tau decided.)"""
     sn = -1.05e6  # tensile strength is 1.17e6 > c
     s = make_state(LAW, 1.0)
-    stick, _ = one(LAW, sn / E, 0.0, s)
-    assert stick.flags[0] & FLAG_BONDED and stick.sigma_n[0] == pytest.approx(sn)
-    r, info = one(LAW, sn / E, 1e-6, s)
-    assert info.tangential[0] == TB.BREAK_OPEN and r.sigma_n[0] == 0.0 and r.flags[0] & FLAG_BROKEN
+    for et in (0.0, 1e-15, -1e-15, 1e-6):
+        r, info = one(LAW, sn / E, et, s)
+        assert info.tangential[0] == TB.BREAK_OPEN, et
+        assert r.sigma_n[0] == 0.0 and r.tau[0] == 0.0 and r.flags[0] & FLAG_BROKEN
+        assert np.all(r.D == 0.0)
+    # just inside the apex the bond holds its tension with no shear
+    r, _ = one(LAW, -0.99e6 / E, 0.0, s)
+    assert r.flags[0] & FLAG_BONDED and not r.flags[0] & FLAG_BROKEN
+    assert r.sigma_n[0] == pytest.approx(-0.99e6)
 
 
 def test_flags():

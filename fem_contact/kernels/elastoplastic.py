@@ -742,7 +742,11 @@ class ElastoPlastic(ContactLaw):
             rr = eta * (self.c + sn)
             r = _return_1d(qt[ib], Gi, a_s[ib], rr, self.shear_H, self.shear_residual, tol, ftol)
             xs, exh, dxdr, xfail = _exhaustion(a_s[ib], rr, self.shear_H, r.dgamma, ftol)
-            brk = r.plastic & exh
+            # a bond breaks when its shear capacity is exhausted by slip, and also when a
+            # pull takes sigma_n below -c (eta (c + sigma_n) + H_t <= 0: the failure
+            # criterion cuts off tension there) whatever the shear: otherwise a pure pull
+            # breaks bonds on the round-off of tau (found by cases/hard/bond_break_many)
+            brk = exh & (r.plastic | (sn < 0))
             dg = r.dgamma
             Sp = r.slope
             with np.errstate(divide="ignore", invalid="ignore"):
