@@ -122,7 +122,9 @@ class _Observer:
             raise _output_error(exc, self.w.out_dir / "newton.csv") from exc
 
     def history_row(self, step, t, U, R, nr):
-        row = {"step": step, "time": t}
+        row = {"step": step, "time": t, "dt": t - getattr(self, "_t_prev", 0.0)}
+        self._t_prev = t
+        prev = getattr(self, "_flags_prev", {})
         for g, dofs in self.b.groups.items():
             row[f"{g}.ux"] = float(U[dofs[:, 0]].mean())
             row[f"{g}.uy"] = float(U[dofs[:, 1]].mean())
@@ -135,6 +137,13 @@ class _Observer:
             row[f"{cname}.slip"] = int(np.count_nonzero(f & FLAG_SLIP))
             row[f"{cname}.yield_n"] = int(np.count_nonzero(f & FLAG_YIELD_N))
             row[f"{cname}.broken"] = int(np.count_nonzero(f & FLAG_BROKEN))
+            # slave nodes whose state (closed, slip, yield, bonded, broken) differs from
+            # the previous converged step
+            full = np.concatenate([p._last_flags for p in passes]) if passes else f
+            old = prev.get(cname, np.zeros_like(full))
+            row[f"{cname}.changed"] = int(np.count_nonzero(full != old))
+            prev[cname] = full.copy()
+        self._flags_prev = prev
         sp_ = self.case.specimen
         if sp_ is not None:
             if sp_.force not in row or sp_.displacement not in row:
