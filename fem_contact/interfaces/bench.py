@@ -19,7 +19,9 @@ directory, and prints one row per run: DOFs, steps, Newton iterations per step (
 cut-backs, path following (``solver.path``; "no" without one), wall time of ``run_case``
 (VTK as the case asks; meshing included where a mesh is not cached yet), and the outcome:
 the summary status and the case's check (PASS/FAIL with its numbers); a last row judges
-the penalty sweep as a whole. ``--quick`` leaves out the extreme-penalty variant.
+the penalty sweep as a whole. ``--quick`` leaves out the extreme-penalty variant. With
+``--out FILE`` the snap-back plot (traced paths and the displacement-controlled attempt)
+is written beside it as ``snapback.png``.
 """
 
 from __future__ import annotations
@@ -171,7 +173,8 @@ def main(args) -> int:
     elif args.name == "hard":
         from fem_contact.interfaces.hard import bench_hard
 
-        text = _table(bench_hard(quick=args.quick))
+        plot = Path(args.out).with_name("snapback.png") if args.out else None
+        text = _table(bench_hard(quick=args.quick, plot=plot))
     elif args.name == "tuff":
         rows, study = bench_tuff(repeat=args.repeat, quick=args.quick)
         text = _table(rows) + "\n\n" + _table(study)

@@ -41,6 +41,7 @@ class Variant:
     case: str
     label: str
     overrides: tuple[str, ...] = ()
+    drop: tuple[str, ...] = ()  # dotted keys removed from the case (e.g. "solver.path")
 
     @property
     def path(self) -> Path:
@@ -58,6 +59,18 @@ VARIANTS: dict[str, list[Variant]] = {
         Variant("stiffness_contrast", "stiffness_contrast contact 1e4 x stiffer"),
         Variant("stiffness_contrast", "stiffness_contrast contact 1e4 x softer",
                 ("laws.pen.E_n=2.1e9",)),
+    ],
+    "snapback_tension": [
+        Variant("snapback_tension", "snapback_tension (indirect: bond opening)"),
+        Variant("snapback_tension", "snapback_tension (arc length)",
+                ('solver.path={method="arc_length"}',)),
+        Variant("snapback_tension", "snapback_tension (displacement control)",
+                drop=("solver.path",)),
+    ],
+    "floating_disk": [
+        Variant("floating_disk", "floating_disk (stabilised)"),
+        Variant("floating_disk", "floating_disk (solver.stabilisation = 0)",
+                ("solver.stabilisation=0",)),
     ],
     "bond_break_many": [
         Variant("bond_break_many", "bond_break_many (c > sigma_t: tensile break)"),
@@ -132,10 +145,21 @@ class HardRun:
 
 def run_variant(v: Variant, out_dir) -> HardRun:
     """Run ``v`` into ``out_dir`` (which must not exist or be empty)."""
-    from fem_contact.interfaces.config import load_case
+    from fem_contact.interfaces.config import case_from_dict, load_case, read_toml
     from fem_contact.interfaces.runner import run_case
 
-    case = load_case(v.path, list(v.overrides))
+    if v.drop:
+        data = read_toml(v.path)
+        for key in v.drop:
+            *parents, last = key.split(".")
+            d = data
+            for k in parents:
+                d = d.get(k, {})
+            d.pop(last, None)
+        case = case_from_dict(data, base_dir=v.path.parent, overrides=list(v.overrides),
+                              path=v.path)
+    else:
+        case = load_case(v.path, list(v.overrides))
     summary, code = run_case(case, Path(out_dir))
     return HardRun(v, case, Path(out_dir), summary, code)
 
@@ -466,7 +490,93 @@ def check_bond_break(run: HardRun) -> Check:
     return Check(ok, text, m)
 
 
+def snapback_metrics(run: HardRun) -> dict:
+    """Peak, how far the load factor falls after it, broken bond nodes, final stress."""
+    h = run.history
+    t, s = np.asarray(h["time"]), np.asarray(h["specimen.stress"])
+    if not len(s):
+        return {"steps_run": 0}
+    i = int(np.argmax(s))
+    return {"steps_run": int(len(s)), "peak": float(s[i]), "t_peak": float(t[i]),
+            "t_min_after": float(t[i:].min()), "broken": int(h["bond.broken"][-1]),
+            "final_stress": float(s[-1]), "t_end": float(t[-1])}
+
+
+def check_snapback(run: HardRun) -> Check:
+    """With path following: traced through the snap-back (the load factor falls to below
+    0.35 of its peak value), every bond node but a few broken, zero stress at the end. Under
+    displacement control: stops at the peak with exit status 1 and the reason."""
+    m = snapback_metrics(run)
+    if getattr(run.case.solver, "path", None) is None:
+        ok = run.code == 1 and "no convergence" in run.summary.get("message", "")
+        return Check(ok, f"stops at t = {m.get('t_end', math.nan):.4g} after "
+                     f"{m['steps_run']} steps (peak {m.get('peak', math.nan) / 1e6:.3f} MPa): "
+                     + run.summary.get("message", "")[:80], m)
+    if not _completed(run):
+        return Check(False, f"did not complete: {run.summary.get('message', '')}", m)
+    ratio = m["t_min_after"] / m["t_peak"]
+    ok = ratio < 0.35 and m["broken"] >= 15 and abs(m["final_stress"]) < 1e-9 * m["peak"]
+    return Check(ok, f"peak {m['peak'] / 1e6:.3f} MPa at t = {m['t_peak']:.4f}; load factor "
+                 f"falls to {ratio:.2f} of it; {m['broken']} bond nodes broken; final stress "
+                 f"{m['final_stress']:.1g} Pa", m | {"ratio": ratio})
+
+
+def check_floating(run: HardRun) -> Check:
+    """Stabilised: completes, the platens balance and the springs carry < 1e-6 of the final
+    force. Without stabilisation: stops with a singular tangent naming the free mode."""
+    h = run.history
+    if run.case.solver.stabilisation == 0:
+        msg = run.summary.get("message", "")
+        ok = run.code == 1 and "singular tangent" in msg and "rigid-body mode" in msg
+        return Check(ok, f"stops: {msg[msg.find('singular'):][:70]}", {})
+    if not _completed(run):
+        return Check(False, f"did not complete: {run.summary.get('message', '')}", {})
+    f_top, f_bot = float(h["upper.fy"][-1]), float(h["lower.fy"][-1])
+    stab = float(h["stabilisation.force"][-1])
+    m = {"force": abs(f_top), "imbalance": abs(f_top + f_bot) / abs(f_top),
+         "springs": stab / abs(f_top)}
+    ok = m["imbalance"] < 1e-6 and m["springs"] < 1e-6
+    return Check(ok, f"final force {m['force']:.4g} N; platens balance to {m['imbalance']:.1e}; "
+                 f"springs carry {m['springs']:.1e} of it", m)
+
+
+def snapback_plot(runs: list[HardRun], path) -> Path:
+    """The traced snap-back paths and the displacement-controlled attempt, one PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    styles = {"indirect": ("C0", "-", "o"), "arc": ("C1", "--", "."),
+              "displacement": ("C3", "-", "x")}
+    for r in runs:
+        h = r.history
+        key = next((k for k in styles if k in r.variant.label), "indirect")
+        c, ls, mk = styles[key]
+        u = np.asarray(h["upper.load.uy"]) * 1e6
+        ax.plot(u, np.asarray(h["specimen.stress"]) / 1e6, color=c, ls=ls, marker=mk, ms=3,
+                lw=1.2, label=r.variant.label.split("(", 1)[-1].rstrip(")"))
+    peaks = [float(np.asarray(r.history["upper.load.uy"])[
+        int(np.argmax(r.history["specimen.stress"]))]) * 1e6
+        for r in runs if len(r.history["time"])]
+    if peaks:
+        ax.set_xlim(0.0, 2.0 * max(peaks))  # the snap-back, not the free separation after it
+    ax.set_xlabel("load-point displacement [um]")
+    ax.set_ylabel("bond stress (force / nominal bond area) [MPa]")
+    ax.set_title("snapback_tension: traced path and displacement control")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 CHECKS = {
+    "snapback_tension": check_snapback,
+    "floating_disk": check_floating,
     "penalty_sweep": check_penalty,
     "ironing": check_ironing,
     "cyclic_shear": check_cyclic,
@@ -517,10 +627,11 @@ def _md(text: str) -> str:
     return " ".join(str(text).split()).replace("|", "\\|")
 
 
-def bench_hard(names=None, work_dir=None, quick=False) -> list[dict]:
+def bench_hard(names=None, work_dir=None, quick=False, plot=None) -> list[dict]:
     """Run every hard variant (or those of ``names``; ``quick``: without the extreme-penalty
-    one) and return one table row each, plus a row for the penalty sweep as a whole."""
-    rows, sweep = [], []
+    one) and return one table row each, plus a row for the penalty sweep as a whole.
+    ``plot``: a PNG path for :func:`snapback_plot` (when the snap-back variants ran)."""
+    rows, sweep, snaps = [], [], []
     todo = [v for v in variants(names)
             if not (quick and v in _sweep(PENALTY_EXTREME, " (extreme)"))]
     with tempfile.TemporaryDirectory(dir=work_dir) as d:
@@ -531,6 +642,10 @@ def bench_hard(names=None, work_dir=None, quick=False) -> list[dict]:
             log.info("%s: %s", v.label, rows[-1]["outcome"])
             if v.case == "penalty_sweep" and v in _sweep(PENALTY_SWEEP):
                 sweep.append(run)
+            if v.case == "snapback_tension":
+                snaps.append(run)
+        if plot is not None and snaps:
+            snapback_plot(snaps, plot)
         if sweep:
             chk = check_penalty_sweep(sweep)
             rows.append({k: "" for k in rows[0]} | {

@@ -189,6 +189,9 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
         if it >= opts.stall_after and len(hist) > w and min(hist[-w:]) > 0.5 * min(hist[:-w]):
             rows.append({"iteration": it, "residual": rn, "ref": ref, "energy": e_last or 0.0,
                          "alpha": 0.0, "changes": info.get("changes", 0)})
+            if res_ok:  # at round-off: the energy norm cannot fall further (E_n = 1e21)
+                return NewtonResult(u, True, it, "converged (residual; energy norm at "
+                                    "round-off)", rows, info)
             return NewtonResult(u, False, it, f"stagnated: no residual decrease in {w} "
                                 f"iterations (|R| = {rn:.3e}; contact states changing: "
                                 f"{info.get('changes', 0)})", rows, info)
@@ -302,6 +305,9 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
         w = opts.stall_window
         if it >= opts.stall_after and len(hist) > w and min(hist[-w:]) > 0.5 * min(hist[:-w]):
             rows.append(row)
+            if res_ok and g_ok:  # at round-off
+                return NewtonResult(u, True, it, "converged (residual; energy norm at "
+                                    "round-off)", rows, {**info, "t": t})
             return NewtonResult(u, False, it, f"stagnated: no residual decrease in {w} "
                                 f"iterations (|R| = {rn:.3e}; contact states changing: "
                                 f"{info.get('changes', 0)})", rows, {**info, "t": t})
