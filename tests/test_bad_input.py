@@ -13,7 +13,6 @@ from __future__ import annotations
 import builtins
 import errno
 import json
-import logging
 import os
 import subprocess
 import sys
@@ -54,15 +53,6 @@ dirichlet = [{{ boundary = "bottom", ux = 0.0, uy = 0.0 }},
 amplitudes = {{ ramp = [[0.0, 0.0], [1.0, 1.0]] }}
 steps = 2
 """
-
-
-@pytest.fixture(autouse=True)
-def _restore_logging():
-    logger = logging.getLogger("fem_contact")
-    handlers, level = logger.handlers[:], logger.level
-    yield
-    logger.handlers[:] = handlers
-    logger.setLevel(level)
 
 
 def edited(tmp, source: Path, *replacements, name="case.toml") -> Path:

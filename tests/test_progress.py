@@ -26,15 +26,6 @@ BLOCK = REPO / "cases" / "uniform_block.toml"
 COARSE = ["bodies.disk.refine.0.h=1e-4", "bodies.block.refine.0.h=1e-4", "output.vtk=false"]
 
 
-@pytest.fixture(autouse=True)
-def _restore_logging():
-    logger = logging.getLogger("fem_contact")
-    handlers, level = logger.handlers[:], logger.level
-    yield
-    logger.handlers[:] = handlers
-    logger.setLevel(level)
-
-
 def test_progress_callback_reports_steps_iterations_and_cutbacks(tmp_path, capsys):
     """One step for the whole load with 8 iterations allowed cannot converge (the coarse
     Hertz case needs more): the step is cut back, and the callback is told so."""

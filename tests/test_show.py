@@ -30,15 +30,6 @@ HERTZ_COARSE = ["--set", "bodies.disk.refine.0.h=1e-4", "--set", "bodies.block.r
                 "--set", "loading.steps=2"]
 
 
-@pytest.fixture(autouse=True)
-def _restore_logging():
-    logger = logging.getLogger("fem_contact")
-    handlers, level = logger.handlers[:], logger.level
-    yield
-    logger.handlers[:] = handlers
-    logger.setLevel(level)
-
-
 def _run(tmp_path_factory, case, *extra):
     out = tmp_path_factory.mktemp("show") / "out"
     logger = logging.getLogger("fem_contact")
