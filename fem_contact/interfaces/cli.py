@@ -7,6 +7,9 @@ file, no traceback).
 This is the only module that prints. ``run`` shows one updating progress line (rich) on
 stderr when stderr is a terminal and ``--quiet`` is not given; the run's log records go to
 ``run.log`` in the output folder (:func:`fem_contact.interfaces.runner.run_case`).
+``run --resume`` continues an interrupted run from the checkpoint in its output folder
+(exit 2 when there is none or the case differs; a run that has ended is not rerun: exit
+0 if it completed, 1 if it failed). Ctrl-C ends a run with exit status 130.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import argparse
 import json
 import logging
 import math
+import shlex
 import sys
 from pathlib import Path
 
@@ -68,7 +72,12 @@ def _parser():
                    help="output folder (default: results/<case name>)")
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a case value, e.g. bodies.top.radius=2e-3 (repeatable)")
-    r.add_argument("--overwrite", action="store_true", help="reuse an existing output folder")
+    again = r.add_mutually_exclusive_group()
+    again.add_argument("--overwrite", action="store_true",
+                       help="reuse an existing output folder (start again)")
+    again.add_argument("--resume", action="store_true",
+                       help="continue the interrupted run in the output folder from its "
+                            "checkpoint (the same case and --set options)")
     r.add_argument("--quiet", action="store_true",
                    help="no progress line and no information messages (warnings only)")
     c = sub.add_parser("check", help="validate a case and print it resolved")
@@ -105,7 +114,8 @@ def _parser():
     pl.add_argument("--x", default=None, metavar="COLUMN", help="history.csv column for x")
     pl.add_argument("--y", default=None, metavar="COLUMN", help="history.csv column for y")
     b = sub.add_parser("bench", help="benchmarks (speed against error)")
-    b.add_argument("name", choices=["hertz", "tuff", "nts", "hard"], help="which benchmark")
+    b.add_argument("name", choices=["hertz", "tuff", "nts", "hard", "predictor"],
+                   help="which benchmark")
     b.add_argument("--repeat", type=int, default=3)
     b.add_argument("--out", type=Path, default=None, help="also write the table (Markdown)")
     b.add_argument("--quick", action="store_true", help="fewer refinements")
@@ -268,25 +278,44 @@ class _ProgressLine:
 
 def _run(args) -> int:
     from fem_contact.interfaces.config import load_case
-    from fem_contact.interfaces.runner import run_case
+    from fem_contact.interfaces.runner import resume_point, run_case
 
     case = load_case(args.case, args.set)
     out = args.out or Path("results") / case.case.name
+    if args.resume:
+        point = resume_point(case, out)  # CaseError (exit 2): nothing to resume
+        if point.summary_written:
+            summ = point.summary or {}
+            print(f"{case.case.name}: the run in {out} has already ended ({point.status}, "
+                  f"{summ.get('steps', point.step)} steps): nothing to resume")
+            if point.status != "completed":
+                print(f"fem-contact: did not complete: {summ.get('message', '')}",
+                      file=sys.stderr)
+            return 0 if point.status == "completed" else 1
     line = None
     if not args.quiet and sys.stderr.isatty():
         line = _ProgressLine(case.case.name)
         _setup_logging(args.quiet, line.console)
+    kw = {"overwrite": args.overwrite, "resume": args.resume}
     try:
         if line is None:
-            summary, code = run_case(case, out, overwrite=args.overwrite)
+            summary, code = run_case(case, out, **kw)
         else:
             with line:
-                summary, code = run_case(case, out, overwrite=args.overwrite, progress=line)
+                summary, code = run_case(case, out, progress=line, **kw)
+    except KeyboardInterrupt:
+        sets = "".join(f" --set {shlex.quote(x)}" for x in args.set)
+        print(f"fem-contact: interrupted; the converged steps are kept in {out}; continue "
+              f"with: fem-contact run {shlex.quote(str(args.case))} --out "
+              f"{shlex.quote(str(out))}{sets} --resume", file=sys.stderr)
+        return 130
     finally:
         if line is not None:
             _setup_logging(args.quiet)
-    msg = (f"{case.case.name}: {summary['status']} in {summary.get('steps', 0)} steps, "
-           f"{summary.get('newton_iterations', 0)} Newton iterations, "
+    resumed = summary.get("resumed_from_step")
+    msg = (f"{case.case.name}: {summary['status']} in {summary.get('steps', 0)} steps"
+           + (f" (resumed from step {resumed})" if resumed is not None else "")
+           + f", {summary.get('newton_iterations', 0)} Newton iterations, "
            f"{summary['wall_time']:.2f} s -> {out}")
     print(msg)
     if "hertz" in summary and "a_rel_error" in summary["hertz"]:

@@ -21,6 +21,11 @@ Guarantees that users and their scripts rely on:
 * The CSV tables are rewritten that way at every row, so a crash keeps every row already
   appended, each complete. Floats are written with ``repr`` (shortest string that
   round-trips exactly), so a result read back is bit-identical to the one computed.
+* ``checkpoint.npz`` (:meth:`ResultWriter.write_checkpoint`, :func:`read_checkpoint`): the
+  state a run needs to continue after its last converged step, one file replaced
+  atomically like the others, so that it always matches a complete step;
+  ``ResultWriter(out_dir, resume=True)`` and :meth:`ResultWriter.resume_at` take over the
+  folder of an interrupted run at that step.
 * An I/O failure mid-run (disk full, permissions changed) raises :class:`OutputError`
   (``"disk full: ..."`` when it is one); files written before stay as they were. A bad
   output folder at start-up raises :class:`~fem_contact.errors.CaseError` with
@@ -43,6 +48,7 @@ import math
 import os
 import re
 import secrets
+import zipfile
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field, fields, is_dataclass
@@ -74,10 +80,11 @@ HISTORY = "history.csv"
 NEWTON = "newton.csv"
 RUN_LOG = "run.log"
 CASE = "case.toml"
+CHECKPOINT = "checkpoint.npz"
 VTK_DIR = "vtk"
 
 # files a ResultWriter knows it wrote (removed by overwrite=True); everything else is kept
-_KNOWN_FILES = (SUMMARY, HISTORY, NEWTON, RUN_LOG, CASE)
+_KNOWN_FILES = (SUMMARY, HISTORY, NEWTON, RUN_LOG, CASE, CHECKPOINT)
 _KNOWN_PATTERNS = ("*.png", "*.pvd", ".*.tmp")
 _KNOWN_VTK_PATTERNS = ("*.vtu", ".*.tmp")
 
@@ -149,6 +156,10 @@ def _write_failure(path: Path, exc: OSError) -> str:
     if exc.errno in _FULL:
         return f"disk full: cannot write {path} ({exc.strerror or exc})"
     return f"cannot write {path}: {exc.strerror or exc}"
+
+
+def _output_error_for(path: Path, exc: OSError) -> OutputError:
+    return OutputError(_write_failure(path, exc), path=path)
 
 
 def _tmp_name(final: Path) -> Path:
@@ -306,6 +317,41 @@ class _CsvLog:
 
     def close(self) -> None:
         """Nothing to do: every row is on disk (fsynced) when :meth:`append` returns."""
+
+    def reopen(self, last_step: int) -> list[int]:
+        """Take over the table on disk, keeping the header and the rows whose ``step`` is
+        at most ``last_step`` (the file is rewritten, atomically, if that drops rows);
+        later appends continue it byte for byte. Returns the steps of the rows kept. A
+        table without a ``step`` column raises :class:`CaseError`."""
+        try:
+            data = self.path.read_bytes()
+        except FileNotFoundError:
+            data = b""
+        except OSError as exc:
+            raise OutputError(f"cannot read {self.path}: {exc.strerror or exc}",
+                              path=self.path) from exc
+        lines = data.splitlines(keepends=True)
+        if not lines:
+            self._data, self.columns = bytearray(), None
+            return []
+        try:
+            header = next(csv.reader([lines[0].decode("utf-8")]))
+            col = header.index("step")
+            kept, steps = [lines[0]], []
+            for ln in lines[1:]:
+                fields_ = next(csv.reader([ln.decode("utf-8")]))
+                step = int(fields_[col])
+                if step <= last_step and ln.endswith(b"\n"):
+                    kept.append(ln)
+                    steps.append(step)
+        except (ValueError, IndexError, StopIteration, UnicodeDecodeError) as exc:
+            raise CaseError(f"{self.path} is not a table written by fem-contact ({exc})",
+                            key="--resume") from exc
+        new = b"".join(kept)
+        if new != data:
+            _atomic_write_bytes(self.path, lambda fh: fh.write(new))
+        self._data, self.columns = bytearray(new), tuple(header)
+        return steps
 
 
 def _parse_column(values: list[str]) -> np.ndarray:
@@ -671,6 +717,80 @@ def render_newton(
     return _save_png(fig, path)
 
 
+# --------------------------------------------------------------------------- checkpoints
+
+_ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # fixed, so that the same state gives the same bytes
+_ARRAY = "__array__"
+CHECKPOINT_META = "meta.json"
+
+
+def _split_arrays(obj: Any, arrays: dict[str, np.ndarray], where: str) -> Any:
+    """JSON-able data with every numpy array replaced by ``{"__array__": name}``."""
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.kind not in "biuf":
+            raise TypeError(f"checkpoint {where}: cannot store an array of dtype {obj.dtype}")
+        name = where.strip("/") or "array"
+        if name in arrays:
+            name = f"{name}#{len(arrays)}"
+        arrays[name] = obj
+        return {_ARRAY: name}
+    if isinstance(obj, Mapping):
+        return {str(k): _split_arrays(v, arrays, f"{where}/{k}") for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_split_arrays(v, arrays, f"{where}/{i}") for i, v in enumerate(obj)]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    raise TypeError(f"checkpoint {where}: cannot store a {type(obj).__name__}")
+
+
+def _join_arrays(obj: Any, load: Callable[[str], np.ndarray]) -> Any:
+    if isinstance(obj, dict):
+        if set(obj) == {_ARRAY}:
+            return load(obj[_ARRAY])
+        return {k: _join_arrays(v, load) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_join_arrays(v, load) for v in obj]
+    return obj
+
+
+def _write_checkpoint_zip(fh: IO[bytes], state: Mapping[str, Any]) -> None:
+    """``meta.json`` (the nested data, arrays replaced by references) and one ``.npy``
+    entry per array, uncompressed (``numpy.load`` reads it too), fixed timestamps."""
+    arrays: dict[str, np.ndarray] = {}
+    meta = _split_arrays(state, arrays, "")
+    text = json.dumps(meta, separators=(",", ":"), allow_nan=True) + "\n"
+    with zipfile.ZipFile(fh, "w", compression=zipfile.ZIP_STORED) as z:
+        z.writestr(zipfile.ZipInfo(CHECKPOINT_META, date_time=_ZIP_DATE), text.encode())
+        for name, a in arrays.items():
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_DATE)
+            with z.open(info, "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, a, allow_pickle=False)
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """The state saved by :meth:`ResultWriter.write_checkpoint`, arrays restored (exact).
+
+    A missing file raises ``FileNotFoundError``; a file that is not a checkpoint raises
+    :class:`~fem_contact.errors.CaseError` (``key="--resume"``). (Not in ``__all__``: the
+    run's own format, read by :mod:`fem_contact.interfaces.runner`.)"""
+    path = Path(path)
+    try:
+        with zipfile.ZipFile(path) as z:
+            meta = json.loads(z.read(CHECKPOINT_META).decode("utf-8"))
+
+            def load(name: str) -> np.ndarray:
+                with z.open(f"{name}.npy") as f:
+                    return np.lib.format.read_array(f, allow_pickle=False)
+
+            return _join_arrays(meta, load)
+    except FileNotFoundError:
+        raise
+    except (zipfile.BadZipFile, KeyError, ValueError, OSError, EOFError) as exc:
+        raise CaseError(f"checkpoint {path} is unreadable ({exc})", key="--resume") from exc
+
+
 # --------------------------------------------------------------------------- the writer
 
 
@@ -695,8 +815,11 @@ def check_out_dir(out_dir: str | os.PathLike, *, overwrite: bool = False) -> Pat
                 f"cannot read output folder {out}: {exc.strerror or exc}", key="--out"
             ) from exc
         if non_empty and not overwrite:
+            again = (", or --resume to continue the run in it"
+                     if (out / CHECKPOINT).is_file() else "")
             raise CaseError(
-                f"output folder {out} exists and is not empty (use --overwrite to reuse it)",
+                f"output folder {out} exists and is not empty (use --overwrite to reuse "
+                f"it{again})",
                 key="--out",
             )
         where = out
@@ -739,18 +862,21 @@ class ResultWriter:
     (kept for symmetry: the CSV files are complete on disk after every row).
     """
 
-    def __init__(self, out_dir: str | os.PathLike, *, overwrite: bool = False):
+    def __init__(self, out_dir: str | os.PathLike, *, overwrite: bool = False,
+                 resume: bool = False):
         self.out_dir = Path(out_dir).absolute()
-        self._prepare(overwrite)
+        self._prepare(overwrite, resume)
         self._history = _CsvLog(self.out_dir / HISTORY)
         self._newton = _CsvLog(self.out_dir / NEWTON)
         self._series: dict[str, dict[int, tuple[float, str]]] = {}
 
     # ---- folder
-    def _prepare(self, overwrite: bool) -> None:
+    def _prepare(self, overwrite: bool, resume: bool = False) -> None:
         out = self.out_dir
         if out.exists() and not out.is_dir():
             raise CaseError(f"output folder {out} exists and is not a folder", key="--out")
+        if resume and not out.is_dir():
+            raise CaseError(f"output folder {out} does not exist", key="--resume")
         try:
             out.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
@@ -763,7 +889,7 @@ class ResultWriter:
             raise CaseError(
                 f"cannot read output folder {out}: {exc.strerror or exc}", key="--out"
             ) from exc
-        if contents:
+        if contents and not resume:  # resume: resume_at() takes the files over
             if not overwrite:
                 raise CaseError(
                     f"output folder {out} is not empty; choose another folder or allow overwriting",
@@ -778,7 +904,10 @@ class ResultWriter:
             raise CaseError(
                 f"output folder {out} is not writable: {exc.strerror or exc}", key="--out"
             ) from exc
-        logger.info("writing results to %s", out)
+        if resume:
+            logger.info("continuing the results in %s", out)
+        else:
+            logger.info("writing results to %s", out)
 
     @staticmethod
     def _remove_known(out: Path) -> None:
@@ -825,6 +954,87 @@ class ResultWriter:
         data = text.encode("utf-8")
         _atomic_write_bytes(path, lambda fh: fh.write(data))
         return path
+
+    # ---- checkpoint
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.out_dir / CHECKPOINT
+
+    def write_checkpoint(self, state: Mapping[str, Any]) -> Path:
+        """Replace ``checkpoint.npz`` atomically with ``state``: nested mappings and lists
+        of numbers, strings, ``None`` and numpy arrays (stored exactly, as ``.npy``
+        entries of an uncompressed zip beside a ``meta.json`` entry with the rest; fixed
+        timestamps, so the same state gives the same bytes). :func:`read_checkpoint`
+        gives it back."""
+        path = self.checkpoint_path
+        _atomic_write_bytes(path, lambda fh: _write_checkpoint_zip(fh, state))
+        return path
+
+    def series_state(self) -> dict[str, list[list[Any]]]:
+        """The VTK series written so far, ``{series: [[step, time, file], ...]}``, for a
+        checkpoint (:meth:`resume_at` takes it back)."""
+        return {name: [[s, t, f] for s, (t, f) in sorted(entries.items())]
+                for name, entries in self._series.items()}
+
+    def remove_temporary(self) -> None:
+        """Remove the temporary files (``.*.tmp``) that interrupted writes left behind."""
+        for folder in (self.out_dir, self.out_dir / VTK_DIR):
+            for p in sorted(folder.glob(".*.tmp")) if folder.is_dir() else ():
+                try:
+                    p.unlink()
+                except OSError as exc:
+                    raise _output_error_for(p, exc) from exc
+
+    def resume_at(self, step: int, series: Mapping[str, Sequence[Sequence[Any]]]) -> None:
+        """Take over the folder of an interrupted run at its converged step ``step``, so
+        that the continuation writes the files an uninterrupted run would have: rows of
+        ``history.csv`` and ``newton.csv`` of later steps are dropped (they were written
+        before the interruption and will be computed again), ``.pvd`` files are rewritten
+        to the entries of ``series`` (:meth:`series_state` at that step) and ``.vtu``
+        files of later steps removed, and temporary files of interrupted writes
+        (``.*.tmp``) are removed. A folder that does not fit (``history.csv`` without
+        exactly the steps 1..step, a ``.vtu`` named in ``series`` missing) raises
+        :class:`~fem_contact.errors.CaseError` (``key="--resume"``)."""
+        out, vtk = self.out_dir, self.out_dir / VTK_DIR
+        self.remove_temporary()
+        steps = self._history.reopen(step)
+        if steps != list(range(1, step + 1)):
+            raise CaseError(
+                f"{self._history.path} has rows for {len(steps)} step(s), the checkpoint is "
+                f"at step {step}: the folder was changed after the run",
+                key="--resume",
+            )
+        self._newton.reopen(step)
+        self._series = {}
+        for name, entries in series.items():
+            _check_name(name, "series name")
+            kept = {int(s): (float(t), str(f)) for s, t, f in entries if int(s) <= step}
+            for _, f in kept.values():
+                if not (out / f).is_file():
+                    raise CaseError(f"{out / f} is missing: the folder was changed after the "
+                                    "run", key="--resume")
+            if kept:
+                self._series[name] = kept
+        for pvd in sorted(out.glob("*.pvd")):
+            entries = self._series.get(pvd.stem)
+            try:
+                if not entries:
+                    pvd.unlink()
+                    continue
+                text = _pvd_text([entries[s] for s in sorted(entries)]).encode()
+                if pvd.read_bytes() != text:
+                    _atomic_write_bytes(pvd, lambda fh, text=text: fh.write(text))
+            except OSError as exc:
+                raise _output_error_for(pvd, exc) from exc
+        if vtk.is_dir():
+            for p in sorted(vtk.glob("*.vtu")):
+                _, _, num = p.stem.rpartition("_")
+                if num.isdigit() and int(num) > step:
+                    try:
+                        p.unlink()
+                    except OSError as exc:
+                        raise _output_error_for(p, exc) from exc
+        logger.info("taking over %s at step %d", out, step)
 
     # ---- JSON
     def write_summary(self, summary: Mapping[str, Any]) -> Path:

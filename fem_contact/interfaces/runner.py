@@ -8,16 +8,25 @@ raises :class:`fem_contact.errors.CaseError` before anything is meshed or writte
 
 Progress goes to an optional callback (``progress(RunProgress)``); the run's log records
 go to ``run.log`` in the output folder. Nothing here prints.
+
+Checkpoint and restart: after every converged step (but the last) the run replaces
+``checkpoint.npz`` in the output folder with everything the continuation depends on (the
+stepper's state, the contacts' history, this module's observer state, the VTK series so
+far); when the run ends, with the final summary instead. ``run_case(..., resume=True)``
+continues an interrupted run from it and ends with the files an uninterrupted run writes
+(:func:`resume_point` says whether and where a folder can be resumed).
 """
 
 from __future__ import annotations
 
 import errno
+import hashlib
+import json
 import logging
 import logging.handlers
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -25,11 +34,14 @@ import numpy as np
 from fem_contact.errors import CaseError, FemContactError
 from fem_contact.interfaces.output import (
     CASE,
+    CHECKPOINT,
+    SUMMARY,
     OutputError,
     ResultWriter,
     VtkGrid,
     check_out_dir,
     merge_grids,
+    read_checkpoint,
     read_history,
 )
 from fem_contact.kernels.laws import FLAG_BROKEN, FLAG_CLOSED, FLAG_SLIP, FLAG_YIELD_N
@@ -43,6 +55,11 @@ log = logging.getLogger(__name__)
 #: which a progress line shows, and the run's end, which the CLI prints): run.log keeps them
 FILE_ONLY = "fem_contact_file_only"
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+#: summary.json keys that change from run to run (and between a run and its resumption)
+TIMING_KEYS = ("wall_time", "time_build", "time_output")
+RESUME_KEYS = ("resumed_from_step",)
+CHECKPOINT_FORMAT = "fem_contact checkpoint"
+CHECKPOINT_VERSION = 1
 
 
 @dataclass(frozen=True)
@@ -72,21 +89,78 @@ class RunProgress:
 
 
 class _Observer:
-    def __init__(self, built, writer: ResultWriter, case, progress=None, t_start=None):
+    def __init__(self, built, writer: ResultWriter, case, progress=None, t_start=None,
+                 checkpoint: dict | None = None):
         self.b = built
         self.w = writer
         self.case = case
         self.progress = progress
         self.t_start = time.perf_counter() if t_start is None else t_start
-        self.timing = {"output": 0.0}
+        self.timing = {"output": 0.0, "checkpoint": 0.0}
+        self.checkpoints = 0  # written in this session
+        # identity of the run for its checkpoints ({"case_sha256", "model_sha256"}), or
+        # None: no checkpoints
+        self.identity = checkpoint
         self.curve = []  # (specimen strain, stress) per converged step
         self.steps = 0  # converged steps written
         self.total_iterations = 0
         self.cutbacks = 0  # attempts that retried a step (the stepper's own count is in
         # summary.json: it also counts a last attempt that failed)
+        self._t_prev = 0.0  # time of the previous converged step (history column dt)
+        self._flags_prev: dict[str, np.ndarray] = {}  # its contact flags (.changed)
         self._attempt = None  # (step, attempt) of the Newton rows coming in
         self._newton_rows: list[dict] = []
         self._attempt_iterations = 0
+
+    # ---- checkpoints
+    def state_dict(self) -> dict:
+        """What the next history rows, the specimen summary, the stop criterion and the
+        progress counters depend on (at a step boundary: no Newton rows pending)."""
+        return {"curve": np.asarray(self.curve, dtype=float).reshape(-1, 2),
+                "t_prev": float(self._t_prev),
+                "flags_prev": {k: v.copy() for k, v in self._flags_prev.items()},
+                "steps": int(self.steps), "total_iterations": int(self.total_iterations),
+                "cutbacks": int(self.cutbacks)}
+
+    def load_state_dict(self, d) -> None:
+        self.curve = [(float(e), float(s)) for e, s in np.asarray(d["curve"])]
+        self._t_prev = float(d["t_prev"])
+        self._flags_prev = {k: np.asarray(v, dtype=np.uint8).copy()
+                            for k, v in d["flags_prev"].items()}
+        self.steps = int(d["steps"])
+        self.total_iterations = int(d["total_iterations"])
+        self.cutbacks = int(d["cutbacks"])
+        self._attempt, self._newton_rows, self._attempt_iterations = None, [], 0
+
+    def _checkpoint_head(self, final: bool, step: int, t: float) -> dict:
+        return {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "final": final,
+                "step": int(step), "time": float(t), **self.identity,
+                "series": self.w.series_state()}
+
+    def on_checkpoint(self, state) -> None:
+        """The stepper's state after a converged step: replace ``checkpoint.npz``."""
+        if self.identity is None:
+            return
+        t0 = time.perf_counter()
+        ck = self._checkpoint_head(False, state["counters"]["step"], state["t"])
+        ck.update(observer=self.state_dict(), stepper=state)
+        self.w.write_checkpoint(ck)
+        dt = time.perf_counter() - t0
+        self.timing["output"] += dt
+        self.timing["checkpoint"] += dt
+        self.checkpoints += 1
+
+    def final_checkpoint(self, summary, steps: int, t: float) -> None:
+        """The run has ended: the checkpoint becomes its final summary (without timings),
+        so that ``--resume`` knows there is nothing left to run."""
+        if self.identity is None:
+            return
+        t0 = time.perf_counter()
+        ck = self._checkpoint_head(True, steps, t)
+        ck["summary"] = {k: v for k, v in summary.items()
+                         if k not in TIMING_KEYS and k not in RESUME_KEYS}
+        self.w.write_checkpoint(ck)
+        self.timing["output"] += time.perf_counter() - t0
 
     def _report(self, event, step, t, iterations):
         if self.progress is None:
@@ -122,9 +196,9 @@ class _Observer:
             raise _output_error(exc, self.w.out_dir / "newton.csv") from exc
 
     def history_row(self, step, t, U, R, nr):
-        row = {"step": step, "time": t, "dt": t - getattr(self, "_t_prev", 0.0)}
+        row = {"step": step, "time": t, "dt": t - self._t_prev}
         self._t_prev = t
-        prev = getattr(self, "_flags_prev", {})
+        prev = self._flags_prev
         for g, dofs in self.b.groups.items():
             row[f"{g}.ux"] = float(U[dofs[:, 0]].mean())
             row[f"{g}.uy"] = float(U[dofs[:, 1]].mean())
@@ -298,8 +372,111 @@ class _LogCapture:
         self.memory = self.file = None
 
 
-def run_case(case, out_dir, *, overwrite=False, progress=None,
-             log_file=True) -> tuple[dict, int]:
+@dataclass(frozen=True)
+class ResumePoint:
+    """Where the run in a result folder can be continued (:func:`resume_point`).
+
+    ``step``, ``time``: the last converged step saved and its pseudo-time; ``ended``: the
+    run had ended (completed, failed, or stopped by ``specimen.stop_fraction``): there is
+    nothing to run, ``summary`` is its final summary (timings aside); ``status``: the
+    status in ``summary.json`` (``running`` after a kill, ``interrupted`` after Ctrl-C,
+    ``failed`` after e.g. a full disk, or the final one)."""
+
+    out_dir: Path
+    step: int
+    time: float
+    ended: bool
+    status: str
+    summary: dict | None = None
+    checkpoint: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def summary_written(self) -> bool:
+        """``summary.json`` already says how the run ended (nothing at all left to do)."""
+        return self.ended and self.status not in ("running", "interrupted", "unknown")
+
+
+def _case_header(case) -> str:
+    source = f" from {case.path}" if case.path is not None else ""
+    return (f"# the resolved case (every default filled in){source}\n"
+            f"# relative paths are relative to the case file's folder\n\n")
+
+
+def _case_body(case) -> str:
+    from fem_contact.interfaces.config import case_to_dict, dump_toml
+
+    return dump_toml(case_to_dict(case))
+
+
+def _strip_header(text: str) -> list[str]:
+    lines = text.splitlines()
+    while lines and (not lines[0].strip() or lines[0].startswith("#")):
+        lines.pop(0)
+    return lines
+
+
+def _sha256(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def resume_point(case, out_dir) -> ResumePoint:
+    """Check that ``out_dir`` holds a run of ``case`` that can be resumed, and where.
+
+    Raises :class:`CaseError` (``key="--resume"``, exit 2) naming the reason: no such
+    folder, no ``checkpoint.npz`` (the run was stopped before its first step converged,
+    or was not made by fem-contact), no ``case.toml``, a case that differs from the one
+    the run was started with (the first differing line of the resolved case), or an
+    unreadable checkpoint. Nothing is written."""
+    out = Path(out_dir)
+    if not out.is_dir():
+        raise CaseError(f"output folder {out} does not exist: nothing to resume",
+                        key="--resume")
+    stored_case = out / CASE
+    try:
+        stored = stored_case.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise CaseError(f"{out} has no {CASE}: it does not hold a run to resume",
+                        key="--resume") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CaseError(f"cannot read {stored_case} ({exc})", key="--resume") from exc
+    body = _case_body(case)
+    a, b = _strip_header(stored), _strip_header(body)
+    if a != b:
+        i = next((k for k, (x, y) in enumerate(zip(a, b, strict=False)) if x != y),
+                 min(len(a), len(b)))
+        there = a[i] if i < len(a) else "(end of file)"
+        here = b[i] if i < len(b) else "(end of file)"
+        table = next((ln for ln in reversed(b[:i]) if ln.startswith("[")), "")
+        raise CaseError(
+            f"the case differs from the one the run in {out} was started with "
+            f"({CASE}{', in ' + table if table else ''}: {there!r}, given: {here!r}); give "
+            "the same case file and --set options, or start again with --overwrite",
+            key="--resume")
+    path = out / CHECKPOINT
+    try:
+        ck = read_checkpoint(path)
+    except FileNotFoundError:
+        raise CaseError(
+            f"no checkpoint in {out} ({CHECKPOINT}): the run was stopped before its first "
+            "step converged; start it again with --overwrite", key="--resume") from None
+    if (not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT
+            or ck.get("version") != CHECKPOINT_VERSION):
+        raise CaseError(f"{path} is not a checkpoint this version of fem-contact reads",
+                        key="--resume")
+    if ck.get("case_sha256") != _sha256(body):
+        raise CaseError(f"{path} was written for another case than {out / CASE} (was the "
+                        "folder changed by hand?); start again with --overwrite",
+                        key="--resume")
+    try:
+        status = str(json.loads((out / SUMMARY).read_text(encoding="utf-8"))["status"])
+    except (OSError, ValueError, KeyError, TypeError):
+        status = "unknown"
+    return ResumePoint(out, int(ck["step"]), float(ck["time"]), bool(ck["final"]), status,
+                       ck.get("summary"), ck)
+
+
+def run_case(case, out_dir, *, overwrite=False, progress=None, log_file=True,
+             resume=False, checkpoint=True) -> tuple[dict, int]:
     """Run ``case`` into ``out_dir``; returns (summary, exit status 0 or 1).
 
     ``progress``: called with a :class:`RunProgress` after every converged step and when a
@@ -310,43 +487,119 @@ def run_case(case, out_dir, *, overwrite=False, progress=None,
     resolved case) and a ``summary.json`` with ``status = "running"`` until the run ends.
     A case that cannot run (:func:`~fem_contact.interfaces.config.check_runnable`: a body
     that nothing holds) raises CaseError first.
+
+    ``checkpoint``: keep ``checkpoint.npz`` (the state after the last converged step).
+    ``resume``: continue the interrupted run in ``out_dir`` from it (:func:`resume_point`
+    checks the folder first: CaseError, exit 2, if it cannot be resumed); the result files
+    are then those of an uninterrupted run, and the summary has ``resumed_from_step``. A
+    run that had ended is not run again: its summary is returned (and written, with the
+    plots, if the end was interrupted). Ctrl-C ends a run with ``status = "interrupted"``
+    in ``summary.json`` (and raises KeyboardInterrupt on).
     """
     from fem_contact.interfaces.config import check_runnable
 
     t_start = time.perf_counter()
     check_runnable(case)  # CaseError (exit 2): a body that nothing holds
-    check_out_dir(out_dir, overwrite=overwrite)  # CaseError (exit 2) before meshing
+    point = None
+    if resume:
+        if overwrite:
+            raise CaseError("--resume continues the run in the output folder; it cannot be "
+                            "combined with --overwrite", key="--resume")
+        point = resume_point(case, out_dir)  # CaseError (exit 2) before meshing
+        if point.summary_written:
+            log.info("%s: the run in %s has already ended (%s); nothing to resume",
+                     case.case.name, out_dir, point.status, extra={FILE_ONLY: True})
+            return _stored_summary(point), 0 if point.status == "completed" else 1
+    else:
+        check_out_dir(out_dir, overwrite=overwrite)  # CaseError (exit 2) before meshing
     capture = _LogCapture(log_file)
     try:
-        return _run(case, out_dir, overwrite, progress, capture, t_start)
+        if point is not None and point.ended:
+            return _finish_ended(case, point, capture, t_start)
+        return _run(case, out_dir, overwrite, progress, capture, t_start, point, checkpoint)
     finally:
         capture.close()
 
 
-def _run(case, out_dir, overwrite, progress, capture, t_start):
-    from fem_contact.interfaces.config import case_to_dict, dump_toml
+def _stored_summary(point: ResumePoint) -> dict:
+    try:
+        return json.loads((point.out_dir / SUMMARY).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return dict(point.summary or {})
 
+
+def _finish_ended(case, point, capture, t_start):
+    """The run had ended but was stopped while writing its plots or its summary: write
+    them (the stepping is not repeated)."""
+    writer = ResultWriter(point.out_dir, resume=True)
+    writer.remove_temporary()
+    capture.open(writer.log_path)
+    log.info("%s: the run had ended at step %d; writing its plots and summary",
+             case.case.name, point.step)
+    summary = dict(point.summary or {})
+    summary["resumed_from_step"] = point.step
+    for k in TIMING_KEYS:
+        summary[k] = 0.0
+    try:
+        _curve(case, writer)
+    except Exception as exc:  # a plot must never lose results
+        log.warning("plot failed: %s", exc)
+    summary["wall_time"] = time.perf_counter() - t_start
+    writer.write_summary(summary)
+    return summary, 0 if summary.get("status") == "completed" else 1
+
+
+def _check_fits(ck, sc) -> None:
+    """A checkpoint whose saved state does not fit the scene built now: CaseError."""
+    try:
+        st = ck["stepper"]
+        if np.shape(st["U"]) != (sc.n_dofs,):
+            raise ValueError(f"{np.size(st['U'])} DOFs saved, {sc.n_dofs} built")
+        sc.load_state_dict(st["scene"])  # loaded again by Stepper.run(resume=...)
+        for k in ("curve", "t_prev", "flags_prev", "steps", "total_iterations", "cutbacks"):
+            ck["observer"][k]  # noqa: B018 (present)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CaseError(f"the checkpoint does not fit the model built from the case ({exc}); "
+                        "start again with --overwrite", key="--resume") from exc
+
+
+def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, checkpoint=True):
     built = build(case)  # CaseError (exit 2) before any output is made
     t_build = time.perf_counter() - t_start
     sc = built.scene
-    writer = ResultWriter(out_dir, overwrite=overwrite)
+    ck = point.checkpoint if point is not None else None
+    identity = {"case_sha256": _sha256(_case_body(case)), "model_sha256": sc.fingerprint()}
+    if ck is not None and ck.get("model_sha256") != identity["model_sha256"]:
+        raise CaseError(f"the model built from the case is not the one the run in {out_dir} "
+                        "was made with (a mesh file or the mesh cache changed?); start "
+                        "again with --overwrite", key="--resume")
+    if ck is not None:
+        _check_fits(ck, sc)
+    writer = ResultWriter(out_dir, overwrite=overwrite, resume=ck is not None)
+    if ck is not None:
+        writer.resume_at(int(ck["step"]), ck["series"])
     capture.open(writer.log_path)
-    obs = _Observer(built, writer, case, progress, t_start)
+    obs = _Observer(built, writer, case, progress, t_start,
+                    checkpoint=identity if checkpoint else None)
     summary = {"case": case.case.name, "status": "running", "message": "running",
                "dofs": int(sc.n_dofs),
                "bodies": {n: {"nodes": int(b.n_nodes), "elements": int(b.n_elements)}
                           for n, b in zip(sc.body_names, sc.bodies, strict=True)},
                "contact_slave_nodes": {i.name: int(len(i.slaves)) for i in sc.interfaces}}
+    if ck is not None:
+        obs.load_state_dict(ck["observer"])
+        summary["resumed_from_step"] = int(ck["step"])
+        log.info("%s: resuming from the checkpoint of step %d (t = %.6g)", case.case.name,
+                 int(ck["step"]), float(ck["time"]))
     code = 1
     try:
-        source = f" from {case.path}" if case.path is not None else ""
-        writer.write_text(CASE, f"# the resolved case (every default filled in){source}\n"
-                          f"# relative paths are relative to the case file's folder\n\n"
-                          + dump_toml(case_to_dict(case)))
+        if ck is None:
+            writer.write_text(CASE, _case_header(case) + _case_body(case))
         writer.write_summary(summary)
         summary.update(status="failed", message="")
         stepper = Stepper(sc, built.prescribed, built.newton, built.steps, obs, built.loads)
-        res = stepper.run()
+        res = stepper.run(resume=ck["stepper"] if ck is not None else None)
+        obs.flush_newton()  # the last attempt's rows (a run that failed)
         summary.update(status=res.status, message=res.message, steps=res.steps,
                        newton_iterations=res.iterations, cutbacks=res.cutbacks,
                        end_time=res.time, jump_refinements=res.refinements,
@@ -363,6 +616,7 @@ def _run(case, out_dir, overwrite, progress, capture, t_start):
                 summary["hertz"] = _hertz(case, built, res.U)
             except ValueError as exc:
                 summary["hertz"] = {"error": str(exc)}
+        obs.final_checkpoint(summary, res.steps, res.time)
     except FemContactError as exc:
         msg = str(exc)
         if isinstance(exc, OutputError):
@@ -371,10 +625,21 @@ def _run(case, out_dir, overwrite, progress, capture, t_start):
                        newton_iterations=obs.total_iterations, cutbacks=obs.cutbacks)
         code = 1
         log.error("%s", msg, extra={FILE_ONLY: True})
+    except KeyboardInterrupt:
+        summary.update(status="interrupted",
+                       message=f"interrupted after {obs.steps} converged step(s); continue "
+                       "with --resume", steps=obs.steps,
+                       newton_iterations=obs.total_iterations, cutbacks=obs.cutbacks)
+        log.warning("%s: %s", case.case.name, summary["message"], extra={FILE_ONLY: True})
+        raise
     finally:
         summary["wall_time"] = time.perf_counter() - t_start
         summary["time_build"] = t_build
         summary["time_output"] = obs.timing["output"]
+        if obs.checkpoints:
+            log.info("checkpoints: %d written, %.2f ms each", obs.checkpoints,
+                     1e3 * obs.timing["checkpoint"] / obs.checkpoints,
+                     extra={FILE_ONLY: True})
         try:
             obs.flush_newton()  # the last attempt's rows (a run that failed)
         except FemContactError as exc:

@@ -104,6 +104,16 @@ class DirectSolver:
         self.method = "superlu" if method == "superlu" else method
         self._perm = None
 
+    @property
+    def ordering(self) -> np.ndarray | None:
+        """The fill-reducing ordering in use (``"auto"``), or None before the first solve;
+        settable, so that a resumed run factorises exactly as the interrupted one did."""
+        return self._perm
+
+    @ordering.setter
+    def ordering(self, perm) -> None:
+        self._perm = None if perm is None else np.asarray(perm, dtype=np.int64)
+
     def solve(self, K, b):
         if b.size == 0:
             return b.copy()

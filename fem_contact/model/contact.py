@@ -311,6 +311,52 @@ class ContactInterface:
         self.seg_c = self._trial_seg
         self.xi_c = self._trial_xi
 
+    def state_dict(self) -> dict:
+        """The committed history after a converged step, as copies: what the next steps
+        depend on beyond the set-up (which ``__init__`` and ``set_bonds`` rebuild): the law
+        state per slave node, the committed contact point (``seg_c``, ``xi_c``) and the
+        state flags of the last evaluation (``changes`` of the next evaluation is counted
+        against them). ``_pieces`` and ``broke_in_step`` are made by :meth:`begin_step`,
+        the trial values by :meth:`evaluate`; neither is needed at a step boundary."""
+        return {"name": self.name,
+                "state_keys": list(self.state),
+                "state": {k: np.array(v, copy=True) for k, v in self.state.items()},
+                "seg_c": self.seg_c.copy(), "xi_c": self.xi_c.copy(),
+                "last_flags": self._last_flags.copy()}
+
+    def load_state_dict(self, d) -> None:
+        """Restore :meth:`state_dict` (a checkpoint) into an interface built the same way.
+        Raises ``ValueError`` if the interface does not match (name, number of slaves,
+        history fields)."""
+        S = len(self.slaves)
+        if d["name"] != self.name:
+            raise ValueError(f"contact {self.name!r}: the saved state is of {d['name']!r}")
+        keys = list(d["state_keys"])
+        if set(keys) - set(self.state) - {"eps_t_p"} or set(self.state) - set(keys):
+            raise ValueError(f"contact {self.name!r}: saved history fields {keys} do not "
+                             f"match the law's {list(self.state)}")
+        arrays = [d["seg_c"], d["xi_c"], d["last_flags"], *(d["state"][k] for k in keys)]
+        if any(np.shape(a) != (S,) for a in arrays):
+            raise ValueError(f"contact {self.name!r}: saved state is not of {S} slave nodes")
+        self.state = {k: np.array(d["state"][k], copy=True) for k in keys}
+        self.seg_c = np.array(d["seg_c"], dtype=np.int64, copy=True)
+        self.xi_c = np.array(d["xi_c"], dtype=float, copy=True)
+        self._last_flags = np.array(d["last_flags"], dtype=np.uint8, copy=True)
+        self._trial_state = self._trial_seg = self._trial_xi = None
+        self._pieces = None
+        self.last = None
+        self.changes = 0
+        self.freeze_breakage = False
+        self.broke_in_step = np.zeros(S, dtype=bool)
+
+    def setup_arrays(self) -> dict:
+        """The discrete set-up the history refers to (slave nodes, master segments, which
+        nodes are bonded to which segment), for a fingerprint: a checkpoint is only valid
+        for an interface built the same way. (Weights, gaps and bond frames follow from
+        these and the coordinates.)"""
+        return {"slaves": self.slaves, "segments": self.segments, "bonded": self.bonded,
+                "seg_bond": self.seg_bond}
+
     def _split_areas(self, U, seg_x, seg, xi, found):
         """Pieces (slave, segment, weight, xi_centroid) of the slave areas on the master.
 

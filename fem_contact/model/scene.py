@@ -235,3 +235,58 @@ class Scene:
     def commit(self):
         for iface in self.interfaces:
             iface.commit()
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict:
+        """The history after a converged step (copies): every interface's committed state
+        (:meth:`ContactInterface.state_dict`) and the stabilising springs' anchors. The
+        rest of the scene (meshes, stiffness, bonds' set-up) is rebuilt from the case."""
+        anchors = None if self.stabilisation is None else self.stabilisation[2].copy()
+        return {"interfaces": [i.state_dict() for i in self.interfaces],
+                "stabilisation_anchors": anchors}
+
+    def load_state_dict(self, d) -> None:
+        """Restore :meth:`state_dict` into a scene built the same way (``ValueError`` if it
+        is not: other interfaces, slave counts or stabilisation)."""
+        saved = d["interfaces"]
+        if [s["name"] for s in saved] != [i.name for i in self.interfaces]:
+            raise ValueError(f"contact interfaces {[s['name'] for s in saved]} saved, "
+                             f"{[i.name for i in self.interfaces]} built")
+        anchors = d.get("stabilisation_anchors")
+        if (anchors is None) != (self.stabilisation is None):
+            raise ValueError("stabilising springs: saved and built scenes differ")
+        for iface, s in zip(self.interfaces, saved, strict=True):
+            iface.load_state_dict(s)
+        if anchors is not None:
+            if np.shape(anchors) != (self.n_dofs,):
+                raise ValueError("stabilising springs: saved anchors of another size")
+            self.stabilisation[2][:] = anchors
+
+    def fingerprint(self) -> str:
+        """SHA-256 of what a saved history refers to: the DOF layout, the contact node
+        table (reference coordinates, as read from the meshes), the sparsity of the bodies'
+        stiffness and every interface's discrete set-up (slaves, segments, bonds). Two
+        scenes built from the same case and the same meshes give the same value (values
+        computed from these, such as the stiffness, are left out: they may differ in the
+        last bit between machines without the model being another)."""
+        import hashlib
+
+        h = hashlib.sha256()
+
+        def add(label, a):
+            a = np.ascontiguousarray(a)
+            h.update(f"{label}:{a.dtype.str}:{a.shape}".encode())
+            h.update(a.tobytes())
+
+        add("n_dofs", np.array([self.n_dofs]))
+        add("X", self.X)
+        add("dofs", self.dofs)
+        K = self.K_bodies.tocsr()
+        add("K.indptr", K.indptr)
+        add("K.indices", K.indices)
+        for iface in self.interfaces:
+            for k, a in iface.setup_arrays().items():
+                add(f"{iface.name}.{k}", a)
+        if self.stabilisation is not None:
+            add("stabilisation.dofs", self.stabilisation[1])
+        return h.hexdigest()

@@ -26,6 +26,12 @@ is not a quasi-static path but a dynamic event), never silently.
 On convergence the contact history is committed (never before), and the observer's
 ``on_step`` is called; it may return a string to stop the run (e.g. the specimen stress
 has fallen to a fraction of its peak).
+
+Checkpoints: once a converged step is accepted and the next one is not begun (unless it
+was the last), the observer's ``on_checkpoint(state)`` receives :meth:`Stepper.state_dict`,
+everything the continuation depends on; ``Stepper.run(resume=state)`` on a stepper of a
+scene built the same way continues from it and takes the steps the uninterrupted run
+takes, bit for bit.
 """
 
 from __future__ import annotations
@@ -149,9 +155,9 @@ class Stepper:
     """Drive a scene through a loading programme.
 
     ``prescribed``: list of :class:`fem_contact.model.scene.Prescribed`;
-    ``observer``: object with optional ``on_newton(step, attempt, t, row)`` and
-    ``on_step(step, t, U, R, result)`` methods (output, progress); ``on_step`` may return
-    a message to stop the run there.
+    ``observer``: object with optional ``on_newton(step, attempt, t, row)``,
+    ``on_step(step, t, U, R, result)`` and ``on_checkpoint(state)`` methods (output,
+    progress, restart); ``on_step`` may return a message to stop the run there.
     """
 
     def __init__(self, scene, prescribed, newton_opts: NewtonOptions, step_opts: StepOptions,
@@ -279,9 +285,12 @@ class Stepper:
         return float(R[self.fixed] @ direction) / nrm
 
     # ------------------------------------------------------------------ running
-    def run(self, U0=None) -> RunResult:
+    def run(self, U0=None, *, resume=None) -> RunResult:
+        """Step through the loading from U0 (default zero), or continue from ``resume``, a
+        :meth:`state_dict` saved after a converged step (a checkpoint): the continuation
+        is the one the saved run would have taken, bit for bit, given a scene and an
+        observer restored to the same step (``Scene.load_state_dict``)."""
         s = self.sopts
-        U = np.zeros(self.scene.n_dofs) if U0 is None else U0.copy()
         self._t_start = _time.perf_counter()
         self._res = RunResult("completed", "completed")
         self._ctr = {"step": 0, "it": 0, "cut": 0, "refine": 0, "freeze": 0, "ref": 0.0,
@@ -289,21 +298,112 @@ class Stepper:
         self._frozen = False
         self._last_inc = None  # last converged increment of all DOFs
         self._R_last = None
+        self._boundary = None
         method = s.path.method if s.path is not None else None
-        if method in (None, "auto"):
-            U, t, done = self._run_control(U, 0.0, allow_switch=method == "auto")
+        ctl, pth = None, None
+        if resume is not None:
+            U, t, mode, ctl, pth = self._restore(resume)
         else:
-            U, t, done = U, 0.0, False
+            U = np.zeros(self.scene.n_dofs) if U0 is None else U0.copy()
+            t, mode = 0.0, "control" if method in (None, "auto") else "path"
+        done = False
+        if mode == "control":
+            U, t, done = self._run_control(U, t, allow_switch=method == "auto", resume=ctl)
         if not done:
-            self._res.path_from_step = self._ctr["step"] + 1
-            auto = "indirect" if s.path.control is not None else "arc_length"
-            U, t = self._run_path(U, t, s.path.method if method != "auto" else auto)
+            if pth is None:
+                self._res.path_from_step = self._ctr["step"] + 1
+                auto = "indirect" if s.path.control is not None else "arc_length"
+                pmethod = s.path.method if method != "auto" else auto
+            else:
+                pmethod = pth["method"]
+            U, t = self._run_path(U, t, pmethod, resume=pth)
         res = self._res
         c = self._ctr
         res.steps, res.iterations, res.cutbacks = c["step"], c["it"], c["cut"]
         res.refinements, res.freeze_retries = c["refine"], c["freeze"]
         res.time, res.U, res.wall = t, U, _time.perf_counter() - self._t_start
         return res
+
+    # ------------------------------------------------------------------ checkpoints
+    STATE_VERSION = 1
+
+    def _checkpoint(self, U, t, mode, **local):
+        """At a step boundary (a converged step, the next not begun): remember what the
+        continuation depends on and hand it to the observer's ``on_checkpoint``.
+
+        Within a step the stepper also keeps cut-back and refinement counts, a pending
+        jump, the tangent-retry flag, the arc-length flip and the frozen breakage; all of
+        them are reset when a step is accepted, so none is needed here."""
+        self._boundary = (U, t, mode, local)
+        if self.observer is not None and hasattr(self.observer, "on_checkpoint"):
+            self.observer.on_checkpoint(self.state_dict())
+
+    def state_dict(self) -> dict:
+        """The stepper's state after the last converged step (copies; plain numbers,
+        strings and numpy arrays): displacements, load factor, the stepping mode and its
+        step size (``dt``; or the path following's ``dl``, ``dl0``, control orientation,
+        step count), the counters and the last increment, reaction and peak driving force,
+        the warnings so far, the scene's history (:meth:`Scene.state_dict`) and the linear
+        solver's ordering (kept for the run: a new one would change round-off).
+        :meth:`run` with ``resume=`` continues from it."""
+        if self._boundary is None:
+            raise RuntimeError("no converged step to save yet")
+        U, t, mode, local = self._boundary
+        res = self._res
+
+        def arr(a):
+            return None if a is None else np.array(a, copy=True)
+
+        return {
+            "version": self.STATE_VERSION,
+            "mode": mode,
+            "t": float(t),
+            "U": arr(U),
+            "counters": {k: (int(v) if k not in ("ref", "pmax") else float(v))
+                         for k, v in self._ctr.items()},
+            "last_inc": arr(self._last_inc),
+            "R_last": arr(self._R_last),
+            "warnings": list(res.warnings),
+            "step_iterations": np.asarray(res.step_iterations, dtype=np.int64),
+            "path_from_step": res.path_from_step,
+            "local": {k: (float(v) if isinstance(v, (float, np.floating)) else v)
+                      for k, v in local.items()},
+            "scene": self.scene.state_dict(),
+            "solver_ordering": arr(self.solver.ordering),
+        }
+
+    def _restore(self, st):
+        """Load a :meth:`state_dict`; returns (U, t, mode, control locals, path locals)."""
+        if st.get("version") != self.STATE_VERSION:
+            raise ValueError(f"saved stepper state of version {st.get('version')!r}, "
+                             f"this code reads {self.STATE_VERSION}")
+        U = np.array(st["U"], dtype=float, copy=True)
+        if U.shape != (self.scene.n_dofs,):
+            raise ValueError(f"saved displacements of {U.size} DOFs, the scene has "
+                             f"{self.scene.n_dofs}")
+        c = st["counters"]
+        self._ctr = {k: (float(c[k]) if k in ("ref", "pmax") else int(c[k]))
+                     for k in self._ctr}
+        self._last_inc = None if st["last_inc"] is None else np.array(st["last_inc"], float)
+        self._R_last = None if st["R_last"] is None else np.array(st["R_last"], float)
+        self._res.warnings = list(st["warnings"])
+        self._res.step_iterations = [int(i) for i in st["step_iterations"]]
+        pfs = st["path_from_step"]
+        self._res.path_from_step = None if pfs is None else int(pfs)
+        self.scene.load_state_dict(st["scene"])
+        if st["solver_ordering"] is not None:
+            # DirectSolver keeps the ordering of the first factorisation of a run; the
+            # continuation must factorise with the same one to round off the same way
+            self.solver.ordering = st["solver_ordering"]
+        t = float(st["t"])
+        local = dict(st["local"])
+        mode = st["mode"]
+        self._boundary = (U, t, mode, local)
+        if mode == "control":
+            return U, t, mode, local, None
+        if mode == "path":
+            return U, t, mode, None, local
+        raise ValueError(f"saved stepper state has an unknown mode {mode!r}")
 
     def _notify_newton(self, nr, step, attempt, t):
         if self.observer is not None and nr is not None and hasattr(self.observer, "on_newton"):
@@ -341,15 +441,19 @@ class Stepper:
             return self.observer.on_step(c["step"], t, U, R, nr)
         return None
 
-    def _run_control(self, U, t, allow_switch=False):
+    def _run_control(self, U, t, allow_switch=False, resume=None):
         """Load/displacement control from (U, t). Returns (U, t, done); ``done`` is False
-        only when ``allow_switch`` and a step failed (continue with path following)."""
+        only when ``allow_switch`` and a step failed (continue with path following).
+        ``resume``: the step size and last increment saved at a step boundary."""
         s, scene, c, res = self.sopts, self.scene, self._ctr, self._res
         dt = s.dt0
         consecutive, jumps = 0, 0
         pending = None  # the first jumped solution: accepted if refining it fails
         tangent_retry = False
         dU_last, dt_last = None, None
+        if resume is not None:
+            dt, dt_last = resume["dt"], resume["dt_last"]
+            dU_last = self._last_inc
         eps_t = 1e-12 * s.end_time
         while t < s.end_time - eps_t:
             t_new = min(t + dt, s.end_time)
@@ -480,10 +584,13 @@ class Stepper:
                 return U, t, True
             if nr.iterations <= s.easy_iterations:
                 dt = min(dt * s.growth, s.dt_max)
+            if t < s.end_time - eps_t:
+                self._checkpoint(U, t, "control", dt=dt, dt_last=dt_last)
         return U, t, True
 
-    def _run_path(self, U, t, method):
-        """Path following from the converged state (U, t)."""
+    def _run_path(self, U, t, method, resume=None):
+        """Path following from the converged state (U, t); ``resume``: the step length,
+        control orientation and counts saved at a step boundary."""
         s, scene, c, res = self.sopts, self.scene, self._ctr, self._res
         po = s.path or PathOptions()
         free, fixed = self.free, self.fixed
@@ -497,6 +604,9 @@ class Stepper:
         csign = None
         flipped, flip_sign = False, 1.0
         start_step = c["step"]
+        if resume is not None:
+            dl[0], dl0, csign = resume["dl"], resume["dl0"], resume["csign"]
+            n_path, start_step = int(resume["n_path"]), int(resume["start_step"])
         while t < s.end_time * (1 - 1e-12):
             if n_path >= po.max_steps:
                 res.status = "failed"
@@ -647,6 +757,9 @@ class Stepper:
                 res.status = "failed"
                 res.message = f"path following ran back past t = {-s.end_time:g}"
                 break
+            if t < s.end_time * (1 - 1e-12):
+                self._checkpoint(U, t, "path", method=method, dl=dl[0], dl0=dl0, csign=csign,
+                                 n_path=n_path, start_step=start_step)
         log.info("path following: %d steps from step %d", n_path, start_step + 1)
         return U, t
 

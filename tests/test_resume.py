@@ -1,0 +1,378 @@
+"""Checkpoint and restart (issue 6, item 3).
+
+A run keeps ``checkpoint.npz`` (the state after its last converged step) in its output
+folder; ``fem-contact run CASE --out DIR --resume`` continues an interrupted run from it.
+The standard is the determinism test's: the resumed folder holds the same files as an
+uninterrupted run, byte for byte (``history.csv``, ``newton.csv``, every ``.vtu``, the
+``.pvd`` files, the plots, the final ``checkpoint.npz``), ``summary.json`` equal apart from
+its timing keys and ``resumed_from_step``; only ``run.log`` (timestamps) differs.
+
+* real processes killed by real signals (SIGKILL, twice in a row; SIGINT) mid-way through
+  ``tuff_micro_compression`` (VTK on), and SIGKILL in the snap-back of
+  ``hard/snapback_tension`` (indirect path following); after each kill every file left
+  is readable;
+* in-process interruptions (Ctrl-C raised from the progress callback) at chosen steps of
+  arc-length and ``auto`` path following (the switch from displacement control included);
+* the errors: no checkpoint, another case, a completed or failed run, --overwrite.
+
+Nothing here asserts on wall time.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import meshio
+import numpy as np
+import pytest
+
+from fem_contact.interfaces.cli import main
+from fem_contact.interfaces.config import load_case
+from fem_contact.interfaces.output import ResultWriter, read_checkpoint, read_history
+from fem_contact.interfaces.runner import resume_point, run_case
+
+REPO = Path(__file__).resolve().parents[1]
+TUFF = REPO / "cases" / "tuff_micro_compression.toml"
+SNAP = REPO / "cases" / "hard" / "snapback_tension.toml"
+BLOCK = REPO / "cases" / "uniform_block.toml"
+SNAP_SETS = ["output.vtk=true", "output.vtk_every=3"]
+# a soft block bonded by the softening law: it snaps back (see test_path_following.py)
+SOFT = ["materials.grain.E=3e9", "loading.amplitudes.programme=[[0.0,0.0],[1.0,-60.0]]",
+        "output.vtk=false"]
+IGNORED_KEYS = {"wall_time", "time_build", "time_output", "resumed_from_step"}
+
+
+# --------------------------------------------------------------------------- helpers
+
+def _files(folder: Path) -> list[str]:
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*")
+                  if p.is_file() and p.name != "run.log")
+
+
+def _summary(folder: Path) -> dict:
+    return json.loads((folder / "summary.json").read_text())
+
+
+def assert_same_results(ref: Path, got: Path) -> None:
+    """The determinism test's standard: same files, the same bytes; summary.json the same
+    data apart from timings and the resume key."""
+    files = _files(ref)
+    assert files == _files(got)
+    assert {"history.csv", "newton.csv", "summary.json", "case.toml",
+            "checkpoint.npz"} <= set(files)
+    for f in files:
+        if f != "summary.json":
+            assert (ref / f).read_bytes() == (got / f).read_bytes(), f"{f} differs"
+    a, b = _summary(ref), _summary(got)
+    assert {k: v for k, v in a.items() if k not in IGNORED_KEYS} == \
+        {k: v for k, v in b.items() if k not in IGNORED_KEYS}
+
+
+def assert_readable(folder: Path) -> None:
+    """Every result file left in the folder (temporary files of interrupted writes aside)
+    is complete: CSV tables parse with the header's width, JSON and TOML parse, every
+    .vtu reads with meshio, every .pvd parses and names files that exist, the checkpoint
+    loads."""
+    seen = set()
+    for p in sorted(folder.rglob("*")):
+        if not p.is_file() or p.name.startswith("."):
+            continue
+        seen.add(p.suffix)
+        if p.suffix == ".csv":
+            cols = read_history(p)  # raises on a short or long row
+            assert cols and len({len(v) for v in cols.values()}) == 1
+        elif p.suffix == ".json":
+            json.loads(p.read_text())
+        elif p.suffix == ".toml":
+            tomllib.loads(p.read_text())
+        elif p.suffix == ".vtu":
+            assert len(meshio.read(p).points) > 0
+        elif p.suffix == ".pvd":
+            for ds in ET.parse(p).getroot().iter("DataSet"):
+                assert (folder / ds.get("file")).is_file()
+        elif p.suffix == ".npz":
+            assert read_checkpoint(p)["step"] >= 1
+        elif p.suffix == ".png":
+            assert p.read_bytes().startswith(b"\x89PNG")
+    assert {".csv", ".json", ".toml", ".npz"} <= seen
+
+
+def _cli_cmd(case: Path, out: Path, sets, *extra) -> list[str]:
+    return [sys.executable, "-m", "fem_contact.interfaces.cli", "run", str(case), "--out",
+            str(out), "--quiet", *[x for s in sets for x in ("--set", s)], *extra]
+
+
+def _rows(out: Path) -> dict:
+    try:
+        return read_history(out / "history.csv")
+    except FileNotFoundError:
+        return {}
+
+
+def _interrupt(cmd, cwd, out: Path, ready, sig) -> subprocess.CompletedProcess:
+    """Start ``cmd``, send ``sig`` as soon as ``ready(history columns)`` holds."""
+    proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        while True:
+            if proc.poll() is not None:
+                _, err = proc.communicate()
+                pytest.fail(f"the run ended (status {proc.returncode}) before it could be "
+                            f"interrupted: {err}")
+            cols = _rows(out)
+            if cols and ready(cols):
+                break
+            time.sleep(0.005)
+        proc.send_signal(sig)
+        stdout, stderr = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    return subprocess.CompletedProcess(cmd, proc.returncode, stdout, stderr)
+
+
+def _resume(case, out, sets, cwd) -> subprocess.CompletedProcess:
+    p = subprocess.run(_cli_cmd(case, out, sets, "--resume"), cwd=cwd, capture_output=True,
+                       text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert "Traceback" not in p.stderr
+    return p
+
+
+@pytest.fixture(scope="module")
+def tuff_ref(tmp_path_factory):
+    """tuff_micro_compression run once, uninterrupted (in this process)."""
+    out = tmp_path_factory.mktemp("tuff") / "ref"
+    summary, code = run_case(load_case(TUFF), out)
+    assert code == 0, summary["message"]
+    return out
+
+
+# --------------------------------------------------------------------------- real kills
+
+def test_sigkill_twice_then_resume_gives_the_uninterrupted_results(tuff_ref, tmp_path):
+    out = tmp_path / "out"
+    cmd = _cli_cmd(TUFF, out, [])
+    p = _interrupt(cmd, tmp_path, out, lambda h: len(h["step"]) >= 5, signal.SIGKILL)
+    assert p.returncode == -signal.SIGKILL
+    assert_readable(out)
+    assert _summary(out)["status"] == "running"
+    first = resume_point(load_case(TUFF), out)
+    assert not first.ended and 4 <= first.step < 40
+    # killed again while resuming, then resumed to the end
+    p = _interrupt(_cli_cmd(TUFF, out, [], "--resume"), tmp_path, out,
+                   lambda h: len(h["step"]) >= first.step + 6, signal.SIGKILL)
+    assert p.returncode == -signal.SIGKILL
+    assert_readable(out)
+    second = resume_point(load_case(TUFF), out)
+    assert first.step < second.step < 40
+    p = _resume(TUFF, out, [], tmp_path)
+    assert f"resumed from step {second.step}" in p.stdout
+    assert_same_results(tuff_ref, out)
+    assert _summary(out)["resumed_from_step"] == second.step
+    log = (out / "run.log").read_text()
+    assert log.count("resuming from the checkpoint") == 2
+
+
+def test_sigint_then_resume_gives_the_uninterrupted_results(tuff_ref, tmp_path):
+    out = tmp_path / "out"
+    p = _interrupt(_cli_cmd(TUFF, out, []), tmp_path, out, lambda h: len(h["step"]) >= 8,
+                   signal.SIGINT)
+    assert p.returncode == 130, p.stderr
+    assert "Traceback" not in p.stderr
+    assert "--resume" in p.stderr  # says how to continue
+    assert_readable(out)
+    s = _summary(out)
+    assert s["status"] == "interrupted" and "--resume" in s["message"]
+    step = resume_point(load_case(TUFF), out).step
+    assert s["steps"] >= step >= 7
+    p = _resume(TUFF, out, [], tmp_path)
+    assert f"resumed from step {step}" in p.stdout
+    assert_same_results(tuff_ref, out)
+
+
+def test_sigkill_in_the_snap_back_then_resume(tmp_path):
+    """Indirect path following (the load factor falls): the checkpoint carries the path
+    state (step length, control orientation, path step count)."""
+    ref = tmp_path / "ref"
+    summary, code = run_case(load_case(SNAP, SNAP_SETS), ref)
+    assert code == 0, summary["message"]
+    assert summary["path_following_from_step"] == 1
+    out = tmp_path / "out"
+    p = _interrupt(_cli_cmd(SNAP, out, SNAP_SETS), tmp_path, out,
+                   lambda h: np.count_nonzero(h["dt"] < 0) >= 2, signal.SIGKILL)
+    assert p.returncode == -signal.SIGKILL
+    assert_readable(out)
+    ck = read_checkpoint(out / "checkpoint.npz")
+    st = ck["stepper"]
+    assert st["mode"] == "path" and st["local"]["method"] == "indirect"
+    assert st["local"]["csign"] in (-1.0, 1.0) and st["local"]["dl"] > 0
+    h = read_history(ref / "history.csv")
+    assert h["dt"][ck["step"] - 1] < 0, "the checkpoint is not in the snap-back"
+    assert ck["step"] < len(h["step"])
+    _resume(SNAP, out, SNAP_SETS, tmp_path)
+    assert_same_results(ref, out)
+    assert sum(f.endswith(".vtu") for f in _files(out)) >= 2 * (len(h["step"]) // 3)
+
+
+# --------------------------------------------------------------------------- in process
+
+def _interrupted_at(case, out, k):
+    """Run ``case`` into ``out`` and raise Ctrl-C from the progress callback when step k
+    has converged (its rows are written, its checkpoint not yet)."""
+    def stop(p):
+        if p.event == "step" and p.step == k:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_case(case, out, progress=stop)
+    assert _summary(out)["status"] == "interrupted"
+
+
+@pytest.mark.parametrize(("path", "extra", "steps"), [
+    ('solver.path={method="arc_length"}', ["loading.steps=20"], (2, 15)),
+    # displacement control fails at step 22 and switches to arc length (k = 22: the
+    # checkpoint is of displacement control, the switch is made again; k = 23: the first
+    # of path following); the path is cut short by max_steps (a failed run: its end is
+    # reproduced as well)
+    ('solver.path={method="auto",max_steps=12}', ["loading.steps=20"], (22, 23)),
+])
+def test_resume_of_path_following_in_process(tmp_path, path, extra, steps):
+    sets = [*SOFT, path, *extra]
+    ref = tmp_path / "ref"
+    summary, code = run_case(load_case(BLOCK, sets), ref)
+    assert summary["steps"] > max(steps), summary["message"]
+    for k in steps:
+        out = tmp_path / f"k{k}"
+        _interrupted_at(load_case(BLOCK, sets), out, k)
+        point = resume_point(load_case(BLOCK, sets), out)
+        assert point.step == k - 1 and not point.ended
+        s, c = run_case(load_case(BLOCK, sets), out, resume=True)
+        assert (s["status"], c) == (summary["status"], code)
+        assert s["resumed_from_step"] == k - 1
+        assert_same_results(ref, out)
+    if "auto" in path:
+        assert summary["path_following_from_step"] == 22
+        assert summary["status"] == "failed" and "max_steps" in summary["message"]
+        assert read_checkpoint(tmp_path / "k23" / "checkpoint.npz")["final"]
+
+
+def test_checkpoint_round_trip_is_exact_and_deterministic(tmp_path):
+    state = {"a": np.array([0.1, -0.0, np.inf, np.nan, 5e-324]),
+             "i": np.arange(4, dtype=np.int64), "b": np.array([True, False]),
+             "f": np.array([1, 2], dtype=np.uint8), "n": None, "x": 0.1 + 0.2,
+             "nested": [{"s": "text", "e": np.zeros((2, 3))}, 3, np.float64(2.5)]}
+    w = ResultWriter(tmp_path / "out")
+    w.write_checkpoint(state)
+    one = w.checkpoint_path.read_bytes()
+    w.write_checkpoint(state)
+    assert w.checkpoint_path.read_bytes() == one  # no timestamps
+    back = read_checkpoint(w.checkpoint_path)
+    for k in ("a", "i", "b", "f"):
+        assert back[k].dtype == state[k].dtype
+        assert back[k].tobytes() == state[k].tobytes()
+    assert back["n"] is None and back["x"] == 0.1 + 0.2
+    assert back["nested"][0]["s"] == "text" and back["nested"][0]["e"].shape == (2, 3)
+    assert back["nested"][1:] == [3, 2.5]
+    assert np.load(w.checkpoint_path)["i"].tolist() == [0, 1, 2, 3]  # numpy reads it too
+    # --overwrite starts again: the checkpoint is one of the files it removes
+    ResultWriter(tmp_path / "out", overwrite=True).close()
+    assert not w.checkpoint_path.exists()
+
+
+# --------------------------------------------------------------------------- errors
+
+@pytest.fixture
+def cli(capsys):
+    logger = logging.getLogger("fem_contact")
+    handlers = logger.handlers[:]
+
+    def run(*args):
+        try:
+            rc = main([str(a) for a in args])
+        except SystemExit as exc:  # a usage error (argparse)
+            rc = exc.code
+        finally:
+            logger.handlers[:] = handlers
+        out, err = capsys.readouterr()
+        return rc, out, err
+
+    return run
+
+
+def _one_line_error(rc, err, *words):
+    assert rc == 2, err
+    assert "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1, err
+    for w in words:
+        assert w in err, err
+
+
+def test_resume_without_checkpoint(cli, tuff_ref, tmp_path):
+    rc, _, err = cli("run", TUFF, "--out", tmp_path / "missing", "--resume")
+    _one_line_error(rc, err, "does not exist", "--resume")
+    (tmp_path / "empty").mkdir()
+    rc, _, err = cli("run", TUFF, "--out", tmp_path / "empty", "--resume")
+    _one_line_error(rc, err, "case.toml")
+    # the run was stopped before its first step converged: case.toml, no checkpoint
+    out = tmp_path / "early"
+    shutil.copytree(tuff_ref, out)
+    (out / "checkpoint.npz").unlink()
+    rc, _, err = cli("run", TUFF, "--out", out, "--resume")
+    _one_line_error(rc, err, "no checkpoint", "--overwrite")
+
+
+def test_resume_with_another_case(cli, tuff_ref):
+    before = {f: (tuff_ref / f).read_bytes() for f in _files(tuff_ref)}
+    rc, _, err = cli("run", TUFF, "--out", tuff_ref, "--resume", "--set", "loading.steps=41")
+    _one_line_error(rc, err, "differs", "steps = 40", "steps = 41")
+    rc, _, err = cli("run", SNAP, "--out", tuff_ref, "--resume")
+    _one_line_error(rc, err, "differs", "tuff_micro_compression", "snapback_tension")
+    assert before == {f: (tuff_ref / f).read_bytes() for f in _files(tuff_ref)}
+
+
+def test_resume_of_a_completed_run_runs_nothing(cli, tuff_ref):
+    before = {f: (tuff_ref / f).read_bytes() for f in _files(tuff_ref)}
+    log = (tuff_ref / "run.log").read_bytes()
+    rc, out, err = cli("run", TUFF, "--out", tuff_ref, "--resume")
+    assert rc == 0, err
+    assert "already ended (completed, 40 steps): nothing to resume" in out
+    assert before == {f: (tuff_ref / f).read_bytes() for f in _files(tuff_ref)}
+    assert (tuff_ref / "run.log").read_bytes() == log
+    rc, _, err = cli("run", TUFF, "--out", tuff_ref, "--resume", "--overwrite")
+    assert rc == 2 and "not allowed with" in err
+
+
+def test_resume_of_a_run_killed_while_writing_its_end(tuff_ref, tmp_path):
+    """The final checkpoint was written, the plots and summary.json not: --resume writes
+    them, without stepping again."""
+    out = tmp_path / "out"
+    shutil.copytree(tuff_ref, out)
+    s = _summary(out)
+    (out / "summary.json").write_text(json.dumps({**s, "status": "running"}))
+    (out / "curve.png").unlink()
+    summary, code = run_case(load_case(TUFF), out, resume=True)
+    assert code == 0 and summary["resumed_from_step"] == 40
+    assert_same_results(tuff_ref, out)
+
+
+def test_resume_of_a_failed_run_says_so(cli, tmp_path):
+    out = tmp_path / "out"
+    sets = ["--set", "output.vtk=false", *[x for s in SOFT for x in ("--set", s)]]
+    rc, _, err = cli("run", BLOCK, "--out", out, "--quiet", *sets)
+    assert rc == 1 and "no convergence" in err  # displacement control stops at the peak
+    n = _summary(out)["steps"]
+    rc, stdout, err = cli("run", BLOCK, "--out", out, "--resume", *sets)
+    assert rc == 1
+    assert f"already ended (failed, {n} steps): nothing to resume" in stdout
+    assert "no convergence" in err
