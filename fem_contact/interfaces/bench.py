@@ -11,6 +11,9 @@ wall time, peak stress, strain reached after the peak), then tuff_micro_compress
 mesh and step refinement: DOFs, time, and the deviation of the peak and of the whole
 curve (max over the finest run's strains) from the finest run.
 
+``predictor`` compares the first iterate of a step, from u_n or from the tangent predictor
+(``solver.predictor``), on shipped cases: Newton iterations, median wall time, the ratio.
+
 ``nts`` times the batched NTS kinematics + element vectors per pair (the contact kernel).
 
 ``hard`` runs every ``cases/hard/*.toml`` and its variants (the penalty sweep's decades,
@@ -102,6 +105,36 @@ def _run_variant(case_path, sets, repeat):
     return summ, hist, statistics.median(times[1:]) if repeat else times[0]
 
 
+def bench_predictor(repeat=3, quick=False):
+    """The first iterate of a step (``solver.predictor``): from u_n ("none") against the
+    tangent predictor, on shipped cases; and what "auto" picks. Medians of ``repeat`` runs,
+    the ratio tangent / none measured in the same run."""
+    cases = CASE.parent
+    names = ["hertz_disk_on_block", "tuff_micro_compression"]
+    if not quick:
+        names += ["tuff_micro_shear", "disk_drag"]
+    rows = []
+    for name in names:
+        res = {p: _run_variant(cases / f"{name}.toml", [f"solver.predictor={p}"], repeat)
+               for p in ("none", "tangent", "auto")}
+        (sn, _, tn), (st, _, tt), (sa, _, ta) = res["none"], res["tangent"], res["auto"]
+        from fem_contact.interfaces.config import load_case
+
+        soft = any(law.type == "elastoplastic"
+                   for law in load_case(cases / f"{name}.toml").laws.values())
+        sp_n, sp_t = sn.get("specimen"), st.get("specimen")
+        rows.append({
+            "case": name, "dofs": sn["dofs"],
+            "iterations none": sn["newton_iterations"], "time none [s]": tn,
+            "iterations tangent": st["newton_iterations"], "time tangent [s]": tt,
+            "time ratio tangent/none": tt / tn,
+            "auto uses": "tangent" if soft else "none (tangent on a retry)",
+            "iterations auto": sa["newton_iterations"], "time auto [s]": ta,
+            "peak change [%]": (100 * (sp_t["peak_stress"] / sp_n["peak_stress"] - 1)
+                                if sp_n and sp_t else float("nan"))})
+    return rows
+
+
 def bench_tuff(repeat=1, quick=False):
     """The tuff micro cases, and speed against error of tuff_micro_compression."""
     cases = CASE.parent
@@ -175,6 +208,8 @@ def main(args) -> int:
 
         plot = Path(args.out).with_name("snapback.png") if args.out else None
         text = _table(bench_hard(quick=args.quick, plot=plot))
+    elif args.name == "predictor":
+        text = _table(bench_predictor(repeat=args.repeat, quick=args.quick))
     elif args.name == "tuff":
         rows, study = bench_tuff(repeat=args.repeat, quick=args.quick)
         text = _table(rows) + "\n\n" + _table(study)
