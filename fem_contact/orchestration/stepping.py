@@ -79,8 +79,9 @@ class StepOptions:
     # whole increment, yields, and Newton can converge to the unstable softened branch
     # (measured: a soft block jumps to 0.865 MPa at t = 0.633 where the stable answer is
     # 0.977 MPa elastic; the jump check does not see a 9 % drop). The tangent predictor
-    # saves iterations but costs a factorisation: tuff compression 67 -> 39 iterations,
-    # 4.6 -> 5.2 s; Hertz 23 -> 23 iterations, 1.5 -> 2.2 s, hence not for hard laws.
+    # saves iterations but costs a factorisation (`fem-contact bench predictor`: tuff
+    # compression 67 -> 39 iterations at 1.05 x the time, Hertz 23 -> 23 at 1.15 x), hence
+    # not for laws that cannot soften.
     predictor: str = "auto"
     path: PathOptions | None = None
     jump_tolerance: float = 0.25  # fraction of the peak driving force; 0 disables
