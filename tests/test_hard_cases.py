@@ -107,10 +107,10 @@ def test_penalty_sweep_reports_iterations_and_condition(sweep):
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "E_n = 1e21 Pa/m (2.5e5 x E/h_c): completes only after cut-backs (at e93c09e: 7, 37 "
-    "steps instead of 4, 272 Newton iterations). newton.csv, step 1 attempt 0: |R| 4.4e4 -> "
-    "1.2e7 after the first correction (line search down to alpha = 1/256), then stuck near "
-    "5e6 with state_changes 0-4 for 5 iterations; same pattern at half and quarter steps"))
+    "E_n = 1e21 Pa/m (2.5e5 x E/h_c): completes only after cut-backs (11 cut-backs, 33 "
+    "steps instead of 4; at e93c09e: 7, 37 steps). newton.csv, step 1 attempt 0: |R| 4.4e4 "
+    "-> 1.2e7 after the first correction (line search down to alpha = 1/256), then stuck "
+    "near 5e6 with state_changes 0-4 for 5 iterations; same pattern at half and quarter steps"))
 def test_penalty_extreme_converges_without_cutbacks(run):
     r = run(hard._sweep(hard.PENALTY_EXTREME, " (extreme)")[0])
     _completed(r)
