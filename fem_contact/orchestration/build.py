@@ -55,7 +55,8 @@ def mesh_cache_dir(case) -> Path:
     env = os.environ.get("FEM_CONTACT_MESH_CACHE")
     if env:
         return Path(env)
-    for d in (case.base_dir, case.base_dir.parent):
+    # the case's folder, or up to two above it (cases/hard/X.toml finds meshes/ too)
+    for d in (case.base_dir, *list(case.base_dir.parents)[:2]):
         if (d / "meshes").is_dir():
             return d / "meshes" / "cache"
     return Path.home() / ".cache" / "fem_contact" / "meshes"
