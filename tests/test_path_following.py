@@ -187,3 +187,78 @@ def test_newton_detects_active_set_cycling():
     assert not res.converged
     assert res.reason.startswith("active-set cycling")
     assert res.iterations < 10
+
+
+def test_newton_path_traces_an_analytic_snap_back():
+    """Kernel level: a smoothly softening spring f(u) = k1 u exp(-u/u0) in series with a
+    linear spring k pulled at its end t. Equilibrium t = u + f(u)/k turns back where
+    f'(u) < -k (here k = 0.05 k1 < k1 e^-2). Indirect control on u, and the spherical
+    constraint with both roots offered, follow it to round-off."""
+    import scipy.sparse as sp
+
+    from fem_contact.kernels.newton import newton_path
+
+    k1, u0, k = 1.0, 1.0, 0.05
+
+    def f(u):
+        return k1 * u * np.exp(-u / u0), k1 * np.exp(-u / u0) * (1 - u / u0)
+
+    def fun(uv, t, tangent=True):
+        fu, dfu = f(uv[0])
+        R = np.array([fu - k * (t - uv[0])])
+        K = sp.csr_matrix([[dfu + k]]) if tangent else None
+        q = np.array([-k]) if tangent else None
+        return R, K, q, {"force_scale": 1.0, "constraint_scale": 1.0}
+
+    def t_exact(u):
+        return u + f(u)[0] / k
+
+    opts = NewtonOptions(rtol=1e-12, atol=1e-14)
+    # indirect: u grows by 0.05 per step, t is found
+    u, t = 0.0, 0.0
+    ts = []
+    for _ in range(160):  # u to 8: t falls from u ~ 1.15 to u ~ 4.15, then rises
+        def g_ind(uv, tt, _u=u):
+            return float(uv[0] - _u - 0.05), np.array([1.0]), 0.0
+        res = newton_path(fun, g_ind, np.array([u + 0.05]), t, opts)
+        assert res.converged, res.reason
+        u, t = float(res.u[0]), float(res.info["t"])
+        assert t == pytest.approx(t_exact(u), abs=1e-10)
+        ts.append(t)
+    ts = np.array(ts)
+    assert np.any(np.diff(ts) < 0)  # the snap-back was traced ...
+    assert np.all(np.diff(ts[100:]) > 0)  # ... and the path rises again after it
+
+    # spherical: |(du, dt)| = L, both roots offered, the smaller residual taken
+    class Sphere:
+        def __init__(self, u_n, t_n, L):
+            self.u_n, self.t_n, self.L = u_n, t_n, L
+
+        def __call__(self, uv, tt):
+            du, dt = uv[0] - self.u_n, tt - self.t_n
+            n = np.hypot(du, dt) or 1.0
+            return float(np.hypot(du, dt) - self.L), np.array([du / n]), dt / n
+
+        def roots(self, uv, tt, a, b):
+            w, dt0 = uv[0] - self.u_n + a[0], tt - self.t_n
+            A, B, C = b[0] ** 2 + 1.0, 2 * (w * b[0] + dt0), w * w + dt0 * dt0 - self.L ** 2
+            disc = B * B - 4 * A * C
+            if disc < 0:
+                return None
+            return ((-B + np.sqrt(disc)) / (2 * A), (-B - np.sqrt(disc)) / (2 * A))
+
+    u, t, du_prev, dt_prev = 0.0, 0.0, 0.0, 1.0
+    us = []
+    for _ in range(120):
+        L = 0.3
+        c = Sphere(u, t, L)
+        d = np.array([du_prev, dt_prev]) / np.hypot(du_prev, dt_prev)
+        res = newton_path(fun, c, np.array([u + L * d[0]]), t + L * d[1], opts)
+        assert res.converged, res.reason
+        un, tn = float(res.u[0]), float(res.info["t"])
+        assert np.hypot(un - u, tn - t) == pytest.approx(L, rel=1e-8)
+        assert tn == pytest.approx(t_exact(un), abs=1e-9)
+        du_prev, dt_prev, u, t = un - u, tn - t, un, tn
+        us.append(u)
+    assert np.all(np.diff(us) > 0)  # it went on along the path, through the turning points
+    assert us[-1] > 6.0
