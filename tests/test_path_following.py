@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fem_contact.interfaces.config import case_from_dict, load_case
+from fem_contact.interfaces.config import load_case
 from fem_contact.interfaces.output import read_history
 from fem_contact.interfaces.runner import run_case
 from fem_contact.kernels.elastoplastic import law_from_config, uniaxial_path_normal
@@ -70,8 +70,7 @@ def test_snap_back_of_a_softening_block_is_traced_exactly(tmp_path, path):
 
 
 def test_displacement_control_stops_at_the_snap_back_with_a_reason(tmp_path):
-    d = _drop_path(BLOCK)
-    case = case_from_dict(d, base_dir=BLOCK.parent, overrides=SOFT)
+    case = load_case(BLOCK, SOFT, drop=["solver.path"])
     summary, code = run_case(case, tmp_path / "out")
     h = read_history(tmp_path / "out" / "history.csv")
     assert code == 1 and summary["status"] == "failed"
@@ -79,14 +78,6 @@ def test_displacement_control_stops_at_the_snap_back_with_a_reason(tmp_path):
     # every converged step is kept, and the last is at the peak
     assert len(h["time"]) == summary["steps"] > 10
     assert h["specimen.stress"][-1] == pytest.approx(SIGMA_Y, rel=1e-3)
-
-
-def _drop_path(path):
-    import tomllib
-
-    d = tomllib.loads(path.read_text())
-    d.get("solver", {}).pop("path", None)
-    return d
 
 
 @pytest.fixture(scope="module")
@@ -122,7 +113,7 @@ def test_two_disk_snap_back_by_arc_length_agrees(tmp_path, snap_indirect):
 
 
 def test_two_disk_snap_back_under_displacement_control_stops(tmp_path):
-    case = case_from_dict(_drop_path(SNAP), base_dir=SNAP.parent)
+    case = load_case(SNAP, drop=["solver.path"])
     summary, code = run_case(case, tmp_path / "out")
     assert code == 1, summary["message"]
     h = read_history(tmp_path / "out" / "history.csv")

@@ -595,8 +595,11 @@ class Case(_Model):
 # --------------------------------------------------------------------------------------
 
 
-def load_case(path: str | Path, overrides: Iterable[str] = ()) -> Case:
-    """Read a TOML case file, apply ``--set`` overrides, validate and cross-check it."""
+def load_case(path: str | Path, overrides: Iterable[str] = (), drop: Iterable[str] = ()) -> Case:
+    """Read a TOML case file, apply ``--set`` overrides, validate and cross-check it.
+
+    ``drop``: dotted keys removed before the overrides (e.g. ``"solver.path"``, to run a
+    case without its path following; a key that is absent is ignored)."""
     path = Path(path)
     try:
         text = path.read_bytes().decode("utf-8")
@@ -612,6 +615,13 @@ def load_case(path: str | Path, overrides: Iterable[str] = ()) -> Case:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise CaseError(f"malformed TOML: {e}", key=str(path)) from None
+    for key in drop:
+        *parents, last = key.split(".")
+        d = data
+        for k in parents:
+            d = d.get(k, {}) if isinstance(d, dict) else {}
+        if isinstance(d, dict):
+            d.pop(last, None)
     path = path.resolve()
     return case_from_dict(data, base_dir=path.parent, overrides=overrides, path=path)
 

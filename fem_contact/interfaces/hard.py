@@ -145,21 +145,10 @@ class HardRun:
 
 def run_variant(v: Variant, out_dir) -> HardRun:
     """Run ``v`` into ``out_dir`` (which must not exist or be empty)."""
-    from fem_contact.interfaces.config import case_from_dict, load_case, read_toml
+    from fem_contact.interfaces.config import load_case
     from fem_contact.interfaces.runner import run_case
 
-    if v.drop:
-        data = read_toml(v.path)
-        for key in v.drop:
-            *parents, last = key.split(".")
-            d = data
-            for k in parents:
-                d = d.get(k, {})
-            d.pop(last, None)
-        case = case_from_dict(data, base_dir=v.path.parent, overrides=list(v.overrides),
-                              path=v.path)
-    else:
-        case = load_case(v.path, list(v.overrides))
+    case = load_case(v.path, list(v.overrides), drop=v.drop)
     summary, code = run_case(case, Path(out_dir))
     return HardRun(v, case, Path(out_dir), summary, code)
 

@@ -178,9 +178,11 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
         sigs.append(info.get("signature"))
         if "force_scale" in info:
             ref = max(ref_norm, float(info["force_scale"]))
+        # this iterate's row of newton.csv (every exit below appends it)
+        row = {"iteration": it, "residual": rn, "ref": ref, "energy": e_last or 0.0,
+               "alpha": 0.0, "changes": info.get("changes", 0)}
         if info.get("failed", False):
-            rows.append({"iteration": it, "residual": rn, "ref": ref, "energy": e_last or 0.0,
-                         "alpha": 0.0, "changes": info.get("changes", 0)})
+            rows.append(row)
             return NewtonResult(u, False, it, info.get("failed_reason",
                                                        "local return mapping failed"),
                                 rows, info)
@@ -191,14 +193,12 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
         # further factorisation is needed to find out
         if (res_ok and e_last is not None and e_last <= opts.etol * e0) or rn == 0.0 or (
                 res_ok and rn <= max(opts.atol, info.get("noise_floor", 0.0))):
-            rows.append({"iteration": it, "residual": rn, "ref": ref, "energy": e_last or 0.0,
-                         "alpha": 0.0, "changes": info.get("changes", 0)})
+            rows.append(row)
             return NewtonResult(u, True, it, "converged", rows, info)
         hist = [r["residual"] for r in rows] + [rn]
         w = opts.stall_window
         if it >= opts.stall_after and len(hist) > w and min(hist[-w:]) > 0.5 * min(hist[:-w]):
-            rows.append({"iteration": it, "residual": rn, "ref": ref, "energy": e_last or 0.0,
-                         "alpha": 0.0, "changes": info.get("changes", 0)})
+            rows.append(row)
             if res_ok:  # at round-off: the energy norm cannot fall further (E_n = 1e21)
                 return NewtonResult(u, True, it, "converged (residual; energy norm at "
                                     "round-off)", rows, info)
@@ -207,24 +207,20 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
                                 f"{info.get('changes', 0)})", rows, info)
         cyc = _cycling(sigs, hist, info.get("changes", 0))
         if cyc and not res_ok:
-            rows.append({"iteration": it, "residual": rn, "ref": ref, "energy": e_last or 0.0,
-                         "alpha": 0.0, "changes": info.get("changes", 0)})
+            rows.append(row)
             return NewtonResult(u, False, it, cyc, rows, info)
         if it == opts.max_iterations:
-            rows.append({"iteration": it, "residual": rn, "ref": ref, "energy": e_last or 0.0,
-                         "alpha": 0.0, "changes": info.get("changes", 0)})
+            rows.append(row)
             break
         du = -solver.solve(K, R)
         energy = abs(float(du @ R))
         if e0 is None:
             e0 = max(energy, 1e-300)
+        row["energy"] = energy
         if res_ok and energy <= opts.etol * e0:
-            rows.append({"iteration": it, "residual": rn, "ref": ref, "energy": energy,
-                         "alpha": 0.0, "changes": info.get("changes", 0)})
+            rows.append(row)
             return NewtonResult(u, True, it, "converged", rows, info)
         e_last = energy
-        row = {"iteration": it, "residual": rn, "ref": ref, "energy": energy, "alpha": 0.0,
-               "changes": info.get("changes", 0)}
         alpha = 1.0
         u_new = u + du
         R_new, K_new, info_new = fun(u_new, True)

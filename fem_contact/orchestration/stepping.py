@@ -411,6 +411,20 @@ class Stepper:
             for row in nr.rows:
                 self.observer.on_newton(step, attempt, row.get("t", t), row)
 
+    def _report_jump(self, t_j, dt_j, P_old, P_new, how, allow_switch, U) -> bool:
+        """An accepted unstable jump: a warning in the result, or, under ``auto``, the
+        switch to path following from the last converged state (True)."""
+        msg = (f"t={t_j:.6g}: the driving force fell from {P_old:.4g} to {P_new:.4g} in one "
+               f"step of {dt_j:.3g} ({how}): an unstable jump (snap-back or brittle "
+               "failure); the curve across it is not a quasi-static path")
+        if allow_switch:
+            log.warning("%s; switching to path following", msg)
+            self.scene.begin_step(U)  # discard the trial history of the jump
+            return True
+        log.warning(msg)
+        self._res.warnings.append(msg)
+        return False
+
     def _freeze_remedy(self, reason) -> bool:
         """Active-set cycling: retry the same step once with bond breakage frozen (a bond
         broken in one iteration stays broken). True when a retry is due."""
@@ -516,31 +530,18 @@ class Stepper:
                                  100 * drop / c["pmax"])
                         dt *= 0.5
                         continue
-                    msg = (f"t={t_new:.6g}: the driving force fell from {P_old:.4g} to "
-                           f"{P_new:.4g} in one step of {t_new - t:.3g} (refined {jumps} "
-                           "times): an unstable jump (snap-back or brittle failure); the "
-                           "curve across it is not a quasi-static path")
-                    if allow_switch:
-                        log.warning("%s; switching to arc-length path following", msg)
-                        scene.begin_step(U)  # discard the trial history of the jump
+                    if self._report_jump(t_new, t_new - t, P_old, P_new,
+                                         f"refined {jumps} times", allow_switch, U):
                         return U, t, False
-                    log.warning(msg)
-                    res.warnings.append(msg)
                 jumps, pending = 0, None
             if U_try is None and pending is not None:
                 # refining a jump does not converge (e.g. a brittle bond unzipping node by
                 # node, each a local snap-back): the jump is the answer; take the first one
                 t_j, U_try, dt, P_old, P_new = pending
-                msg = (f"t={t_j:.6g}: the driving force fell from {P_old:.4g} to {P_new:.4g} "
-                       f"in one step of {t_j - t:.3g}; smaller steps do not converge ({reason})"
-                       ": an unstable jump (snap-back or brittle failure); the curve across "
-                       "it is not a quasi-static path")
-                if allow_switch:
-                    log.warning("%s; switching to arc-length path following", msg)
-                    scene.begin_step(U)
+                if self._report_jump(t_j, t_j - t, P_old, P_new,
+                                     f"smaller steps do not converge: {reason}",
+                                     allow_switch, U):
                     return U, t, False
-                log.warning(msg)
-                res.warnings.append(msg)
                 t_new = t_j
                 scene.begin_step(U)
                 R, _, _ = scene.residual(U_try, tangent=False)  # its trial history again
@@ -559,8 +560,8 @@ class Stepper:
                            if consecutive > s.max_cutbacks
                            else f"the step would fall below loading.min_step ({s.dt_min:.3g})")
                     if allow_switch:
-                        log.warning("no convergence at t=%.6g (%s): switching to arc-length "
-                                    "path following", t_new, why)
+                        log.warning("no convergence at t=%.6g (%s): switching to path "
+                                    "following", t_new, why)
                         return U, t, False
                     res.status = "failed"
                     res.message = (f"no convergence at t={t_new:.6g} (dt={dt:.3g}, {why}; "
