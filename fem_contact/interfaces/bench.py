@@ -16,6 +16,14 @@ curve (max over the finest run's strains) from the finest run.
 
 ``nts`` times the batched NTS kinematics + element vectors per pair (the contact kernel).
 
+``solvers`` times the linear solvers of the Newton iterations (``solver.linear_solver``,
+:class:`fem_contact.kernels.newton.DirectSolver`) on the Hertz tangent and on synthetic
+disk-assembly matrices: factorisation + solve on a known and on a new sparsity pattern
+(medians of ``--repeat``), the first solve apart, the ratios to "auto" and the relative
+residual of each solution; methods not installed get one row saying so
+(:func:`bench_solvers`). A second table times whole runs of shipped cases with each solver
+(:func:`bench_solver_runs`). See docs/linear_solvers.md.
+
 ``hard`` runs every ``cases/hard/*.toml`` and its variants (the penalty sweep's decades,
 both stiffness limits, ...: :mod:`fem_contact.interfaces.hard`) once each, into a temporary
 directory, and prints one row per run: DOFs, steps, Newton iterations per step (mean/max),
@@ -191,6 +199,206 @@ def bench_nts(repeat=5, n=20000):
     return [{"pairs": n, "median_s": med, "us_per_pair": 1e6 * med / n}]
 
 
+def hertz_tangent_system(case_path=CASE):
+    """The Newton system of the first load step of the Hertz case: the tangent at the
+    step's converged state on the free DOFs (the contact zone closed), and as right-hand
+    side the step's first residual (the out-of-balance force of the applied displacement).
+    Returns ``(K, b)``."""
+    from fem_contact.interfaces.config import load_case
+    from fem_contact.kernels.newton import newton
+    from fem_contact.orchestration.build import build
+
+    built = build(load_case(case_path))
+    scene = built.scene
+    U = np.zeros(scene.n_dofs)
+    fixed = np.zeros(scene.n_dofs, dtype=bool)
+    t1 = built.steps.dt0
+    for p in built.prescribed:
+        fixed[p.dofs] = True
+        U[p.dofs] = p.ref * (1.0 if p.amplitude is None else float(p.amplitude(t1)))
+    free = np.nonzero(~fixed)[0]
+    scene.begin_step(np.zeros(scene.n_dofs))
+
+    def fun(uf, tangent=True):
+        U[free] = uf
+        R, K, info = scene.residual(U, tangent=tangent)
+        return R[free], (K[free][:, free] if tangent else None), info
+
+    R0, _, _ = fun(np.zeros(len(free)), tangent=False)
+    nr = newton(fun, np.zeros(len(free)), built.newton)
+    if not nr.converged:  # pragma: no cover - the shipped case converges
+        log.warning("hertz: the first step did not converge (%s)", nr.reason)
+    _, K, _ = fun(nr.u)
+    return K.tocsr(), -R0
+
+
+def disk_assembly_system(n_disks, block=96, links=3, seed=0):
+    """A synthetic tangent of a disk assembly: ``n_disks`` dense SPD blocks of size
+    ``block`` (a condensed elastic disk; 3 for a rigid disk: two translations and a
+    rotation) on a 2D grid, each neighbouring pair (right and up) coupled by ``links``
+    random springs between a DOF of each (contacts or bonds: symmetric positive
+    semi-definite, so K stays SPD). Returns ``(K, b)`` (CSR, random b)."""
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(seed)
+    Q, _ = np.linalg.qr(rng.normal(size=(block, block)))
+    B = (Q * np.logspace(0, 3, block)) @ Q.T  # condition number 1e3
+    B = 0.5 * (B + B.T)
+    K = sp.kron(sp.identity(n_disks, format="csr"), sp.csr_matrix(B), format="csr")
+    nx = int(np.ceil(np.sqrt(n_disks)))
+    ids = np.arange(n_disks)
+    pairs = [(i, i + 1) for i in ids if (i + 1) % nx and i + 1 < n_disks]
+    pairs += [(i, i + nx) for i in ids if i + nx < n_disks]
+    a = np.repeat(np.array(pairs), links, axis=0)
+    i = a[:, 0] * block + rng.integers(0, block, len(a))
+    j = a[:, 1] * block + rng.integers(0, block, len(a))
+    k = rng.uniform(0.1, 1.0, len(a)) * np.linalg.norm(B, 2)
+    rows = np.concatenate([i, j, i, j])
+    cols = np.concatenate([i, j, j, i])
+    vals = np.concatenate([k, k, -k, -k])
+    n = n_disks * block
+    K = (K + sp.csr_matrix((vals, (rows, cols)), shape=(n, n))).tocsr()
+    return K, rng.normal(size=n)
+
+
+def solver_systems(quick=False):
+    """The systems of ``bench solvers``: ``[(label, K, b), ...]``; extend the list (e.g.
+    with an assembly's tangent) and pass it to :func:`bench_solvers`."""
+    out = [("hertz tangent (step 1)", *hertz_tangent_system())]
+    sizes = (400,) if quick else (400, 1250, 5000)
+    for block, what in ((96, "elastic"), (3, "rigid")):
+        for nd in sizes:
+            out.append((f"{nd} {what} disks ({block}x{block} blocks)",
+                        *disk_assembly_system(nd, block=block)))
+    return out
+
+
+def bench_solvers(systems, methods=("auto", "superlu", "umfpack", "pardiso"), repeat=3):
+    """Each linear solver on each ``(label, K, b)`` system; any list of systems will do
+    (:func:`solver_systems` gives the shipped ones). Times, each the median of ``repeat``:
+
+    * ``refactor [s]``: factorisation + solve of a matrix whose pattern the solver has seen
+      (the ordering of "auto" and the analysis of "pardiso" kept, as in a Newton run);
+    * ``new pattern [s]``: the same after a change of the sparsity pattern (contacts
+      opening or closing): "pardiso" analyses again, "auto" keeps its ordering (same size),
+      so that for the SuperLU methods the two columns time the same operation;
+    * ``first [s]``: the first solve of a new solver (METIS ordering of "auto", library
+      start-up), once.
+
+    ``ratio`` and ``ratio new`` are the method's time over that of "auto" on the same
+    system ("auto" first in ``methods``, else NaN); ``residual`` is |K x - b| / |b| of its
+    solution. A method that is not installed gets one row (for all systems) saying so."""
+    from fem_contact.errors import SingularTangentError
+    from fem_contact.kernels.newton import DirectSolver
+
+    nan = float("nan")
+    missing = {}
+    for m in methods:
+        try:
+            DirectSolver(m).release()
+        except ImportError as exc:
+            missing[m] = str(exc)
+            log.info("%s: not installed (%s)", m, exc)
+    rows = []
+    for label, K, b in systems:
+        base = None
+        for m in methods:
+            if m in missing:
+                continue
+            row = {"system": label, "n": K.shape[0], "nnz": K.nnz, "method": m}
+            solver = DirectSolver(m)
+            try:
+                t0 = time.perf_counter()
+                x = solver.solve(K, b)
+                first = time.perf_counter() - t0
+                same, new = [], []
+                for _ in range(repeat):
+                    solver.forget()
+                    t0 = time.perf_counter()
+                    x = solver.solve(K, b)
+                    same.append(time.perf_counter() - t0)
+                for _ in range(repeat if m == "pardiso" else 0):
+                    solver.release()  # drops the analysis too
+                    t0 = time.perf_counter()
+                    x = solver.solve(K, b)
+                    new.append(time.perf_counter() - t0)
+            except SingularTangentError as exc:
+                rows.append({**row, **_blank(_SOLVER_COLUMNS), "note": f"failed: {exc}"})
+                continue
+            finally:
+                solver.release()
+            t_same = statistics.median(same) if same else first
+            t_new = statistics.median(new) if new else t_same
+            if m == "auto":
+                base = (t_same, t_new)
+            rows.append({**row, "refactor [s]": t_same,
+                         "ratio": t_same / base[0] if base else nan,
+                         "new pattern [s]": t_new, "ratio new": t_new / base[1] if base else nan,
+                         "first [s]": first,
+                         "residual": float(np.linalg.norm(K @ x - b) / np.linalg.norm(b)),
+                         "note": ""})
+            log.info("%s", rows[-1])
+    for m in missing:
+        hint = {"pardiso": "pip install fem_contact[fast]"}.get(m, "pip install scikit-umfpack")
+        rows.append({"system": "(all)", "n": "-", "nnz": "-", "method": m,
+                     **_blank(_SOLVER_COLUMNS), "note": f"not installed ({hint})"})
+    return rows
+
+
+_SOLVER_COLUMNS = ("refactor [s]", "ratio", "new pattern [s]", "ratio new", "first [s]",
+                   "residual")
+
+
+def _blank(keys):
+    return dict.fromkeys(keys, "-")
+
+
+SOLVER_RUNS = ("hertz_disk_on_block", "disk_drag", "hard/bond_break_many")
+
+
+def bench_solver_runs(names=SOLVER_RUNS, methods=("auto", "pardiso"), repeat=3):
+    """Whole runs (the stepper, no output files) of shipped cases with each installed
+    linear solver: steps, Newton iterations, factorisations and reuses, the median wall
+    time of ``repeat`` runs and its ratio to "auto", and the largest difference of the
+    final displacements from those of "auto" (relative to their largest value)."""
+    from fem_contact.interfaces.config import load_case
+    from fem_contact.kernels.newton import DirectSolver
+    from fem_contact.orchestration.build import build
+    from fem_contact.orchestration.stepping import Stepper
+
+    rows = []
+    for name in names:
+        case = load_case(CASE.parent / f"{name}.toml")
+        U_auto, t_auto = None, None
+        for m in methods:
+            try:
+                DirectSolver(m).release()
+            except ImportError:
+                continue  # bench_solvers says so
+            times = []
+            for _ in range(repeat):
+                b = build(case)  # a new scene: a run changes its history
+                st = Stepper(b.scene, b.prescribed, b.newton, b.steps, loads=b.loads)
+                st.solver = DirectSolver(m)
+                t0 = time.perf_counter()
+                res = st.run()
+                times.append(time.perf_counter() - t0)
+                solver = st.solver
+                solver.release()
+            med = statistics.median(times)
+            if m == "auto":
+                U_auto, t_auto = res.U, med
+            dU = (float(np.abs(res.U - U_auto).max() / max(np.abs(U_auto).max(), 1e-300))
+                  if U_auto is not None else float("nan"))
+            rows.append({"case": name, "dofs": b.scene.n_dofs, "method": m,
+                         "status": res.status, "steps": res.steps, "newton": res.iterations,
+                         "factorisations": solver.n_factorisations,
+                         "reuses": solver.n_reuses, "time [s]": med,
+                         "ratio": med / t_auto if t_auto else float("nan"),
+                         "max dU / max U": dU})
+            log.info("%s", rows[-1])
+    return rows
+
 def _table(rows):
     keys = list(rows[0])
     lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
@@ -213,6 +421,21 @@ def main(args) -> int:
     elif args.name == "tuff":
         rows, study = bench_tuff(repeat=args.repeat, quick=args.quick)
         text = _table(rows) + "\n\n" + _table(study)
+    elif args.name == "solvers":
+        text = (_table(bench_solvers(solver_systems(quick=args.quick), repeat=args.repeat))
+                + "\n\n" + _table(bench_solver_runs(repeat=args.repeat)))
+    elif args.name in ("scaling", "specimen", "models"):
+        from fem_contact.interfaces import bench_specimen as bs
+
+        models = tuple(args.models.split(",")) if getattr(args, "models", None) else (
+            "rigid", "condensed")
+        if args.name == "scaling":
+            sizes = bs.SIZES[:3] if args.quick else bs.SIZES
+            text = bs.scaling_table(*bs.bench_scaling(models, sizes, repeat=args.repeat))
+        elif args.name == "specimen":
+            text = bs.specimen_table(bs.bench_specimen(models=models))
+        else:
+            text = bs.models_table(bs.bench_models())
     else:
         text = _table(bench_nts(repeat=args.repeat))
     print(text)

@@ -114,8 +114,11 @@ def _parser():
     pl.add_argument("--x", default=None, metavar="COLUMN", help="history.csv column for x")
     pl.add_argument("--y", default=None, metavar="COLUMN", help="history.csv column for y")
     b = sub.add_parser("bench", help="benchmarks (speed against error)")
-    b.add_argument("name", choices=["hertz", "tuff", "nts", "hard", "predictor"],
-                   help="which benchmark")
+    b.add_argument("name", choices=["hertz", "tuff", "nts", "hard", "predictor", "solvers",
+                                    "scaling", "specimen", "models"],
+                   help="which benchmark (scaling, specimen, models: disk assemblies)")
+    b.add_argument("--models", default=None, metavar="M1,M2",
+                   help="scaling/specimen: body models (default rigid,condensed)")
     b.add_argument("--repeat", type=int, default=3)
     b.add_argument("--out", type=Path, default=None, help="also write the table (Markdown)")
     b.add_argument("--quick", action="store_true", help="fewer refinements")

@@ -74,6 +74,16 @@ def _nested_dissection(K):
 
 
 PIVOT_RATIO_MIN = 1e-12
+# the methods without SuperLU's pivot check: a solution whose relative residual
+# |K x - b| / |b| exceeds this is taken as the solve of a singular tangent
+RESIDUAL_MAX = 1e-8
+LINEAR_SOLVERS = ("auto", "superlu", "umfpack", "pardiso")
+_SINGULAR_HINT = ("a rigid-body mode is free; a body without Dirichlet conditions needs "
+                  "closed contacts or bonds, or solver.stabilisation > 0")
+
+
+class LinearSolverUnavailable(ImportError):
+    """An optional linear solver was asked for but its package cannot be imported."""
 
 
 def _check_pivots(lu):
@@ -86,8 +96,113 @@ def _check_pivots(lu):
     if d.size and d.min() < PIVOT_RATIO_MIN * d.max():
         raise SingularTangentError(
             f"singular tangent (smallest pivot {d.min():.2e} of the largest {d.max():.2e}): "
-            "a rigid-body mode is free; a body without Dirichlet conditions needs closed "
-            "contacts or bonds, or solver.stabilisation > 0")
+            + _SINGULAR_HINT)
+
+
+def _check_residual(K, x, b, method):
+    """The singularity check of the methods without SuperLU's pivots: the solution must be
+    finite, with a relative residual (per right-hand side) of at most RESIDUAL_MAX. A free
+    rigid mode gives a residual of the order of b's component along it."""
+    if not np.all(np.isfinite(x)):
+        raise SingularTangentError(f"singular tangent ({method}: non-finite solution): "
+                                   + _SINGULAR_HINT)
+    r = (K @ x - b).reshape(b.shape[0], -1)
+    rn = np.linalg.norm(r, axis=0)
+    bn = np.linalg.norm(b.reshape(b.shape[0], -1), axis=0)
+    bad = rn > RESIDUAL_MAX * bn
+    if np.any(bad):
+        j = int(np.argmax(bad))
+        raise SingularTangentError(
+            f"singular tangent ({method}: relative residual "
+            f"{rn[j] / max(bn[j], 1e-300):.2e} > {RESIDUAL_MAX:.0e}): " + _SINGULAR_HINT)
+
+
+def _import_optional(method):
+    """The package of an optional method, or LinearSolverUnavailable saying what to do."""
+    try:
+        if method == "pardiso":
+            import pypardiso  # loads MKL's mkl_rt: ImportError without it too
+
+            return pypardiso
+        import scikits.umfpack
+
+        return scikits.umfpack
+    except ImportError as exc:
+        dist, hint = {
+            "pardiso": ("pypardiso", "pip install fem_contact[fast]"),
+            "umfpack": ("scikit-umfpack", "pip install scikit-umfpack (it builds against "
+                        "SuiteSparse: needs swig and the UMFPACK headers)")}[method]
+        raise LinearSolverUnavailable(
+            f"linear solver {method!r} (solver.linear_solver) needs the package {dist!r}, "
+            f"which cannot be imported ({exc}): {hint}; or use \"auto\"") from exc
+
+
+class _Pattern:
+    """The sparsity pattern of a CSC matrix (its own copy)."""
+
+    def __init__(self, A):
+        self.shape, self.nnz = A.shape, A.nnz
+        self.indptr, self.indices = A.indptr.copy(), A.indices.copy()
+
+
+def _same_pattern(a, b) -> bool:
+    return (b is not None and a.shape == b.shape and a.nnz == b.nnz
+            and np.array_equal(a.indptr, b.indptr) and np.array_equal(a.indices, b.indices))
+
+
+def _same_matrix(a, b) -> bool:
+    """The same CSC arrays bit for bit: pattern and values (-0.0 is not 0.0 here)."""
+    return (_same_pattern(a, b)
+            and np.array_equal(a.data.view(np.uint64), b.data.view(np.uint64)))
+
+
+class _Pardiso:
+    """MKL PARDISO through one pypardiso solver, with the phases chosen here: analysis +
+    factorisation (12) for a new pattern, factorisation alone (22) for new values on the
+    analysed pattern, then solves (33) with those factors.
+
+    pypardiso's own ``solve(A, b)`` picks the phase itself: it compares A with the matrix
+    last given to ``factorize()`` (its arrays, or their SHA-1 above 5e7 nonzeros), and a
+    matrix that differs is analysed, factorised and solved, but not kept as the factorised
+    one, so that the next solve with the *old* matrix would use the new factors. Calling
+    the phases here avoids that; pypardiso's ``_check_A`` (CSC: MKL's transposed solve;
+    sorted indices) is repeated before every call, since MKL resets that flag (iparm 12).
+    Without those private methods (another pypardiso) the public calls are used: every new
+    matrix goes to ``factorize()`` (phase 12) before ``solve()``."""
+
+    def __init__(self, lib):
+        self.ps = lib.PyPardisoSolver()
+        self.error = lib.pardiso_wrapper.PyPardisoError
+        self.private = all(hasattr(self.ps, a) for a in ("_check_A", "_check_b",
+                                                         "_call_pardiso"))
+        self.pattern = None  # the analysed pattern (phase 12)
+
+    def _call(self, A, b, phase):
+        self.ps._check_A(A)
+        self.ps.set_phase(phase)
+        return self.ps._call_pardiso(A, b)
+
+    def factorise(self, A) -> int:
+        """Factorise A (CSC, kept unchanged by the caller); returns the number of perturbed
+        pivots (MKL replaces a pivot below 1e-13 of the scaled matrix's norm)."""
+        if not self.private:
+            self.ps.factorize(A)
+        elif _same_pattern(A, self.pattern):
+            self._call(A, np.zeros((A.shape[0], 1), order="F"), 22)
+        else:
+            self.pattern = None
+            self._call(A, np.zeros((A.shape[0], 1), order="F"), 12)
+            self.pattern = _Pattern(A)
+        return int(self.ps.get_iparm(14))
+
+    def solve(self, A, b):
+        if not self.private:
+            return self.ps.solve(A, b)
+        return self._call(A, self.ps._check_b(A, b), 33)
+
+    def free(self):
+        self.pattern = None
+        self.ps.free_memory(everything=True)
 
 
 class DirectSolver:
@@ -95,14 +210,38 @@ class DirectSolver:
 
     ``method``: ``"auto"`` (SuperLU on a METIS nested-dissection ordering, computed once for
     a given number of unknowns and reused: contact changes perturb the graph only a little),
-    ``"superlu"`` (SuperLU with its own COLAMD ordering), ``"umfpack"`` (scikit-umfpack, if
-    installed). Measured on the Hertz tangent (8k DOFs): COLAMD 90 ms per factorisation,
-    nested dissection 41 ms (ordering 46 ms once); ``fem-contact bench solvers``.
+    ``"superlu"`` (SuperLU with its own COLAMD ordering), ``"umfpack"`` (scikit-umfpack),
+    ``"pardiso"`` (Intel MKL PARDISO through pypardiso: ``pip install fem_contact[fast]``;
+    its analysis is kept while the sparsity pattern does not change). The optional packages
+    are imported on construction; a missing one raises :class:`LinearSolverUnavailable`
+    (an ImportError) saying what to install. Measured (``fem-contact bench solvers``,
+    docs/linear_solvers.md): on the Hertz tangent (8k DOFs) COLAMD 90 ms per factorisation,
+    nested dissection 41 ms (ordering 46 ms once).
+
+    A singular tangent raises :class:`SingularTangentError` with every method: SuperLU by
+    its pivots (PIVOT_RATIO_MIN), PARDISO by its perturbed pivots, and PARDISO and UMFPACK
+    by the solution too (finite, relative residual at most RESIDUAL_MAX).
+
+    Factorisation reuse: when ``K`` has bit for bit the pattern and the values of the last
+    factorised matrix (as with rigid bodies and elastic contacts or bonds in bond frames,
+    whose tangent does not depend on the displacements), the kept factorisation is used
+    again: the same factors, so the same answer as a new factorisation. A value that
+    differs in one bit is a new matrix. ``n_factorisations`` and ``n_reuses`` count both.
     """
 
     def __init__(self, method: str = "auto"):
-        self.method = "superlu" if method == "superlu" else method
+        if method not in LINEAR_SOLVERS:
+            raise ValueError(f"unknown linear solver {method!r}: one of "
+                             f"{', '.join(map(repr, LINEAR_SOLVERS))}")
+        self.method = method
         self._perm = None
+        lib = _import_optional(method) if method in ("umfpack", "pardiso") else None
+        self._umfpack = lib if method == "umfpack" else None
+        self._pardiso = _Pardiso(lib) if method == "pardiso" else None
+        self._K = None  # the last factorised matrix (CSC, own copy)
+        self._factor = None  # b -> x with its factors
+        self.n_factorisations = 0
+        self.n_reuses = 0
 
     @property
     def ordering(self) -> np.ndarray | None:
@@ -113,34 +252,108 @@ class DirectSolver:
     @ordering.setter
     def ordering(self, perm) -> None:
         self._perm = None if perm is None else np.asarray(perm, dtype=np.int64)
+        self.forget()  # the kept factors may be those of another ordering
+
+    def forget(self) -> None:
+        """Drop the kept factorisation: the next solve factorises (the ordering of "auto"
+        and the analysis of "pardiso" are kept)."""
+        self._K = None
+        self._factor = None
+
+    def release(self) -> None:
+        """Drop the kept factorisation, and PARDISO's analysis and memory (also done when
+        the solver is deleted)."""
+        self.forget()
+        if self._pardiso is not None:
+            try:
+                self._pardiso.free()
+            except Exception:  # pragma: no cover - e.g. at interpreter exit
+                pass
+
+    def __del__(self):
+        if getattr(self, "_pardiso", None) is not None:
+            self.release()
+
+    def _factorise(self, K):
+        """A function b -> x with the factors of K (CSC, not changed afterwards), after the
+        method's singularity check of the factorisation."""
+        if self.method == "auto":
+            if self._perm is None or len(self._perm) != K.shape[0]:
+                self._perm = _nested_dissection(K)
+            p = self._perm
+            if p is None:
+                lu = spla.splu(K)
+                _check_pivots(lu)
+                return lu.solve
+            lu = spla.splu(K[p][:, p].tocsc(), permc_spec="NATURAL", diag_pivot_thresh=0.01)
+            _check_pivots(lu)
+
+            def solve_permuted(b):
+                x = np.empty_like(b)
+                x[p] = lu.solve(b[p])
+                return x
+
+            return solve_permuted
+        if self.method == "superlu":
+            lu = spla.splu(K)
+            _check_pivots(lu)
+            return lu.solve
+        if self.method == "umfpack":
+            lu = self._umfpack.splu(K)
+
+            def solve_umfpack(b):
+                x = lu.solve(b)
+                _check_residual(K, x, b, "umfpack")
+                return x
+
+            return solve_umfpack
+        if not np.diff(K.indptr).all():  # pypardiso refuses (MKL would crash)
+            raise SingularTangentError("singular tangent (pardiso: an empty column): "
+                                       + _SINGULAR_HINT)
+        pa = self._pardiso
+        n_perturbed = pa.factorise(K)
+        if n_perturbed:
+            raise SingularTangentError(
+                f"singular tangent (pardiso: {n_perturbed} perturbed pivot(s)): "
+                + _SINGULAR_HINT)
+
+        def solve_pardiso(b):
+            x = pa.solve(K, b)
+            _check_residual(K, x, b, "pardiso")
+            return x
+
+        return solve_pardiso
 
     def solve(self, K, b):
         if b.size == 0:
             return b.copy()
-        K = sp.csc_matrix(K)
+        K = sp.csc_matrix(K, dtype=float)
+        b = np.asarray(b, dtype=float)
+        errors = (RuntimeError, spla.MatrixRankWarning)
+        if self._pardiso is not None:
+            errors += (self._pardiso.error,)
         with warnings.catch_warnings():
             warnings.simplefilter("error", spla.MatrixRankWarning)
+            if self._umfpack is not None:
+                # scikit-umfpack warns above an estimated condition number of 1e12 (the
+                # Hertz penalty is far above) and zeroes the inf/nan of an exactly singular
+                # solve: the residual check judges instead
+                warnings.filterwarnings("ignore", module=r"scikits\.umfpack")
             try:
-                if self.method == "umfpack":
-                    x = spla.spsolve(K, b, use_umfpack=True)
-                elif self.method == "auto":
-                    if self._perm is None or len(self._perm) != K.shape[0]:
-                        self._perm = _nested_dissection(K)
-                    p = self._perm
-                    if p is None:
-                        lu = spla.splu(K)
-                        x = lu.solve(b)
-                    else:
-                        lu = spla.splu(K[p][:, p].tocsc(), permc_spec="NATURAL",
-                                       diag_pivot_thresh=0.01)
-                        x = np.empty_like(b)
-                        x[p] = lu.solve(b[p])
-                    _check_pivots(lu)
+                if self._factor is not None and _same_matrix(K, self._K):
+                    self.n_reuses += 1
                 else:
-                    lu = spla.splu(K)
-                    x = lu.solve(b)
-                    _check_pivots(lu)
-            except (RuntimeError, spla.MatrixRankWarning) as exc:
+                    self.forget()
+                    K = K.copy()  # kept (the caller may change its matrix in place)
+                    self.n_factorisations += 1
+                    self._factor = self._factorise(K)
+                    self._K = K
+                x = self._factor(b)
+            except SingularTangentError:
+                self.forget()
+                raise
+            except errors as exc:
+                self.forget()
                 raise SingularTangentError(f"singular tangent ({exc})") from exc
         if not np.all(np.isfinite(x)):
             raise SingularTangentError("singular tangent (non-finite solution)")
@@ -226,17 +439,25 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
         R_new, K_new, info_new = fun(u_new, True)
         rn_new = float(np.linalg.norm(R_new))
         if opts.line_search and not (rn_new <= (1.0 - opts.ls_beta) * rn) and rn > 0:
+            # trials without the tangent (cheaper); the accepted point is evaluated again
+            # with it unless it was the last one evaluated with it, so that the contacts'
+            # trial history is that of the accepted point
             best = (rn_new, alpha, u_new, R_new, K_new, info_new)
+            last = 1.0
             for _ in range(opts.ls_max):
                 alpha *= 0.5
                 u_try = u + alpha * du
-                R_try, K_try, info_try = fun(u_try, True)
+                R_try, _, info_try = fun(u_try, False)
+                last = alpha
                 rn_try = float(np.linalg.norm(R_try))
                 if np.isfinite(rn_try) and rn_try < best[0]:
-                    best = (rn_try, alpha, u_try, R_try, K_try, info_try)
+                    best = (rn_try, alpha, u_try, R_try, None, info_try)
                 if rn_try <= (1.0 - opts.ls_beta * alpha) * rn:
                     break
             rn_new, alpha, u_new, R_new, K_new, info_new = best
+            if K_new is None or last != alpha:
+                R_new, K_new, info_new = fun(u_new, True)
+                rn_new = float(np.linalg.norm(R_new))
         row["alpha"] = alpha
         rows.append(row)
         u, R, K, info = u_new, R_new, K_new, info_new
@@ -363,19 +584,23 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
         if opts.line_search and not (m_new <= (1.0 - opts.ls_beta) * m0) and m0 > 0:
             best = (m_new, alpha, u_new, t_new, R_new, K_new, q_new, info_new,
                     g_new, gu_new, gt_new)
-            for _ in range(opts.ls_max):
+            last = 1.0
+            for _ in range(opts.ls_max):  # trials without the tangent, as in newton()
                 alpha *= 0.5
                 u_try, t_try = u + alpha * du, t + alpha * dt
-                R_try, K_try, q_try, info_try = fun(u_try, t_try, True)
+                R_try, _, _, info_try = fun(u_try, t_try, False)
+                last = alpha
                 g_try, gu_try, gt_try = constraint(u_try, t_try)
                 m_try = merit(R_try, g_try)
                 if np.isfinite(m_try) and m_try < best[0]:
-                    best = (m_try, alpha, u_try, t_try, R_try, K_try, q_try, info_try,
+                    best = (m_try, alpha, u_try, t_try, R_try, None, None, info_try,
                             g_try, gu_try, gt_try)
                 if m_try <= (1.0 - opts.ls_beta * alpha) * m0:
                     break
             (m_new, alpha, u_new, t_new, R_new, K_new, q_new, info_new,
              g_new, gu_new, gt_new) = best
+            if K_new is None or last != alpha:
+                R_new, K_new, q_new, info_new = fun(u_new, t_new, True)
         row["alpha"] = alpha
         rows.append(row)
         u, t, R, K, q, info = u_new, t_new, R_new, K_new, q_new, info_new

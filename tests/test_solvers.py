@@ -1,0 +1,180 @@
+"""The linear solvers of the Newton iterations (DirectSolver): accuracy, the singularity
+check of every method, factorisation reuse, and the ``bench solvers`` table."""
+
+import sys
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from fem_contact.errors import SingularTangentError
+from fem_contact.kernels.newton import (
+    LINEAR_SOLVERS,
+    DirectSolver,
+    LinearSolverUnavailable,
+)
+
+OPTIONAL = {"pardiso": "pypardiso", "umfpack": "scikits.umfpack"}
+
+
+@pytest.fixture(params=LINEAR_SOLVERS)
+def method(request):
+    if request.param in OPTIONAL:
+        pytest.importorskip(OPTIONAL[request.param])
+    return request.param
+
+
+def _spd(n=120, seed=0):
+    A = sp.random(n, n, density=0.03, random_state=seed)
+    return (A @ A.T + sp.identity(n)).tocsr()
+
+
+def _nonsymmetric(n=120, seed=1):
+    A = sp.random(n, n, density=0.05, random_state=seed)
+    return (A + 4.0 * sp.identity(n)).tocsr()
+
+
+def _free_bar(n=40):
+    """A free-free bar of springs: the rigid translation is a free mode (K @ 1 = 0)."""
+    d = 2.0 * np.ones(n)
+    d[[0, -1]] = 1.0
+    return sp.diags([-np.ones(n - 1), d, -np.ones(n - 1)], [-1, 0, 1], format="csr")
+
+
+def _rel_residual(K, x, b):
+    return np.linalg.norm(K @ x - b) / np.linalg.norm(b)
+
+
+@pytest.mark.parametrize("make", [_spd, _nonsymmetric], ids=["spd", "nonsymmetric"])
+def test_solves_to_round_off(method, make):
+    K = make()
+    rng = np.random.default_rng(2)
+    b = rng.normal(size=K.shape[0])
+    B = rng.normal(size=(K.shape[0], 2))  # two right-hand sides (the bordered Newton)
+    s = DirectSolver(method)
+    x = s.solve(K, b)
+    X = s.solve(K, B)
+    assert _rel_residual(K, x, b) < 1e-10
+    assert X.shape == B.shape and _rel_residual(K, X, B) < 1e-10
+    assert np.allclose(x, np.linalg.solve(K.toarray(), b), rtol=1e-10, atol=1e-12)
+
+
+def test_free_rigid_mode_is_singular(method):
+    K = _free_bar()
+    b = np.random.default_rng(3).normal(size=K.shape[0])
+    with pytest.raises(SingularTangentError):
+        DirectSolver(method).solve(K, b)
+    # also through a block of a larger, otherwise regular system (a floating body)
+    Kb = sp.block_diag([_spd(), K], format="csr")
+    with pytest.raises(SingularTangentError):
+        DirectSolver(method).solve(Kb, np.ones(Kb.shape[0]))
+
+
+@pytest.mark.parametrize("m", ["auto", "superlu", "pardiso"])
+def test_free_rigid_mode_is_singular_under_balanced_forces(m):
+    """A self-equilibrated load (b orthogonal to the rigid mode) has solutions; the solvers
+    with pivots to look at still call the tangent singular (as SuperLU always did)."""
+    if m in OPTIONAL:
+        pytest.importorskip(OPTIONAL[m])
+    K = _free_bar()
+    b = np.random.default_rng(4).normal(size=K.shape[0])
+    with pytest.raises(SingularTangentError):
+        DirectSolver(m).solve(K, b - b.mean())
+
+
+def test_reuse_for_an_identical_matrix(method):
+    K = _nonsymmetric()
+    b = np.random.default_rng(5).normal(size=K.shape[0])
+    s = DirectSolver(method)
+    x1 = s.solve(K, b)
+    assert (s.n_factorisations, s.n_reuses) == (1, 0)
+    x2 = s.solve(K.copy(), b)  # another object, the same arrays
+    x3 = s.solve(K.tocsc(), b)  # another format of the same matrix
+    assert (s.n_factorisations, s.n_reuses) == (1, 2)
+    assert np.array_equal(x1, x2) and np.array_equal(x1, x3)
+    b2 = np.random.default_rng(6).normal(size=K.shape[0])  # a new right-hand side only
+    assert _rel_residual(K, s.solve(K, b2), b2) < 1e-10
+    assert (s.n_factorisations, s.n_reuses) == (1, 3)
+
+
+def test_no_reuse_after_a_one_ulp_change(method):
+    K = _nonsymmetric()
+    b = np.random.default_rng(7).normal(size=K.shape[0])
+    s = DirectSolver(method)
+    s.solve(K, b)
+    K2 = K.copy()
+    K2.data[17] = np.nextafter(K2.data[17], np.inf)
+    x2 = s.solve(K2, b)
+    assert (s.n_factorisations, s.n_reuses) == (2, 0)
+    fresh = DirectSolver(method).solve(K2, b)
+    assert np.array_equal(x2, fresh)  # the factors of K2, not of K
+    assert _rel_residual(K2, x2, b) < 1e-10
+
+
+def test_changed_values_are_refactorised(method):
+    """Back and forth between two matrices of one pattern, then a new pattern: every
+    answer is that of its own matrix (pypardiso keeps one factorisation of its own)."""
+    K1 = _nonsymmetric()
+    K2 = K1.copy()
+    K2.data *= np.random.default_rng(8).uniform(0.5, 2.0, K2.nnz)
+    K3 = _nonsymmetric(seed=9)
+    b = np.random.default_rng(10).normal(size=K1.shape[0])
+    s = DirectSolver(method)
+    for K in (K1, K2, K1, K3, K2):
+        assert _rel_residual(K, s.solve(K, b), b) < 1e-10
+    assert (s.n_factorisations, s.n_reuses) == (5, 0)
+
+
+def test_ordering_reset_forgets_the_factorisation():
+    K = _spd()
+    b = np.ones(K.shape[0])
+    s = DirectSolver("auto")
+    s.solve(K, b)
+    s.ordering = s.ordering  # as a resumed run restores it
+    s.solve(K, b)
+    assert (s.n_factorisations, s.n_reuses) == (2, 0)
+
+
+def test_missing_optional_solver_says_what_to_install(monkeypatch):
+    monkeypatch.setitem(sys.modules, "pypardiso", None)  # import fails
+    with pytest.raises(LinearSolverUnavailable, match=r"pip install fem_contact\[fast\]"):
+        DirectSolver("pardiso")
+    assert issubclass(LinearSolverUnavailable, ImportError)
+    monkeypatch.setitem(sys.modules, "scikits.umfpack", None)
+    with pytest.raises(ImportError, match="scikit-umfpack"):
+        DirectSolver("umfpack")
+
+
+def test_unknown_method():
+    with pytest.raises(ValueError, match="unknown linear solver"):
+        DirectSolver("mumps")
+
+
+def test_bench_solvers_table(monkeypatch):
+    from fem_contact.interfaces import bench
+
+    K, b = bench.disk_assembly_system(9, block=3)
+    assert K.shape == (27, 27) and np.allclose((K - K.T).toarray(), 0)
+    assert np.linalg.eigvalsh(K.toarray()).min() > 0  # SPD
+    rows = bench.bench_solvers([("tiny", K, b), ("tiny again", K, b)], repeat=2)
+    by = {(r["system"], r["method"]): r for r in rows}
+    assert by[("tiny", "auto")]["ratio"] == 1.0 and by[("tiny", "auto")]["residual"] < 1e-12
+    missing = 0
+    for m, mod in OPTIONAL.items():
+        try:
+            __import__(mod)
+        except ImportError:  # one row for all systems
+            missing += 1
+            assert by[("(all)", m)]["note"].startswith("not installed")
+            assert ("tiny", m) not in by
+        else:
+            assert by[("tiny", m)]["residual"] < 1e-12
+    assert len(rows) == 2 * (len(LINEAR_SOLVERS) - missing) + missing
+    assert "| tiny again |" in bench._table(rows)
+
+
+def test_cli_has_bench_solvers():
+    from fem_contact.interfaces.cli import _parser
+
+    args = _parser().parse_args(["bench", "solvers", "--repeat", "1"])
+    assert args.name == "solvers" and args.repeat == 1
