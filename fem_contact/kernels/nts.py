@@ -157,12 +157,9 @@ def element_vectors(kin: Kinematics, sigma_n, tau, D, area, l_n, l_t, *, tangent
     deps_t = kin.ds / l_t[:, None]
     dsig = D[:, 0, 0, None] * deps_n + D[:, 0, 1, None] * deps_t
     dtau = D[:, 1, 0, None] * deps_n + D[:, 1, 1, None] * deps_t
-    K = (
-        -sigma_n[:, None, None] * kin.d2g
-        + tau[:, None, None] * kin.d2s
-        - _outer(kin.dg, dsig)
-        + _outer(kin.ds, dtau)
-    )
+    K = _outer(kin.ds, dtau) - _outer(kin.dg, dsig)
+    if kin.fixed is None or not kin.fixed.all():  # bond frames are linear: no Hessians
+        K += -sigma_n[:, None, None] * kin.d2g + tau[:, None, None] * kin.d2s
     return res, a[:, None, None] * K
 
 

@@ -89,6 +89,8 @@ class ContactInterface:
         xi_tol: float = 1e-3,
         k_nearest: int = 6,
         slave_neighbours: np.ndarray | None = None,
+        slave_group: np.ndarray | None = None,
+        seg_group: np.ndarray | None = None,
     ):
         if algorithm not in ("one_pass", "modified"):
             raise ValueError(f"unknown contact algorithm {algorithm!r}")
@@ -119,8 +121,26 @@ class ContactInterface:
             else:
                 self.search_distance = float(seg_len.max())
         self.k = int(min(k_nearest, len(self.segments)))
+        # contact groups (assemblies): a slave node only sees master segments of its own
+        # group (one group per pair of grains), so one interface batches many pairs
+        S0 = len(self.slaves)
+        self.slave_group = (np.zeros(S0, dtype=np.int64) if slave_group is None
+                            else np.asarray(slave_group, dtype=np.int64))
+        self.seg_group = (np.zeros(len(self.segments), dtype=np.int64) if seg_group is None
+                          else np.asarray(seg_group, dtype=np.int64))
+        if self.slave_group.shape != (S0,) or self.seg_group.shape != (len(self.segments),):
+            raise ValueError(f"contact {name}: slave_group (S,) and seg_group (M,) expected")
+        self.grouped = bool(np.any(self.slave_group) or np.any(self.seg_group))
+        if self.grouped:
+            ext = float(np.ptp(X, axis=0).max()) if len(X) else 1.0
+            self._group_sep = 100.0 * (ext + self.search_distance)
+        self.bond_id = None  # (S,) bond of each slave node (assemblies), else found by search
+        self.bond_frame = None  # (S, 2) given bond normals (assemblies), else from the mesh
         # master chains: order, arc coordinates (reference), closed loops
-        (self.chain_order, self.chain_id, self.chain_closed) = _order_chains(self.segments)
+        keyed = self.segments
+        if self.grouped:  # segments of different groups never chain (nor share nodes)
+            keyed = self.segments + self.seg_group[:, None] * (int(self.segments.max()) + 1)
+        (self.chain_order, self.chain_id, self.chain_closed) = _order_chains(keyed)
         self.n_chains = int(self.chain_id.max()) + 1
         self.arc0 = self._arc_starts(seg_len)
         self.chain_period = self.chain_period_cur.copy()
@@ -187,12 +207,31 @@ class ContactInterface:
         self.bond_xi0 = np.where(bonded, xi, 0.0)
         self.bond_n = np.zeros((len(bonded), 2))
         self.bond_t = np.zeros((len(bonded), 2))
-        if bonded.any():
+        if bonded.any() and getattr(self, "bond_frame", None) is not None:
+            # the bond normals are given (assemblies: the line between the grains' centres,
+            # a platen's normal); the mean of the master's segment normals over a bond is
+            # off that line by the mesh's asymmetry (measured: 0.44 deg on the macro
+            # specimen's horizontal bonds, which made rigid disks rotate under axial load)
             ib = np.nonzero(bonded)[0]
-            centres = self.bond_centres if getattr(self, "bond_centres", None) is not None \
-                else self.X[self.slaves][ib[np.argmin(g[ib])]][None]
-            _, which = cKDTree(centres).query(self.X[self.slaves][ib], k=1)
-            nsum = np.zeros((len(centres), 2))
+            nbv = np.asarray(self.bond_frame, dtype=float)[ib]
+            nbv = nbv / np.linalg.norm(nbv, axis=1)[:, None]
+            self.bond_n[ib] = nbv
+            self.bond_t[ib] = np.stack([-nbv[:, 1], nbv[:, 0]], axis=1)
+            xm = (1 - xi[ib, None]) * Xseg[seg[ib], 0] + xi[ib, None] * Xseg[seg[ib], 1]
+            rel = self.X[self.slaves][ib] - xm
+            g = g.copy()
+            g[ib] = np.einsum("ij,ij->i", rel, self.bond_n[ib])
+        elif bonded.any():
+            ib = np.nonzero(bonded)[0]
+            if self.bond_id is not None:  # assemblies: each node's bond is given
+                which = np.unique(self.bond_id[ib], return_inverse=True)[1].reshape(-1)
+                n_bonds = int(which.max()) + 1
+            else:
+                centres = self.bond_centres if getattr(self, "bond_centres", None) \
+                    is not None else self.X[self.slaves][ib[np.argmin(g[ib])]][None]
+                _, which = cKDTree(centres).query(self.X[self.slaves][ib], k=1)
+                n_bonds = len(centres)
+            nsum = np.zeros((n_bonds, 2))
             np.add.at(nsum, which, self.weights[ib, None] * n_seg[seg[ib]])
             nb = nsum / np.linalg.norm(nsum, axis=1)[:, None]
             self.bond_n[ib] = nb[which]
@@ -211,31 +250,26 @@ class ContactInterface:
                  len(bonded))
         return bonded
 
-    def _bond_kinematics(self, kin, m, p_sl, r, d):
-        """Replace the pairs ``m`` (intact bonds) by the linear bond-frame kinematics.
-
-        ``g = (x_s - x_m(xi_0)) . n_b`` and ``s = (x_s - x_m(xi_0)) . t_b - s_0``, with
-        ``x_m(xi_0) = x_1 + xi_0 d``: linear in the pair's DOFs (Hessians zero).
-        """
+    def _bond_kinematics(self, m, p_sl, r, d):
+        """The linear bond-frame kinematics of the pairs ``m`` (bonds, intact or broken),
+        for those pairs only: ``g = (x_s - x_m(xi_0)) . n_b`` and
+        ``s = (x_s - x_m(xi_0)) . t_b - s_0``, with ``x_m(xi_0) = x_1 + xi_0 d``: linear in
+        the pair's DOFs (Hessians zero; no projection needed)."""
         sl = p_sl[m]
         xi0 = self.bond_xi0[sl]
         nb, tb = self.bond_n[sl], self.bond_t[sl]
-        rel = r[m] - xi0[:, None] * d[m]
+        rm, dm = r[m], d[m]
+        rel = rm - xi0[:, None] * dm
         coef = np.stack([np.ones_like(xi0), -(1 - xi0), -xi0], axis=1)  # (k, 3)
-        g, s = kin.g.copy(), kin.s.copy()
-        g[m] = np.einsum("ij,ij->i", rel, nb)
-        s[m] = np.einsum("ij,ij->i", rel, tb) - self.bond_s0[sl]
-        dg, ds = kin.dg.copy(), kin.ds.copy()
-        dg[m] = (coef[:, :, None] * nb[:, None, :]).reshape(-1, 6)
-        ds[m] = (coef[:, :, None] * tb[:, None, :]).reshape(-1, 6)
-        d2g, d2s = kin.d2g.copy(), kin.d2s.copy()
-        d2g[m] = 0.0
-        d2s[m] = 0.0
-        normal, tangent = kin.normal.copy(), kin.tangent.copy()
-        normal[m] = nb
-        tangent[m] = tb
-        return nts.Kinematics(g, kin.xi, s, normal, tangent, kin.length, dg, ds, d2g, d2s,
-                              fixed=m)
+        n = len(sl)
+        qq = np.einsum("ij,ij->i", dm, dm)
+        z = np.zeros((n, 6, 6))
+        return nts.Kinematics(
+            np.einsum("ij,ij->i", rel, nb), np.einsum("ij,ij->i", rm, dm) / qq,
+            np.einsum("ij,ij->i", rel, tb) - self.bond_s0[sl], nb, tb, np.sqrt(qq),
+            (coef[:, :, None] * nb[:, None, :]).reshape(-1, 6),
+            (coef[:, :, None] * tb[:, None, :]).reshape(-1, 6), z, z,
+            fixed=np.ones(n, dtype=bool))
 
     # ------------------------------------------------------------------ geometry
     def _current(self, U, idx):
@@ -244,15 +278,24 @@ class ContactInterface:
     def _seg_coords(self, U):
         return self._current(U, self.segments.reshape(-1)).reshape(-1, 2, 2)
 
-    def _closest(self, xs, seg_x, *, clip: bool = False):
+    def _closest(self, xs, seg_x, *, clip: bool = False, group=None):
         """Closest master segment of each point xs (n, 2): (seg, xi, g, found).
 
         ``clip=False``: among the k nearest segments, those whose projection lies on the
         segment (within xi_tol), smallest |g|. ``clip=True``: smallest distance to the
-        segment (projection clipped), always found.
+        segment (projection clipped), always found. ``group`` (n,): the points' contact
+        groups (default: the slave nodes'); only segments of the same group are candidates
+        (the KD-tree has the group as a third coordinate, far apart).
         """
         mid = 0.5 * (seg_x[:, 0] + seg_x[:, 1])
-        _, cand = cKDTree(mid).query(xs, k=self.k)
+        if self.grouped:
+            if group is None:
+                group = self.slave_group
+            sep = self._group_sep
+            tree = cKDTree(np.column_stack([mid, sep * self.seg_group]))
+            _, cand = tree.query(np.column_stack([xs, sep * group]), k=self.k)
+        else:
+            _, cand = cKDTree(mid).query(xs, k=self.k)
         cand = np.asarray(cand).reshape(len(xs), self.k)
         n, k = cand.shape
         c = cand.reshape(-1)
@@ -264,8 +307,12 @@ class ContactInterface:
             pts = seg_x[cand, 0] + xc[..., None] * (seg_x[cand, 1] - seg_x[cand, 0])
             score = np.linalg.norm(pts - xs[:, None, :], axis=2)
             xi = xc
+            if self.grouped:
+                score = np.where(self.seg_group[cand] == group[:, None], score, np.inf)
         else:
             valid = (xi >= -self.xi_tol) & (xi <= 1.0 + self.xi_tol)
+            if self.grouped:
+                valid &= self.seg_group[cand] == group[:, None]
             score = np.where(valid, np.abs(g), np.inf)
         j = np.argmin(score, axis=1)
         rows = np.arange(n)
@@ -375,7 +422,8 @@ class ContactInterface:
         # arc coordinate along the master chains at the step start (current lengths)
         arc_start = self._arc_starts(L)
         ends = np.concatenate([xp, xn])
-        es, exi, _, _ = self._closest(ends, seg_x, clip=True)
+        es, exi, _, _ = self._closest(ends, seg_x, clip=True,
+                                      group=np.concatenate([self.slave_group] * 2))
         a_end = arc_start[es] + exi * L[es]
         a, b = a_end[:S], a_end[S:]
         lo, hi = np.minimum(a, b), np.maximum(a, b)
@@ -453,16 +501,25 @@ class ContactInterface:
         """Residual and tangent contributions at global displacement U (trial history kept)."""
         seg_x = self._seg_coords(U)
         xs_all = self._current(U, self.slaves)
-        seg, xi, g, found = self._closest(xs_all, seg_x)
         # bonded nodes, intact or broken, stay on their bond segment and frame: a broken bond
         # is a matching crack whose faces keep the bond's frame (small sliding; sliding
-        # beyond the bond's extent after a break is not modelled)
+        # beyond the bond's extent after a break is not modelled); only the others search
         tied = self.bonded.copy()
-        if tied.any():
-            sb = self.seg_bond[tied]
-            seg[tied] = sb
+        S = len(self.slaves)
+        if not tied.any():
+            seg, xi, g, found = self._closest(xs_all, seg_x)
+        else:
+            seg = self.seg_bond.copy()
+            xi = np.zeros(S)
+            g = np.zeros(S)
+            found = np.ones(S, dtype=bool)
+            free = ~tied
+            if free.any():
+                sf, xif, gf, ff = self._closest(xs_all[free], seg_x,
+                                                group=self.slave_group[free])
+                seg[free], xi[free], g[free], found[free] = sf, xif, gf, ff
+            sb = seg[tied]
             xi[tied], g[tied] = nts.project(xs_all[tied], seg_x[sb, 0], seg_x[sb, 1])
-            found[tied] = True
         near = found & ((np.abs(g) < self.search_distance) | tied)
 
         # trial history: every slave node starts "open"; pairs in contact overwrite it
@@ -493,10 +550,17 @@ class ContactInterface:
         # coordinates of 1 m, times a penalty of 1e14 Pa/m, is a pressure error of 0.01 Pa)
         r = (self.X[nodes_s] - self.X[n1]) + (U[self.dofs[nodes_s]] - U[self.dofs[n1]])
         d = (self.X[n2] - self.X[n1]) + (U[self.dofs[n2]] - U[self.dofs[n1]])
-        kin = nts.kinematics(r, np.zeros_like(r), d, xi_ref, second=tangent)
         fixed_frame = tied[p_sl]
-        if fixed_frame.any():
-            kin = self._bond_kinematics(kin, fixed_frame, p_sl, r, d)
+        if fixed_frame.all():  # only intact or broken bonds: no projection kinematics
+            kin = self._bond_kinematics(fixed_frame, p_sl, r, d)
+        elif not fixed_frame.any():
+            kin = nts.kinematics(r, np.zeros_like(r), d, xi_ref, second=tangent)
+        else:  # projection kinematics for the free pairs only, bond frames for the others
+            nf = ~fixed_frame
+            kf = nts.kinematics(r[nf], np.zeros_like(r[nf]), d[nf], xi_ref[nf],
+                                second=tangent)
+            kb = self._bond_kinematics(fixed_frame, p_sl, r, d)
+            kin = _merge_kinematics(kf, kb, fixed_frame)
         law = self.law
         old = {k: v[p_sl] for k, v in self.state.items()}
         if self.freeze_breakage and "broken" in old and self.broke_in_step[p_sl].any():
@@ -605,6 +669,24 @@ class ContactInterface:
             "flags": out.flags,
             "state": {k: v[sl] for k, v in self._trial_state.items()},
         }
+
+
+def _merge_kinematics(kf, kb, fixed):
+    """One Kinematics of all pairs from that of the free pairs (kf) and of the bonds (kb),
+    in the pairs' order (``fixed``: which pairs are bonds)."""
+    n = len(fixed)
+    nf = ~fixed
+
+    def put(a, b):
+        out = np.empty((n,) + a.shape[1:], dtype=a.dtype)
+        out[nf] = a
+        out[fixed] = b
+        return out
+
+    return nts.Kinematics(put(kf.g, kb.g), put(kf.xi, kb.xi), put(kf.s, kb.s),
+                          put(kf.normal, kb.normal), put(kf.tangent, kb.tangent),
+                          put(kf.length, kb.length), put(kf.dg, kb.dg), put(kf.ds, kb.ds),
+                          put(kf.d2g, kb.d2g), put(kf.d2s, kb.d2s), fixed=fixed.copy())
 
 
 def _order_chains(segments):
