@@ -44,6 +44,8 @@ from fem_contact.errors import CaseError
 
 __all__ = [
     "Arc",
+    "AssemblyBody",
+    "AssemblyContact",
     "BlockBody",
     "Bond",
     "Case",
@@ -252,7 +254,66 @@ class MeshBody(_BodyBase):
         return None
 
 
-Body = Annotated[Union[DiskBody, BlockBody, MeshBody], Field(discriminator="type")]  # noqa: UP007
+class AssemblyContact(_Model):
+    """``[bodies.<name>.contact]``: the contacts between the disks of an assembly."""
+
+    law: StrictStr
+    algorithm: Literal["one_pass", "modified"] = "modified"
+    search_distance: Positive | None = None
+    bond: Bond | None = None
+    #: coefficient of variation of the bond size (seeded lognormal, mean 1): each bond's
+    #: half-width is ``bond.radius_factor * R`` times its factor, scaling its stiffness and
+    #: strength together, as the bond-radius scatter of bonded-particle models
+    bond_scatter: _F(ge=0, lt=1) = 0.0
+
+
+ASSEMBLY_BOUNDARIES = ("bottom", "top", "left", "right")
+
+
+class AssemblyBody(_BodyBase):
+    """``type = "assembly"``: a packing of equal disks, all copies of one meshed disk.
+
+    ``packing``: ``square`` (``nx`` per row, ``ny`` rows, the paper's specimen is 25 x 50) or
+    ``hex`` (odd rows shifted by R). ``origin``: lower-left corner of the bounding box.
+    ``model``: ``full`` (FE disks), ``condensed`` (FE disks condensed onto their contact
+    windows) or ``rigid`` (three DOFs per disk). ``h``: element size away from the contact
+    points, ``h_contact`` at them (within ``refine_radius``). ``window`` [deg]: the arc about
+    each contact direction whose nodes can touch. ``jitter`` [m]: seeded random centre
+    offsets (radii shrink by it so that nothing overlaps; touching pairs open by up to
+    4 jitter: bond them with ``bond.tolerance >= 4 jitter``). Boundaries for contacts with
+    platens: the disks of the ``bottom``/``top`` row and ``left``/``right`` column.
+    """
+
+    type: Literal["assembly"]
+    packing: Literal["square", "hex"] = "square"
+    nx: _I(ge=1)
+    ny: _I(ge=1)
+    radius: Positive
+    origin: Point = (0.0, 0.0)
+    model: Literal["full", "condensed", "rigid"] = "rigid"
+    h: Positive
+    h_contact: Positive | None = None
+    refine_radius: Positive | None = None
+    window: _F(gt=0, le=90) = 30.0  # deg
+    jitter: NonNegative = 0.0
+    seed: _I(ge=0) = 0
+    contact: AssemblyContact
+
+    @property
+    def boundaries(self) -> tuple[str, ...]:
+        return ASSEMBLY_BOUNDARIES
+
+    @property
+    def bbox(self) -> tuple[float, float, float, float]:
+        (x0, y0), r = self.origin, self.radius
+        if self.packing == "square":
+            return (x0, y0, x0 + 2 * r * self.nx, y0 + 2 * r * self.ny)
+        w = 2 * r * self.nx + (r if self.ny > 1 else 0.0)
+        return (x0, y0, x0 + w, y0 + 2 * r + math.sqrt(3.0) * r * (self.ny - 1))
+
+
+Body = Annotated[Union[DiskBody, BlockBody, MeshBody, AssemblyBody],  # noqa: UP007
+                 Field(discriminator="type")]
 
 
 class Platen(_Model):
@@ -471,7 +532,9 @@ class PathControl(_Model):
     ``method``: ``"arc_length"`` (the step's length in the space of all displacements,
     free and prescribed, is held: traces snap-back), ``"indirect"`` (the combination
     ``control`` of displacement columns, or ``<contact>.opening``, the mean opening of a
-    bonded contact's intact bonds, grows by ``step`` [m] per step: for localised failure),
+    bonded contact's intact bonds, or ``<contact>.softening``, the mean opening of its
+    bonds yielding in the normal direction (the intact ones while none yields), grows by
+    ``step`` [m] per step: for localised failure),
     or ``"auto"`` (displacement control until a step cannot be completed or jumps, then
     path following: indirect if ``control`` is given, else arc length).
     """
@@ -480,6 +543,9 @@ class PathControl(_Model):
     control: dict[str, Real] = {}
     step: Positive | None = None
     max_steps: _I(ge=1) = 1000
+    #: assemblies: at most this many bonds may start to yield in one path step (a step
+    #: that starts more is refined); 0: no limit
+    max_new_yielding: _I(ge=0) = 1
 
     @model_validator(mode="after")
     def _check(self) -> PathControl:
@@ -487,9 +553,9 @@ class PathControl(_Model):
             raise ValueError("method 'indirect' needs control = { \"<column>\" = coefficient }"
                              " (history displacement columns, e.g. \"upper.load.uy\")")
         for k in self.control:
-            if not k.endswith((".ux", ".uy", ".opening")):
+            if not k.endswith((".ux", ".uy", ".opening", ".softening")):
                 raise ValueError(f"control {k!r} must be a displacement column ending in "
-                                 ".ux or .uy, or <contact>.opening")
+                                 ".ux or .uy, or <contact>.opening or <contact>.softening")
         return self
 
 
@@ -1021,6 +1087,8 @@ def _cross_check(case: Case) -> None:
             )
         if isinstance(body, DiskBody):
             _check_arcs(body, bkey)
+        if isinstance(body, AssemblyBody):
+            _check_assembly(case, body, bkey)
         valid = body.boundaries
         for i, bc in enumerate(body.dirichlet):
             dkey = f"{bkey}.dirichlet[{i}]"
@@ -1082,6 +1150,18 @@ def _cross_check(case: Case) -> None:
             raise CaseError(
                 f"slave and master are the same surface {contact.slave!r}", key=f"{ckey}.master"
             )
+        for role, ref in (("slave", contact.slave_ref), ("master", contact.master_ref)):
+            if ref.kind == "body" and isinstance(case.bodies.get(ref.name), AssemblyBody):
+                if role == "master":
+                    raise CaseError(f"an assembly ({ref.name!r}) can only be the slave of "
+                                    "a contact with a platen", key=f"{ckey}.master")
+                if contact.master_ref.kind != "platen":
+                    raise CaseError(f"the master of a contact with assembly {ref.name!r} "
+                                    "must be a platen (its own disks' contacts are in "
+                                    f"[bodies.{ref.name}.contact])", key=f"{ckey}.master")
+                if contact.algorithm == "two_pass":
+                    raise CaseError("two_pass needs a meshed master; use one_pass or "
+                                    "modified against a platen", key=f"{ckey}.algorithm")
         if contact.law not in case.laws:
             raise CaseError(
                 f"unknown law {contact.law!r}{_suggest(contact.law, case.laws)}",
@@ -1230,13 +1310,45 @@ def _check_ref(case: Case, ref: str, key: str) -> None:
 
 
 def _check_overlaps(case: Case) -> None:
-    items = [(n, b) for n, b in case.bodies.items() if not isinstance(b, MeshBody)]
+    items = [(n, b) for n, b in case.bodies.items()
+             if not isinstance(b, MeshBody | AssemblyBody)]
     for j in range(len(items)):
         for i in range(j):
             (na, a), (nb, b) = items[i], items[j]
             why = _overlap(a, b)
             if why:
                 raise CaseError(f"overlaps body {na!r} ({why})", key=f"bodies.{nb}")
+
+
+def _check_assembly(case: Case, body: AssemblyBody, bkey: str) -> None:
+    if body.dirichlet:
+        raise CaseError("an assembly is held through contacts with platens, not by "
+                        "dirichlet conditions", key=f"{bkey}.dirichlet")
+    c = body.contact
+    if c.law not in case.laws:
+        raise CaseError(f"unknown law {c.law!r}{_suggest(c.law, case.laws)}",
+                        key=f"{bkey}.contact.law")
+    if c.bond is not None and not isinstance(case.laws[c.law], ElastoplasticLaw | TiedLaw):
+        raise CaseError(f"a bond needs an elastoplastic or tied law; law {c.law!r} is "
+                        f"{case.laws[c.law].type}", key=f"{bkey}.contact.bond")
+    if body.h_contact is not None and body.h_contact > body.h:
+        raise CaseError(f"h_contact {_num(body.h_contact)} exceeds h {_num(body.h)}",
+                        key=f"{bkey}.h_contact")
+    if body.h > body.radius:
+        raise CaseError(f"h {_num(body.h)} exceeds the radius {_num(body.radius)}",
+                        key=f"{bkey}.h")
+    if body.jitter >= 0.25 * body.radius:
+        raise CaseError(f"jitter {_num(body.jitter)} must be below a quarter of the radius",
+                        key=f"{bkey}.jitter")
+    half = 45.0 if body.packing == "square" else 30.0
+    if body.window > half:
+        raise CaseError(f"window {_num(body.window)} deg exceeds half the angle between "
+                        f"neighbours of a {body.packing} packing ({_num(half)} deg): a node "
+                        "would belong to two contacts", key=f"{bkey}.window")
+    if c.bond is not None and body.jitter > 0 and c.bond.tolerance < 4 * body.jitter:
+        raise CaseError(f"bond tolerance {_num(c.bond.tolerance)} is below 4 x jitter "
+                        f"({_num(4 * body.jitter)}): jittered neighbours would not be bonded",
+                        key=f"{bkey}.contact.bond.tolerance")
 
 
 def _overlap(a: DiskBody | BlockBody, b: DiskBody | BlockBody) -> str | None:

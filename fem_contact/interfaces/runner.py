@@ -56,7 +56,7 @@ log = logging.getLogger(__name__)
 FILE_ONLY = "fem_contact_file_only"
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 #: summary.json keys that change from run to run (and between a run and its resumption)
-TIMING_KEYS = ("wall_time", "time_build", "time_output")
+TIMING_KEYS = ("wall_time", "time_build", "time_output", "time_split")
 RESUME_KEYS = ("resumed_from_step",)
 CHECKPOINT_FORMAT = "fem_contact checkpoint"
 CHECKPOINT_VERSION = 1
@@ -273,6 +273,10 @@ class _Observer:
         grids = []
         for i, body in enumerate(sc.bodies):
             u = U[sc.body_dofs(sc.body_names[i])]
+            if hasattr(body, "output"):  # a group of bodies (assemblies)
+                pts, cells, fields = body.output(u)
+                grids.append(VtkGrid(pts, [cells], fields))
+                continue
             st = body.nodal_stress(u)
             ctype, conn = body.vtk_cells()
             grids.append(VtkGrid(
@@ -286,7 +290,7 @@ class _Observer:
         parts = []
         for passes in self.b.contacts.values():
             for p in passes:
-                pdict = p.point_data(U)
+                pdict = p.point_data(sc.contact_U(U))
                 if pdict is not None:
                     d = {k: pdict[k] for k in ("gap", "sigma_n", "tau", "force", "flags")}
                     d.update(pdict["state"])  # the law's history (plastic strains, bonds)
@@ -310,6 +314,45 @@ class _Observer:
             pdata["force"] = np.zeros((0, 2))
         self.w.write_vtk("contacts", step, t,
                          VtkGrid(P, [("vertex", np.arange(len(P)).reshape(-1, 1))], pdata))
+        for k, passes in enumerate(self.b.contacts.values()):
+            chain = _force_chain(sc, passes[0], U)
+            if chain is not None:
+                self.w.write_vtk(f"force_chains_{k}" if k else "force_chains", step, t, chain)
+
+
+def _force_chain(sc, iface, U):
+    """An assembly's contact pairs as lines between the disks' centres (deformed), with the
+    pair's normal force (compression positive) and shear force [N] and the broken fraction
+    of its bond: the force chains, for ParaView. None for other interfaces."""
+    pairs = getattr(iface, "pairs", None)
+    group = next((b for b in sc.bodies if getattr(b, "centres", None) is not None), None)
+    if pairs is None or group is None:
+        return None
+    P = len(pairs)
+    C = group.centres
+    e = C[pairs[:, 1]] - C[pairs[:, 0]]
+    e /= np.linalg.norm(e, axis=1)[:, None]
+    fn = np.zeros(P)
+    ft = np.zeros(P)
+    pd = iface.point_data(sc.contact_U(U))
+    if pd is not None:
+        grp = iface.slave_group[pd["slave"]]
+        f = pd["force"]  # on the slave node (disk i), from disk j
+        fn = -np.bincount(grp, weights=np.einsum("ij,ij->i", f, e[grp]), minlength=P)
+        ft = np.bincount(grp, weights=f[:, 0] * -e[grp, 1] + f[:, 1] * e[grp, 0],
+                         minlength=P)
+    broken = np.zeros(P)
+    if "broken" in iface.state and iface.bonded.any():
+        b = iface.bonded
+        nb = np.bincount(iface.slave_group[b], minlength=P)
+        nbr = np.bincount(iface.slave_group[b], weights=iface.state["broken"][b], minlength=P)
+        broken = np.where(nb > 0, nbr / np.maximum(nb, 1), np.nan)
+    u = group.template_displacements(U[sc.body_dofs(group.name)])
+    centre = group.template.body.X
+    ic = int(np.argmin(np.linalg.norm(centre, axis=1)))  # the template node nearest the centre
+    pts = C + u[:, ic, :]
+    return VtkGrid(pts, [("line", pairs)], {},
+                   {"normal_force": [fn], "shear_force": [ft], "broken": [broken]})
 
 
 def _output_error(exc: OSError, path) -> OutputError:
@@ -563,10 +606,25 @@ def _check_fits(ck, sc) -> None:
                         "start again with --overwrite", key="--resume") from exc
 
 
+def _time_solves(solver, acc):
+    """Accumulate the wall time of ``solver.solve`` calls into ``acc[0]``."""
+    inner = solver.solve
+
+    def solve(K, b):
+        t0 = time.perf_counter()
+        try:
+            return inner(K, b)
+        finally:
+            acc[0] += time.perf_counter() - t0
+
+    solver.solve = solve
+
+
 def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, checkpoint=True):
     built = build(case)  # CaseError (exit 2) before any output is made
     t_build = time.perf_counter() - t_start
     sc = built.scene
+    solve_time = [0.0]
     ck = point.checkpoint if point is not None else None
     identity = {"case_sha256": _sha256(_case_body(case)), "model_sha256": sc.fingerprint()}
     if ck is not None and ck.get("model_sha256") != identity["model_sha256"]:
@@ -598,6 +656,7 @@ def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, check
         writer.write_summary(summary)
         summary.update(status="failed", message="")
         stepper = Stepper(sc, built.prescribed, built.newton, built.steps, obs, built.loads)
+        _time_solves(stepper.solver, solve_time)
         res = stepper.run(resume=ck["stepper"] if ck is not None else None)
         obs.flush_newton()  # the last attempt's rows (a run that failed)
         summary.update(status=res.status, message=res.message, steps=res.steps,
@@ -636,6 +695,12 @@ def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, check
         summary["wall_time"] = time.perf_counter() - t_start
         summary["time_build"] = t_build
         summary["time_output"] = obs.timing["output"]
+        # where the time went (docs/outputs.md): contact evaluation, assembly (scatter,
+        # sparse matrices, node maps), linear solves (factorisation and solution), output
+        summary["time_split"] = {"contact": sc.timing["contact"],
+                                 "assembly": sc.timing["assembly"],
+                                 "linear_solve": solve_time[0],
+                                 "output": obs.timing["output"]}
         if obs.checkpoints:
             log.info("checkpoints: %d written, %.2f ms each", obs.checkpoints,
                      1e3 * obs.timing["checkpoint"] / obs.checkpoints,

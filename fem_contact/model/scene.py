@@ -1,9 +1,16 @@
 """A scene: elastic bodies, rigid platens and contact interfaces on one set of unknowns.
 
-Global unknowns: each body's node-interleaved DOFs in turn, then two translation DOFs per
-platen. The bodies' stiffness is block diagonal and constant (assembled once per distinct
-body); contact adds a sparse, configuration-dependent part, assembled from COO triplets
-produced vectorised over pairs.
+Global unknowns: each body's DOFs in turn, then two translation DOFs per platen. The
+bodies' stiffness is block diagonal and constant (assembled once per distinct body);
+contact adds a sparse, configuration-dependent part, assembled from COO triplets produced
+vectorised over pairs.
+
+Bodies whose contact nodes are not their unknowns (rigid disks: three DOFs move many
+boundary nodes) give a *node map*. A scene with such a body evaluates contact on the
+displacements of its contact node table, ``U_c = T U`` (``T`` sparse, constant), and maps
+back by the chain rule, ``R += T^T R_c`` and ``K += T^T K_c T``: the contact kernel is the
+same for every body model. Without mapped bodies ``T`` is the identity and is skipped
+(the table's DOFs are the unknowns themselves).
 
 The scene knows nothing about cases or files: :mod:`fem_contact.orchestration.build` wires
 a validated case into a scene.
@@ -12,6 +19,7 @@ a validated case into a scene.
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -64,6 +72,10 @@ class Scene:
     def __post_init__(self):
         self._finalised = False
         self.stabilisation = None  # (k (m,), dofs (m,), U at the start of the step)
+        self.T = None  # contact node table DOFs <- unknowns (None: the identity)
+        # wall time [s] spent in contact evaluation (search, kinematics, law, element
+        # vectors) and in assembly (scatter, sparse matrix, node map) by residual()
+        self.timing = {"contact": 0.0, "assembly": 0.0}
 
     def stabilise(self, names, factor: float):
         """Hold bodies that only contacts hold (no Dirichlet condition) with weak springs.
@@ -115,16 +127,66 @@ class Scene:
         X = [b.X for b in self.bodies] + [p.ends() for p in self.platens]
         self.X = np.concatenate(X) if X else np.zeros((0, 2))
         dofs = [self.body_offset[i] + np.arange(b.n_dofs).reshape(-1, 2)
+                if getattr(b, "node_map", None) is None or b.node_map() is None
+                else np.zeros((b.n_nodes, 2), dtype=np.int64)  # replaced by _build_map
                 for i, b in enumerate(self.bodies)]
         for j in range(len(self.platens)):
             pd = self.platen_offset + 2 * j + np.arange(2)
             dofs.append(np.stack([pd, pd]))
         self.dofs = np.concatenate(dofs).astype(np.int64) if dofs else np.zeros((0, 2), int)
+        self.T = self.TT = None
+        if any(getattr(b, "node_map", None) is not None and b.node_map() is not None
+               for b in self.bodies):
+            self._build_map()
         self.platen_node = {p.name: n_body_nodes + 2 * j + np.arange(2)
                             for j, p in enumerate(self.platens)}
         blocks = [b.K for b in self.bodies] + [sp.csr_matrix((2 * len(self.platens),) * 2)]
         self.K_bodies = sp.block_diag(blocks, format="csr")
         self._finalised = True
+
+    def _build_map(self):
+        """``T`` (2 N_table x n_dofs): table node DOF ``2 i + c`` <- unknowns; the table's
+        DOFs become ``arange(2 N).reshape(N, 2)`` (each node its own two entries)."""
+        rows, cols, vals = [], [], []
+        for i, b in enumerate(self.bodies):
+            base_r = 2 * self.node_offset[i]
+            m = b.node_map()
+            if m is None:  # direct: node DOF = body DOF
+                r = np.arange(b.n_dofs)
+                rows.append(base_r + r)
+                cols.append(self.body_offset[i] + r)
+                vals.append(np.ones(b.n_dofs))
+            else:
+                c, v = m  # (2 n_nodes, w) local unknowns and coefficients
+                w = c.shape[1]
+                rows.append(base_r + np.repeat(np.arange(c.shape[0]), w))
+                cols.append(self.body_offset[i] + c.reshape(-1))
+                vals.append(v.reshape(-1))
+        n_body_nodes = int(sum(b.n_nodes for b in self.bodies))
+        for j in range(len(self.platens)):  # two end nodes sharing the platen's DOFs
+            pd = self.platen_offset + 2 * j + np.arange(2)
+            rows.append(2 * (n_body_nodes + 2 * j) + np.arange(4))
+            cols.append(np.tile(pd, 2))
+            vals.append(np.ones(4))
+        N = len(self.X)
+        self.T = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows),
+                               np.concatenate(cols))), shape=(2 * N, self.n_dofs))
+        self.T.sum_duplicates()
+        self.TT = self.T.T.tocsr()
+        self.dofs = np.arange(2 * N, dtype=np.int64).reshape(N, 2)
+
+    def contact_U(self, U):
+        """Displacements of the contact node table, indexed by ``self.dofs``."""
+        return U if self.T is None else self.T @ U
+
+    def to_unknowns(self, c):
+        """Map a vector on the table's DOFs (a force, a control's coefficients) to the
+        unknowns: ``T^T c`` (``c`` itself without mapped bodies)."""
+        return c if self.T is None else self.TT @ c
+
+    @property
+    def n_table_dofs(self) -> int:
+        return self.n_dofs if self.T is None else self.T.shape[0]
 
     def body_index(self, name: str) -> int:
         return self.body_names.index(name)
@@ -180,29 +242,40 @@ class Scene:
     # ------------------------------------------------------------------ physics
     def residual(self, U, tangent: bool = True):
         """Internal force R(U) (n_dofs,) and tangent (CSR) or None; info dict."""
+        t_start = time.perf_counter()
+        t_contact = 0.0
         R = self.K_bodies @ U
+        Uc = self.contact_U(U)
+        nc = len(Uc)
+        Rc = np.zeros(nc) if self.T is not None else R
         rows, cols, vals = [], [], []
         failed = False
         reasons = []
         for iface in self.interfaces:
-            ev = iface.evaluate(U, tangent=tangent)
+            t0 = time.perf_counter()
+            ev = iface.evaluate(Uc, tangent=tangent)
+            t_contact += time.perf_counter() - t0
             if ev.failed is not None and np.any(ev.failed):
                 bad = iface.slaves[ev.pair_slave[np.asarray(ev.failed, bool)]]
                 reasons.append(f"contact {iface.name!r} at node(s) "
                                f"{', '.join(str(int(b)) for b in bad[:5])}"
                                f"{' ...' if len(bad) > 5 else ''}")
             if len(ev.rows):
-                R += np.bincount(ev.rows, weights=ev.res, minlength=self.n_dofs)
+                Rc += np.bincount(ev.rows, weights=ev.res, minlength=nc)
                 if tangent:
                     rows.append(ev.K_rows)
                     cols.append(ev.K_cols)
                     vals.append(ev.K_vals)
             failed |= bool(np.any(ev.failed))
+        if self.T is not None:
+            R += self.TT @ Rc
         K = None
         if tangent:
             if rows:
                 Kc = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows),
-                                    np.concatenate(cols))), shape=(self.n_dofs,) * 2).tocsr()
+                                    np.concatenate(cols))), shape=(nc,) * 2).tocsr()
+                if self.T is not None:
+                    Kc = self.TT @ Kc @ self.T
                 K = self.K_bodies + Kc
             else:
                 K = self.K_bodies.copy()
@@ -211,6 +284,8 @@ class Scene:
             R[idx] += k * (U[idx] - U_n[idx])
             if tangent:
                 K = K + sp.csr_matrix((k, (idx, idx)), shape=K.shape)
+        self.timing["contact"] += t_contact
+        self.timing["assembly"] += time.perf_counter() - t_start - t_contact
         changes = sum(i.changes for i in self.interfaces)
         plastic = sum(int(np.count_nonzero(i._last_flags & (FLAG_YIELD_N | FLAG_SLIP)))
                       for i in self.interfaces)
@@ -220,11 +295,24 @@ class Scene:
             info["failed_reason"] = "local return mapping failed at " + "; ".join(reasons)
         return R, K, info
 
+    def yielding_bonds(self) -> set:
+        """(interface index, bond) of the bonds with a node yielding in the normal direction
+        at the last evaluation, for interfaces that know their bonds (``bond_id``)."""
+        out = set()
+        for k, iface in enumerate(self.interfaces):
+            bid = getattr(iface, "bond_id", None)
+            if bid is None:
+                continue
+            y = (iface._last_flags & FLAG_YIELD_N) > 0
+            out.update((k, int(b)) for b in np.unique(bid[y]))
+        return out
+
     def begin_step(self, U):
         if self.stabilisation is not None:
             self.stabilisation[2][:] = U
+        Uc = self.contact_U(U)
         for iface in self.interfaces:
-            iface.begin_step(U)
+            iface.begin_step(Uc)
 
     def freeze_breakage(self, on: bool):
         """While on, a bond that breaks in an iteration stays broken for the rest of the
@@ -281,6 +369,8 @@ class Scene:
         add("n_dofs", np.array([self.n_dofs]))
         add("X", self.X)
         add("dofs", self.dofs)
+        if self.T is not None:
+            add("T.indices", self.T.indices)
         K = self.K_bodies.tocsr()
         add("K.indptr", K.indptr)
         add("K.indices", K.indices)

@@ -14,7 +14,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from fem_contact.errors import CaseError
-from fem_contact.kernels.laws import CoulombPenalty, FrictionlessPenalty, TiedPenalty
+from fem_contact.kernels.laws import (
+    FLAG_YIELD_N,
+    CoulombPenalty,
+    FrictionlessPenalty,
+    TiedPenalty,
+)
 from fem_contact.kernels.newton import NewtonOptions
 from fem_contact.model import meshing
 from fem_contact.model.bodies import ElasticBody
@@ -99,8 +104,16 @@ def build(case) -> Built:
     scene = Scene()
     materials = {}
     meshes: dict[Path, object] = {}
+    assemblies = {}
     for name, b in case.bodies.items():
         key = f"bodies.{name}"
+        if b.type == "assembly":
+            group, packing = _make_assembly(case, name, b, cache)
+            assemblies[name] = (group, packing)
+            materials[name] = (case.materials[b.material].E, case.materials[b.material].nu)
+            scene.bodies.append(group)
+            scene.body_names.append(name)
+            continue
         if b.type == "mesh":
             path = (case.base_dir / b.file).resolve()
             mesh = meshes.get(path) or load_mesh(path)
@@ -129,6 +142,8 @@ def build(case) -> Built:
     amps = {k: Amplitude(v) for k, v in case.loading.amplitudes.items()}
     prescribed, groups = [], {}
     for name, b in case.bodies.items():
+        if name in assemblies:
+            continue
         body = scene.bodies[scene.body_index(name)]
         base = scene.body_offset[scene.body_index(name)]
         for i, d in enumerate(b.dirichlet):
@@ -153,9 +168,14 @@ def build(case) -> Built:
             (loads if kind == "force" else prescribed).append(entry)
 
     contacts = {}
+    for name, (group, packing) in assemblies.items():
+        contacts[f"{name}.contacts"] = [_assembly_pairs(case, scene, name, group, packing)]
     for cname, c in case.contacts.items():
         law = make_law(case.laws[c.law], f"laws.{c.law}")
         s, m = c.slave_ref, c.master_ref
+        if s.name in assemblies:
+            contacts[cname] = [_assembly_platen(case, scene, cname, c, law, *assemblies[s.name])]
+            continue
         master = m.name if m.kind == "platen" else (m.name, m.boundary)
         if c.algorithm == "two_pass" and m.kind == "body":
             passes = [
@@ -176,17 +196,24 @@ def build(case) -> Built:
         contacts[cname] = passes
 
     sv, ld = case.solver, case.loading
+    if sv.linear_solver in ("pardiso", "umfpack"):
+        from fem_contact.kernels.newton import DirectSolver, LinearSolverUnavailable
+
+        try:
+            DirectSolver(sv.linear_solver)
+        except LinearSolverUnavailable as exc:
+            raise CaseError(str(exc), key="solver.linear_solver") from exc
     nopts = NewtonOptions(max_iterations=sv.max_iterations, rtol=sv.rtol, atol=sv.atol,
                           etol=sv.etol, line_search=sv.line_search,
-                          linear_solver={"umfpack": "umfpack", "superlu": "superlu"}.get(
-                              sv.linear_solver, "auto"))
+                          linear_solver=sv.linear_solver)
     bps = sorted({float(tt) for pairs in ld.amplitudes.values() for tt, _ in pairs})
     path = None
     if sv.path is not None:
         ctrl = (_control_vector(case, scene, groups, contacts, sv.path.control)
                 if sv.path.control else None)
         path = PathOptions(method=sv.path.method, control=ctrl, step=sv.path.step,
-                           max_steps=sv.path.max_steps)
+                           max_steps=sv.path.max_steps,
+                           max_new_yielding=sv.path.max_new_yielding or None)
     sopts = StepOptions(end_time=ld.end_time, dt0=ld.end_time / ld.steps, dt_min=ld.min_step,
                         dt_max=ld.max_step, growth=sv.growth,
                         easy_iterations=sv.easy_iterations, max_cutbacks=sv.max_cutbacks,
@@ -194,8 +221,11 @@ def build(case) -> Built:
                         path=path, predictor=sv.predictor, jump_tolerance=sv.jump_tolerance,
                         jump_refinements=sv.jump_refinements)
     # bodies that nothing holds at the start: no Dirichlet condition and no bond
-    bonded_bodies = set()
+    bonded_bodies = set(assemblies)  # held by their contacts; springs on a whole
+    # assembly's extreme nodes would not be on its disks' rigid modes
     for cname, passes in contacts.items():
+        if cname not in case.contacts:
+            continue
         if any(p.bonded.any() for p in passes):
             c = case.contacts[cname]
             bonded_bodies |= {r.name for r in (c.slave_ref, c.master_ref) if r.kind == "body"}
@@ -207,12 +237,148 @@ def build(case) -> Built:
     return Built(scene, prescribed, nopts, sopts, groups, contacts, materials, loads)
 
 
-def _add_opening(c, passes, coef, key):
+def _lattice(b):
+    """The packing of an assembly body (seeded jitter applied) and its contact directions."""
+    from fem_contact.model import packing as pk
+
+    if b.packing == "square":
+        p = pk.square_lattice(b.nx, b.ny, b.radius, b.origin)
+        dirs = np.deg2rad([0.0, 90.0, 180.0, 270.0])
+    else:
+        p = pk.hex_lattice(b.nx, b.ny, b.radius, b.origin)
+        dirs = np.deg2rad([0.0, 60.0, 90.0, 120.0, 180.0, 240.0, 270.0, 300.0])
+    if b.jitter > 0:
+        p = pk.jitter(p, b.jitter, b.seed)
+    return p, dirs
+
+
+def _make_assembly(case, name, b, cache):
+    """The template disk (meshed once, refined at the contact directions) and the group."""
+    from fem_contact.model.assembly import DiskGroup, DiskTemplate
+
+    packing, dirs = _lattice(b)
+    R = float(packing.radii[0])
+    hc = b.h_contact or b.h
+    rr = b.refine_radius or 0.25 * R
+    ref = [meshing.Refine((R * np.cos(a), R * np.sin(a)), hc, rr, max(b.h, 0.5 * R))
+           for a in dirs] if hc < b.h else []
+    path = meshing.disk_mesh(R, b.h, refine=ref, order=b.order, cache_dir=cache)
+    mesh = load_mesh(path)
+    mat = case.materials[b.material]
+    body = ElasticBody(mesh, mat.E, mat.nu, thickness=case.model.thickness, order=b.order,
+                       name=f"{name}[template]")
+    template = DiskTemplate(body, R, directions=dirs, window=np.deg2rad(b.window))
+    group = DiskGroup(template, packing.centres, model=b.model, name=name)
+    log.info("bodies.%s: %s packing of %d disks (%s), template %d nodes (%d in contact "
+             "windows), %d unknowns, mesh %s", name, b.packing, packing.n, b.model,
+             body.n_nodes, len(template.retained_ring), group.n_dofs, path.name)
+    return group, packing
+
+
+def _assembly_pairs(case, scene, name, group, packing):
+    from fem_contact.model.assembly import pair_contacts
+    from fem_contact.model.packing import strength_scatter
+
+    b = case.bodies[name]
+    c = b.contact
+    law = make_law(case.laws[c.law], f"laws.{c.law}")
+    R = float(packing.radii[0])
+    tol = max(c.bond.tolerance if c.bond else 0.0, 4 * b.jitter, 0.05 * R)
+    pairs = packing.contacts(tol)
+    if not len(pairs):
+        raise CaseError("no two disks of the assembly are within reach of each other",
+                        key=f"bodies.{name}")
+    scale = strength_scatter(len(pairs), c.bond_scatter, b.seed + 1) if c.bond else None
+    iface = pair_contacts(f"{name}.contacts", group, int(scene.node_offset[scene.body_index(
+        name)]), scene.X, scene.dofs, pairs, law, algorithm=c.algorithm,
+        bond=None if c.bond is None else (c.bond.radius_factor, c.bond.tolerance),
+        bond_scale=scale, search_distance=c.search_distance or 0.25 * R)
+    scene.interfaces.append(iface)
+    log.info("bodies.%s: %d contact pairs, %d bonded, %d slave nodes", name, len(pairs),
+             getattr(iface, "n_bonds", 0), len(iface.slaves))
+    return iface
+
+
+def _assembly_platen(case, scene, cname, c, law, group, packing):
+    """Disks on one side of an assembly against a platen (``<assembly>.bottom`` etc.)."""
+    from fem_contact.model.assembly import platen_contacts
+
+    b = case.bodies[c.slave_ref.name]
+    side = c.slave_ref.boundary
+    C, r = packing.centres, packing.radii
+    xmin, xmax, ymin, ymax = packing.bbox()
+    slack = 4 * b.jitter + 1e-6 * b.radius
+    edge = {"bottom": C[:, 1] - r <= ymin + slack, "top": C[:, 1] + r >= ymax - slack,
+            "left": C[:, 0] - r <= xmin + slack, "right": C[:, 0] + r >= xmax - slack}[side]
+    disks = np.nonzero(edge)[0]
+    p = case.platens[c.master_ref.name]
+    R = float(r[0])
+    iface = platen_contacts(cname, group, int(scene.node_offset[scene.body_index(b_name :=
+                            c.slave_ref.name)]), scene.X, scene.dofs,
+                            [(scene.platen_node[c.master_ref.name], p.unit_normal, disks)], law,
+                            algorithm="one_pass" if c.algorithm == "two_pass" else c.algorithm,
+                            bond=None if c.bond is None else (c.bond.radius_factor,
+                                                              c.bond.tolerance),
+                            search_distance=c.search_distance or 0.25 * R)
+    g = iface.initial_gaps()
+    if c.bond is not None and not iface.bonded.any():
+        raise CaseError(f"no disk of {c.slave} touches platen {c.master_ref.name!r} at the "
+                        f"start (smallest gap {g.min():.3g} m > tolerance "
+                        f"{c.bond.tolerance:g} m)", key=f"contacts.{cname}.bond")
+    if g.min() > iface.search_distance:
+        log.warning("contacts.%s: platen %s is %.3g m from the nearest disk of %s", cname,
+                    c.master_ref.name, g.min(), c.slave)
+    scene.interfaces.append(iface)
+    log.info("contacts.%s: %d disks of %s.%s against platen %s (%d bonded nodes)", cname,
+             len(disks), b_name, side, c.master_ref.name, int(iface.bonded.sum()))
+    return iface
+
+
+EXHAUSTED = 0.25
+
+
+def _softening_set(passes, intact):
+    """The intact bond nodes yielding in the normal direction at the step start and still
+    carrying load (above ``EXHAUSTED`` of the largest normal stress: a bond softened to
+    nothing no longer responds to the loading, and controlling it stalls); when there are
+    none, the nodes of the one bond holding the largest normal stress magnitude (the next
+    to yield). Not a band of the most loaded bonds: bonds in series controlled together
+    soften together, an equilibrium path, but not the stable one (measured on a column of
+    50 disks: seven bonds softened in unison and the snap-back was lost)."""
+    stress = []
+    for p, m in zip(passes, intact, strict=True):
+        s_ = np.zeros(len(p.slaves))
+        ev = p.last
+        if ev is not None and ev.law is not None and len(ev.pair_slave):
+            s_[ev.pair_slave] = np.abs(ev.law.sigma_n)
+        s_[~m] = 0.0
+        stress.append(s_)
+    smax = max((float(s_.max()) for s_ in stress if len(s_)), default=0.0)
+    if smax <= 0.0:
+        return intact
+    yielding = [m & ((p._last_flags & FLAG_YIELD_N) > 0) & (s_ > EXHAUSTED * smax)
+                for p, m, s_ in zip(passes, intact, stress, strict=True)]
+    if any(y.any() for y in yielding):
+        return yielding
+    k = int(np.argmax([s_.max() if len(s_) else 0.0 for s_ in stress]))
+    i = int(np.argmax(stress[k]))
+    out = [np.zeros(len(p.slaves), dtype=bool) for p in passes]
+    bid = getattr(passes[k], "bond_id", None)
+    out[k] = intact[k] & (bid == bid[i]) if bid is not None else intact[k].copy()
+    return out
+
+
+def _add_opening(scene, c, passes, coef, key, which="opening"):
     """Add ``coef`` times the mean normal opening of a contact's bonds to ``c``: the
     area-weighted mean over bonded slave nodes of (u_s - u_m(xi_0)) . n_b, linear in U (the
-    bond frame is fixed), like a crack-mouth opening in fracture tests."""
+    bond frame is fixed), like a crack-mouth opening in fracture tests.
+
+    ``which = "opening"``: the bonds still intact at the step start. ``"softening"``: the
+    bonds whose normal law is yielding at the step start (the localising ones), else the
+    intact ones: in compression nothing breaks, and the mean over all bonds snaps back with
+    the specimen (the yielding row closes while the others unload)."""
     if passes is None or not any(p.bonded.any() for p in passes):
-        raise CaseError("an opening control needs a bonded contact (<contact>.opening)",
+        raise CaseError(f"an {which} control needs a bonded contact (<contact>.{which})",
                         key=key)
     # the bonds still intact at the start of the step, while there are any: the opening of
     # already broken bonds can also grow by rigid rotation while the intact part unloads
@@ -222,7 +388,10 @@ def _add_opening(c, passes, coef, key):
               for p in passes]
     if not any(m.any() for m in intact):
         intact = [p.bonded for p in passes]
+    if which == "softening":
+        intact = _softening_set(passes, intact)
     wsum = sum(float(p.weights[m].sum()) for p, m in zip(passes, intact, strict=True))
+    ct = np.zeros(scene.n_table_dofs)
     for p, m in zip(passes, intact, strict=True):
         ib = np.nonzero(m)[0]
         if not len(ib):
@@ -233,7 +402,8 @@ def _add_opening(c, passes, coef, key):
         for nodes, f in ((p.slaves[ib], np.ones_like(xi0)), (seg[:, 0], -(1 - xi0)),
                          (seg[:, 1], -xi0)):
             for j in (0, 1):
-                np.add.at(c, p.dofs[nodes, j], w * f * nb[:, j])
+                np.add.at(ct, p.dofs[nodes, j], w * f * nb[:, j])
+    c += scene.to_unknowns(ct)
 
 
 def _control_vector(case, scene, groups, contacts, control):
@@ -251,8 +421,8 @@ def _control_at(case, scene, groups, contacts, control):
         key = f"solver.path.control.{col}"
         name, comp = col.rsplit(".", 1)
         j = 0 if comp == "ux" else 1
-        if comp == "opening":
-            _add_opening(c, contacts.get(name), float(coef), key)
+        if comp in ("opening", "softening"):
+            _add_opening(scene, c, contacts.get(name), float(coef), key, comp)
             continue
         if name in groups:
             dofs = groups[name][:, j]

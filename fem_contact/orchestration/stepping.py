@@ -59,6 +59,10 @@ class PathOptions:
     step: float | None = None
     max_steps: int = 1000
     min_factor: float = 1e-4  # smallest step, as a fraction of the first
+    # at most this many bonds may start to yield in the normal direction in one path step
+    # (contacts that know their bonds: assemblies); a step that starts more is refined.
+    # None: no limit
+    max_new_yielding: int | None = None
 
 
 @dataclass(frozen=True)
@@ -244,6 +248,27 @@ class Stepper:
             return R[free] - F[free], Kfree[:, free], q, info
 
         return fun, state
+
+    # the predictor's tangent is taken a hair along the last increment (this fraction of it)
+    DIRECTIONAL_EPS = 1e-6
+
+    def _path_predictor_tangent(self, U, t, fun, uf_n):
+        """(K_ff, q) for the path predictor at the converged state (U, t), *in the direction
+        of the last increment*: evaluated at ``U + eps dU_last``. At the converged state a
+        contact that was yielding sits exactly on its yield surface, and a zero increment
+        there is elastic: the elastic tangent makes every bond near its peak load in the
+        predictor, and Newton then converges to a branch where all of them soften together
+        (measured: six bonds in a column of 50 disks, no snap-back). A hair along the last
+        increment, the yielding ones stay on their softening branch and the others elastic.
+        """
+        if self._last_inc is None:
+            _, K0, q0, _ = fun(uf_n, t, True)
+            return K0, q0
+        free, fixed = self.free, self.fixed
+        R, K, _ = self.scene.residual(U + self.DIRECTIONAL_EPS * self._last_inc, tangent=True)
+        dUd, dF = self._rates(t, 1.0)
+        Kfree = K[free]
+        return Kfree[:, free], Kfree[:, fixed] @ dUd - dF[free]
 
     def _tangent_increment(self, U, t, t_new):
         """Free-DOF increment of the linearised response at the converged state (U, t) to
@@ -616,6 +641,7 @@ class Stepper:
                                f"t={t:.6g} before the end of the loading")
                 break
             scene.begin_step(U)
+            yield_before = scene.yielding_bonds() if po.max_new_yielding else None
             if method == "indirect":
                 cvec = np.asarray(po.control() if callable(po.control) else po.control,
                                   dtype=float)
@@ -623,7 +649,10 @@ class Stepper:
             # tangent predictor: K v = -q (du_f/dt), V = [v; dUd/dt]
             fstate["dir"] = 1.0
             try:
-                _, K0, q0, _ = fun(uf_n, t, True)
+                if method == "indirect":
+                    K0, q0 = self._path_predictor_tangent(U, t, fun, uf_n)
+                else:
+                    _, K0, q0, _ = fun(uf_n, t, True)
                 v = self.solver.solve(K0, -q0)
             except SingularTangentError as exc:
                 res.status = "failed"
@@ -743,6 +772,17 @@ class Stepper:
             U_new[fixed] = self.prescribed_values(t_new)
             U_new[free] = nr.u
             R, _, _ = scene.residual(U_new, tangent=False)
+            if yield_before is not None:
+                started = len(scene.yielding_bonds() - yield_before)
+                if started > po.max_new_yielding and dl[0] * 0.5 >= po.min_factor * dl0:
+                    # bonds in series near their peak: a step that takes several past it
+                    # lands on the branch where they soften together (an equilibrium, not
+                    # the stable one); refine until they start one at a time
+                    c["refine"] += 1
+                    log.info("path step %d (dl=%.3g): %d bonds started to yield; refining",
+                             c["step"] + 1, dl[0], started)
+                    dl[0] *= 0.5
+                    continue
             self._last_inc = U_new - U
             U, t = U_new, t_new
             consecutive = 0

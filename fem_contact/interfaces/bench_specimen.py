@@ -1,0 +1,264 @@
+"""Benchmarks of disk assemblies: ``fem-contact bench specimen`` / ``bench scaling`` /
+``bench models``.
+
+* ``scaling``: time per Newton iteration (tangent + residual, factorisation + solve) of the
+  macro specimen (:file:`cases/tuff_macro_compression.toml`, aspect 1:2) at about 100, 400,
+  1250 and 5000 disks for each body model, at an elastic state; the exponent ``p`` of a
+  least-squares fit ``time ~ n_disks^p``. Medians of ``--repeat``.
+* ``specimen``: the shipped macro cases from start to the stop criterion (half the peak on
+  the post-peak branch), each in a subprocess of its own: wall time, steps, Newton
+  iterations, peak memory (the subprocess' max RSS), the split of time into contact
+  evaluation, assembly, linear solve and output (``summary.json: time_split``), the peak.
+* ``models``: speed against error on a 10 x 20 specimen: rigid, condensed, full P1 and P2
+  disks, against the finest full model (P2, contact mesh halved): time, peak stress and its
+  deviation, the deviation of the ascending branch and of the strain at the peak.
+
+Quote medians and ratios from one run of a command: the machine is shared and noisy.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+ROOT = Path(__file__).resolve().parents[2]
+MACRO = ROOT / "cases" / "tuff_macro_compression.toml"
+SIZES = ((7, 14), (14, 28), (25, 50), (50, 100))
+
+
+def specimen_overrides(nx, ny, radius=5.0e-4, thickness=1.0e-3):
+    """Overrides that resize the macro specimen to nx x ny disks (platens, stress area and
+    gauge length follow)."""
+    W, H = 2 * radius * nx, 2 * radius * ny
+    return [f"bodies.specimen.nx={nx}", f"bodies.specimen.ny={ny}",
+            f"platens.top.point=[{W / 2!r}, {H!r}]", f"platens.bottom.point=[{W / 2!r}, 0.0]",
+            f"platens.top.length={W + 4 * radius!r}",
+            f"platens.bottom.length={W + 4 * radius!r}",
+            f"specimen.area={W * thickness!r}", f"specimen.length={H!r}"]
+
+
+def _fixed_dofs(built):
+    return np.unique(np.concatenate([p.dofs for p in built.prescribed]))
+
+
+def iteration_time(case, repeat=3):
+    """(n_dofs, nnz, t_tangent, t_solve) medians [s] of one Newton iteration at an elastic
+    state of a specimen case: the tangent and residual, then factorisation and solve (the
+    ordering is computed before timing, as a run reuses it)."""
+    from fem_contact.kernels.newton import DirectSolver
+    from fem_contact.orchestration.build import build
+
+    built = build(case)
+    sc = built.scene
+    fixed = _fixed_dofs(built)
+    free = np.setdiff1d(np.arange(sc.n_dofs), fixed)
+    U = np.zeros(sc.n_dofs)
+    for p in built.prescribed:
+        amp = 1.0 if p.amplitude is None else p.amplitude(0.05)
+        U[p.dofs] = p.ref * amp
+    sc.begin_step(np.zeros(sc.n_dofs))
+    R, K, _ = sc.residual(U)
+    solver = DirectSolver(case.solver.linear_solver)
+    Kff = K[free][:, free]
+    U[free] += solver.solve(Kff, -R[free])  # a linear step: an elastic state
+    t_tan, t_sol = [], []
+    for i in range(repeat):
+        t0 = time.perf_counter()
+        R, K, _ = sc.residual(U)
+        Kff = K[free][:, free].tocsc()
+        t1 = time.perf_counter()
+        Kff.data *= 1.0 + 1e-12 * (i + 1)  # new values: no factorisation reuse
+        solver.solve(Kff, -R[free])
+        t2 = time.perf_counter()
+        t_tan.append(t1 - t0)
+        t_sol.append(t2 - t1)
+    return sc.n_dofs, int(K.nnz), statistics.median(t_tan), statistics.median(t_sol)
+
+
+def bench_scaling(models=("rigid", "condensed"), sizes=SIZES, repeat=3, full_max=1250):
+    """Rows of time per Newton iteration against the number of disks; and fitted exponents."""
+    from fem_contact.interfaces.config import load_case
+
+    rows, fits = [], {}
+    for model in models:
+        n_list, t_list = [], []
+        for nx, ny in sizes:
+            n = nx * ny
+            if model == "full" and n > full_max:
+                continue
+            case = load_case(MACRO, specimen_overrides(nx, ny)
+                             + [f'bodies.specimen.model="{model}"'])
+            dofs, nnz, tt, ts = iteration_time(case, repeat)
+            rows.append({"model": model, "disks": n, "dofs": dofs, "nnz": nnz,
+                         "tangent_s": tt, "solve_s": ts, "iteration_s": tt + ts})
+            n_list.append(n)
+            t_list.append(tt + ts)
+            log.info("scaling %s %d disks: %.3f s per iteration", model, n, tt + ts)
+        if len(n_list) >= 2:
+            fits[model] = float(np.polyfit(np.log(n_list), np.log(t_list), 1)[0])
+    return rows, fits
+
+
+def scaling_table(rows, fits) -> str:
+    out = ["| body model | disks | DOFs | tangent nnz | tangent + residual [s] | "
+           "factorise + solve [s] | per iteration [s] |",
+           "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for r in rows:
+        out.append(f"| {r['model']} | {r['disks']} | {r['dofs']} | {r['nnz']} | "
+                   f"{r['tangent_s']:.4f} | {r['solve_s']:.4f} | {r['iteration_s']:.4f} |")
+    out.append("")
+    out.append("Fitted exponent p of time per iteration ~ disks^p: "
+               + ", ".join(f"{m} {p:.2f}" for m, p in fits.items()))
+    return "\n".join(out)
+
+
+_RUNNER = """
+import json, resource, sys
+from fem_contact.interfaces.config import load_case
+from fem_contact.interfaces.runner import run_case
+case = load_case(sys.argv[1], json.loads(sys.argv[3]))
+code = run_case(case, sys.argv[2], overwrite=True, log_file=False)
+print(json.dumps({"maxrss_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))
+"""
+
+
+def run_in_subprocess(case_path, overrides, out_dir):
+    """Run a case in a fresh Python process: (summary dict, peak RSS [MiB], wall [s])."""
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", _RUNNER, str(case_path), str(out_dir),
+                           json.dumps(list(overrides))], capture_output=True, text=True,
+                          env={**os.environ, "PYTHONHASHSEED": "0"})
+    wall = time.perf_counter() - t0
+    rss = None
+    for line in proc.stdout.splitlines()[::-1]:
+        if line.startswith("{"):
+            rss = json.loads(line)["maxrss_kib"] / 1024.0
+            break
+    summ = Path(out_dir) / "summary.json"
+    if not summ.is_file():
+        raise RuntimeError(f"{case_path}: no summary ({proc.stderr.strip()[-400:]})")
+    return json.loads(summ.read_text()), rss, wall
+
+
+def _peak(summary):
+    sp = summary.get("specimen") or {}
+    return sp.get("peak_stress"), sp.get("strain_at_peak")
+
+
+def bench_specimen(cases=("tuff_macro_compression", "tuff_macro_tension"),
+                   models=("rigid", "condensed"), vtk=False):
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for cname in cases:
+            path = ROOT / "cases" / f"{cname}.toml"
+            for model in models:
+                ov = [f'bodies.specimen.model="{model}"',
+                      f"output.vtk={'true' if vtk else 'false'}"]
+                s, rss, wall = run_in_subprocess(path, ov, Path(tmp) / f"{cname}-{model}")
+                ts = s.get("time_split", {})
+                peak, _ = _peak(s)
+                rows.append({"case": cname, "model": model, "status": s["status"],
+                             "wall": s.get("wall_time"), "process_wall": wall,
+                             "build": s.get("time_build"), "steps": s.get("steps"),
+                             "iterations": s.get("newton_iterations"),
+                             "cutbacks": s.get("cutbacks"), "rss": rss, "split": ts,
+                             "peak": peak, "dofs": s.get("dofs"),
+                             "message": s.get("message", "")})
+    return rows
+
+
+def specimen_table(rows) -> str:
+    out = ["| case | body model | DOFs | status | wall [s] | build [s] | steps | Newton it. | "
+           "cut-backs | peak RSS [MiB] | contact [s] | assembly [s] | linear solve [s] | "
+           "output [s] | outside solver | peak [MPa] |",
+           "| --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | "
+           "---: | ---: | ---: | ---: |"]
+    for r in rows:
+        ts = r["split"] or {}
+        w = r["wall"] or float("nan")
+        lin = ts.get("linear_solve", float("nan"))
+        out.append(
+            f"| {r['case']} | {r['model']} | {r['dofs']} | {r['status']} | {w:.1f} | "
+            f"{r['build'] or 0:.1f} | {r['steps']} | {r['iterations']} | {r['cutbacks']} | "
+            f"{r['rss'] or float('nan'):.0f} | {ts.get('contact', float('nan')):.1f} | "
+            f"{ts.get('assembly', float('nan')):.1f} | {lin:.1f} | "
+            f"{ts.get('output', float('nan')):.1f} | {(w - lin) / w:.0%} | "
+            f"{(r['peak'] or float('nan')) * 1e-6:.4f} |")
+    return "\n".join(out)
+
+
+def _curve(out_dir):
+    import csv
+
+    with open(Path(out_dir) / "history.csv") as f:
+        rows = list(csv.DictReader(f))
+    return (np.array([float(r["specimen.strain"]) for r in rows]),
+            np.array([float(r["specimen.stress"]) for r in rows]))
+
+
+MODEL_VARIANTS = (
+    ("rigid", ['bodies.specimen.model="rigid"']),
+    ("condensed P1", ['bodies.specimen.model="condensed"']),
+    ("full P1", ['bodies.specimen.model="full"']),
+    ("full P2", ['bodies.specimen.model="full"', "bodies.specimen.order=2"]),
+    ("reference: full P2, contact mesh / 2",
+     ['bodies.specimen.model="full"', "bodies.specimen.order=2",
+      "bodies.specimen.h_contact=2.0e-5"]),
+)
+
+
+def bench_models(nx=10, ny=20, variants=MODEL_VARIANTS, extra=()):
+    """Speed against error of the body models on an nx x ny specimen (compression)."""
+    res = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, ov in variants:
+            out = Path(tmp) / label.replace(" ", "_").replace(":", "").replace("/", "")
+            s, rss, wall = run_in_subprocess(
+                MACRO, specimen_overrides(nx, ny) + ov + ["output.vtk=false", *extra], out)
+            eps, sig = _curve(out)
+            res.append({"label": label, "summary": s, "rss": rss, "eps": eps, "sig": sig})
+    ref = res[-1]
+    i_ref = int(np.argmax(ref["sig"]))
+    rows = []
+    for r in res:
+        s = r["summary"]
+        i = int(np.argmax(r["sig"]))
+        peak, peak_ref = r["sig"][i], ref["sig"][i_ref]
+        # ascending branch on a common strain grid (up to 95 % of the earlier peak strain)
+        e_hi = 0.95 * min(r["eps"][i], ref["eps"][i_ref])
+        grid = np.linspace(0.0, e_hi, 50)
+        a = np.interp(grid, r["eps"][: i + 1], r["sig"][: i + 1])
+        b = np.interp(grid, ref["eps"][: i_ref + 1], ref["sig"][: i_ref + 1])
+        rows.append({"label": r["label"], "dofs": s.get("dofs"), "status": s["status"],
+                     "wall": s.get("wall_time"), "steps": s.get("steps"),
+                     "iterations": s.get("newton_iterations"), "rss": r["rss"],
+                     "peak": peak, "peak_dev": peak / peak_ref - 1.0,
+                     "eps_peak_dev": r["eps"][i] / ref["eps"][i_ref] - 1.0,
+                     "branch_dev": float(np.max(np.abs(a - b)) / peak_ref),
+                     "min_after_peak": float(r["sig"][i:].min() / peak)})
+    return rows
+
+
+def models_table(rows) -> str:
+    out = ["| body model | DOFs | status | wall [s] | steps | Newton it. | peak RSS [MiB] | "
+           "peak [MPa] | peak dev. | strain at peak dev. | ascending branch dev. | "
+           "lowest stress after the peak / peak |",
+           "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for r in rows:
+        out.append(f"| {r['label']} | {r['dofs']} | {r['status']} | {r['wall']:.1f} | "
+                   f"{r['steps']} | {r['iterations']} | {r['rss'] or float('nan'):.0f} | "
+                   f"{r['peak'] * 1e-6:.5f} | {r['peak_dev']:+.2%} | "
+                   f"{r['eps_peak_dev']:+.2%} | {r['branch_dev']:.2%} | "
+                   f"{r['min_after_peak']:.2f} |")
+    return "\n".join(out)

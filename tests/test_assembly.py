@@ -1,0 +1,527 @@
+"""Disk assemblies (``fem_contact.model.assembly``, ``orchestration.build._make_assembly``).
+
+1. ``condensed`` is the ``full`` FE model to round-off for linear (tied) bodies: platen
+   forces, every contact point's force and the whole displacement field (interior nodes
+   recovered from the boundary by the condensation), on a small jittered lattice.
+2. ``rigid`` is the limit of stiff grains: |fy_full - fy_rigid| / |fy_rigid| falls by at least
+   5 per decade of E and is below 2 % at E = 3.6e14 Pa; condensed = full at every E.
+3. The paper's macro law on a 4 x 8 lattice of rigid disks between glued platens: the
+   elastic slope equals the series/parallel spring estimate from the built bonds' areas;
+   the compressive and tensile peaks equal the 1D law's peak x (nx bonds' area) / (W t).
+4. The contact search pairs a slave node only with master segments of its own group (pair
+   of disks): slaves on disk i, segments on disk j of pair (i, j).
+5. The rigid node map ``T``: a small rotation of one disk moves its nodes by
+   theta e_z x (X - X_c) and nothing else; ``T^T`` of nodal forces is their force and
+   moment resultants about each disk's centre.
+6. Bad input names its key.
+
+Meshes go to one module-scoped cache (``FEM_CONTACT_MESH_CACHE``), so gmsh runs once per
+template disk.
+
+The precise checks of 3 found that bond frames taken from the mesh (the area-weighted
+mean of the master segment normals under a bond) were tilted off the line of centres of a
+perfect lattice (vertical bonds by 1.6e-4 rad, horizontal ones by 7.7e-3 rad): disks
+rotated under axial load, the slope was 1.14e-6 low and the peaks 1.6e-4 / 4.1e-4 low.
+Assembly bonds now take the line of centres (platen bonds the platen's normal).
+
+Past the peak: a perfect lattice has every bond of a column at its peak together and the
+path bifurcates there; in tension displacement control cannot cross the first (brittle)
+break. Only the way up and the peak are tested (docs/assemblies.md).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fem_contact.errors import CaseError
+from fem_contact.interfaces.cli import main
+from fem_contact.interfaces.config import load_case
+from fem_contact.interfaces.output import read_history
+from fem_contact.interfaces.runner import run_case
+from fem_contact.kernels.elastoplastic import drive_path
+from fem_contact.orchestration.build import build, make_law
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = Path(__file__).resolve().parent / "data" / "assembly"
+LATTICE = DATA / "tied_lattice.toml"  # 2 x 3 jittered disks, tied law, glued platens
+MACRO = REPO / "cases" / "tuff_macro_compression.toml"
+
+
+def precise(cond: bool, msg: str) -> None:
+    """The precise check (found the bond-frame tilt: bond normals from the mesh's segment
+    normals were 0.44 deg off the line of centres; now given by the line of centres)."""
+    assert cond, msg
+
+
+@pytest.fixture(scope="module", autouse=True)
+def mesh_cache(tmp_path_factory):
+    mp = pytest.MonkeyPatch()
+    d = tmp_path_factory.mktemp("mesh_cache")
+    mp.setenv("FEM_CONTACT_MESH_CACHE", str(d))
+    yield d
+    mp.undo()
+
+
+def _vtu(out: Path, what: str):
+    import meshio
+
+    files = sorted((out / "vtk").glob(f"{what}_*.vtu"))
+    assert files, f"no {what}_*.vtu in {out / 'vtk'}"
+    return meshio.read(files[-1])
+
+
+# ------------------------------------------------------------------ 1, 2: tied lattice
+E_GRAIN = (3.6e11, 3.6e12, 3.6e13, 3.6e14)
+
+
+@pytest.fixture(scope="module")
+def lattice(tmp_path_factory):
+    """``lattice(model, E)`` -> result dict of one run of the tied lattice (cached)."""
+    cache = {}
+    root = tmp_path_factory.mktemp("lattice")
+
+    def run(model: str, E: float):
+        key = (model, E)
+        if key not in cache:
+            case = load_case(LATTICE, [f'bodies.specimen.model="{model}"',
+                                       f"materials.grain.E={E!r}"])
+            out = root / f"{model}_{E:.0e}"
+            summary, code = run_case(case, out, overwrite=True, log_file=False,
+                                     checkpoint=False)
+            assert code == 0, summary["message"]
+            h = read_history(out / "history.csv")
+            f = np.array([h[c][-1] for c in ("bottom.fx", "bottom.fy", "top.fx", "top.fy")])
+            cache[key] = {"summary": summary, "history": h, "forces": f, "out": out}
+        return cache[key]
+
+    return run
+
+
+def test_condensed_equals_full_for_linear_bodies(lattice):
+    full, cond = lattice("full", E_GRAIN[0]), lattice("condensed", E_GRAIN[0])
+    # the two models really differ in their unknowns (the condensed one keeps only the
+    # contact windows' nodes) and the load step did something
+    assert cond["summary"]["dofs"] < 0.5 * full["summary"]["dofs"]
+    for r in (full, cond):
+        assert r["summary"]["steps"] == 1
+        assert r["history"]["specimen.contacts.closed"][-1] > 0
+    f_full, f_cond = full["forces"], cond["forces"]
+    scale = np.abs(f_full).max()
+    assert scale > 0 and abs(f_full[1]) > 0 and abs(f_full[0]) > 0  # x and y loaded
+    np.testing.assert_allclose(f_cond, f_full, rtol=0, atol=1e-9 * scale)
+
+    # every contact point: same points (current positions) and the same force on each
+    ca, cb = _vtu(full["out"], "contacts"), _vtu(cond["out"], "contacts")
+    assert len(ca.points) == len(cb.points) > 0
+    np.testing.assert_allclose(cb.points, ca.points, rtol=0, atol=1e-12 * 5e-4)
+    fa, fb = ca.point_data["force"], cb.point_data["force"]
+    fmax = np.abs(fa).max()
+    assert fmax > 0
+    np.testing.assert_allclose(fb, fa, rtol=0, atol=1e-9 * fmax)
+
+    # the whole displacement field, the condensed model's interior recovered
+    ba, bb = _vtu(full["out"], "bodies"), _vtu(cond["out"], "bodies")
+    assert ba.points.shape == bb.points.shape
+    np.testing.assert_array_equal(bb.points, ba.points)
+    ua = ba.point_data["displacement"][:, :2]
+    ub = bb.point_data["displacement"][:, :2]
+    umax = np.abs(ua).max()
+    assert umax > 0
+    # not a rigid motion of each disk: the grains deform (E = 3.6e11 Pa grains are
+    # about as compliant as the glued bonds), so the interior recovery is exercised
+    assert np.abs(ua - ub).max() <= 1e-9 * umax, np.abs(ua - ub).max() / umax
+    n_disks = 6
+    u3 = ua.reshape(n_disks, -1, 2)
+    x3 = ba.points.reshape(n_disks, -1, 3)[:, :, :2]
+    for k in range(n_disks):  # least-squares rigid fit leaves a clear residual
+        X = x3[k] - x3[k].mean(axis=0)
+        A = np.zeros((2 * len(X), 3))
+        A[0::2, 0], A[1::2, 1] = 1.0, 1.0
+        A[0::2, 2], A[1::2, 2] = -X[:, 1], X[:, 0]
+        coef, *_ = np.linalg.lstsq(A, u3[k].reshape(-1), rcond=None)
+        resid = np.abs(A @ coef - u3[k].reshape(-1)).max()
+        assert resid > 1e-3 * umax
+
+
+def test_rigid_is_the_limit_of_stiff_grains(lattice):
+    rigid = lattice("rigid", E_GRAIN[0])["forces"]
+    rel = []
+    for E in E_GRAIN:
+        f_full = lattice("full", E)["forces"]
+        f_cond = lattice("condensed", E)["forces"]
+        scale = np.abs(f_full).max()
+        np.testing.assert_allclose(f_cond, f_full, rtol=0, atol=1e-8 * scale,
+                                   err_msg=f"condensed != full at E = {E:g}")
+        # rigid grains have no E: the same answer whatever E is
+        np.testing.assert_allclose(lattice("rigid", E)["forces"], rigid, rtol=1e-12,
+                                   atol=1e-14 * np.abs(rigid).max())
+        rel.append(abs(f_full[3] - rigid[3]) / abs(rigid[3]))
+    rel = np.array(rel)
+    # measured: 0.273, 0.0363, 0.00375, 0.000376 (ratios 7.5, 9.7, 10)
+    assert np.all(rel > 0)
+    ratios = rel[:-1] / rel[1:]
+    assert np.all(ratios >= 5.0), (rel, ratios)
+    assert rel[-1] < 0.02, rel
+    # full grains are softer than rigid ones: the platen force is lower
+    for E in E_GRAIN:
+        assert abs(lattice("full", E)["forces"][3]) < abs(rigid[3])
+
+
+# ------------------------------------------------------------------ 3: macro law, 4 x 8
+NX, NY = 4, 8
+
+
+def _macro_sets(R=5.0e-4):
+    W, H = 2 * R * NX, 2 * R * NY
+    return [f"bodies.specimen.nx={NX}", f"bodies.specimen.ny={NY}",
+            "bodies.specimen.contact.bond_scatter=0.0",
+            f"platens.bottom.point=[{W / 2!r}, 0.0]", f"platens.top.point=[{W / 2!r}, {H!r}]",
+            f"platens.bottom.length={1.25 * W!r}", f"platens.top.length={1.25 * W!r}",
+            f"specimen.area={W * 1.0e-3!r}", f"specimen.length={H!r}", "output.vtk=false"]
+
+
+def _bond_areas(iface, disk_of_slave=None):
+    """{bond: bonded area}: A_bond = sum of the bonded slave nodes' weights of that bond
+    (bonds keyed by ``bond_id``, or by the slave's disk for a platen contact)."""
+    key = iface.bond_id if disk_of_slave is None else disk_of_slave
+    m = iface.bonded
+    return {int(b): float(iface.weights[m & (key == b)].sum()) for b in np.unique(key[m])}
+
+
+def _law_peak(law, sign):
+    """Largest |sigma_n| of the 1D law along a monotonic path of sign ``sign`` (+1
+    compression, -1 tension), to 5e-7: a coarse path, then the step where it peaks again
+    at 2000 x finer resolution (same history up to it)."""
+    s_max = max(law.compression.sigma_y, law.tension.sigma_y, law.c)
+    eps = sign * np.linspace(0.0, 3.0 * s_max / law.E_n, 3001)
+    p = drive_path(law, eps)
+    k = int(np.argmax(sign * p.sigma_n))
+    assert 0 < k < len(eps) - 1, "the 1D law has no interior peak on the path"
+    fine = np.concatenate([eps[:k], np.linspace(eps[k - 1], eps[k + 1], 4001)[1:]])
+    q = drive_path(law, fine)
+    return float(np.max(sign * q.sigma_n))
+
+
+@pytest.fixture(scope="module")
+def macro():
+    """The built 4 x 8 model and the spring estimates from its bonds."""
+    case = load_case(MACRO, _macro_sets())
+    b = case.bodies["specimen"]
+    R = b.radius
+    built = build(case)
+    sc = built.scene
+    group = sc.bodies[sc.body_index("specimen")]
+    off = int(sc.node_offset[sc.body_index("specimen")])
+    pairs_if = built.contacts["specimen.contacts"][0]
+    tuff = case.laws[b.contact.law]
+    glue = case.laws[case.contacts["base"].law]
+    A_pair = _bond_areas(pairs_if)
+    plat = {}
+    for name in ("base", "cap"):
+        it = built.contacts[name][0]
+        plat[name] = _bond_areas(it, (it.slaves - off) // group.n_local)
+    assert len(A_pair) == len(pairs_if.pairs) == (NX - 1) * NY + NX * (NY - 1)
+    assert sorted(plat["base"]) == list(range(NX))
+    assert sorted(plat["cap"]) == list(range(NX * (NY - 1), NX * NY))
+    K, A_vert = 0.0, []
+    for col in range(NX):
+        c = 0.0
+        for p, (i, j) in enumerate(pairs_if.pairs):
+            if j - i == NX and i % NX == col:  # disk-disk bonds of this column
+                c += tuff.l_n / (tuff.E_n * A_pair[p])
+                A_vert.append(A_pair[p])
+        top = col + NX * (NY - 1)  # the disk of this column in the top row
+        c += 1.0 / (glue.E_n * plat["base"][col]) + 1.0 / (glue.E_n * plat["cap"][top])
+        K += 1.0 / c
+    A_vert = np.array(A_vert)
+    assert len(A_vert) == NX * (NY - 1)
+    # a perfect lattice: every disk-disk bond along the load has the same area, about
+    # 2 lambda R t (bond_scatter = 0)
+    assert np.ptp(A_vert) <= 1e-12 * A_vert.mean()
+    assert A_vert.mean() == pytest.approx(2 * 0.2 * R * case.model.thickness, rel=0.02)
+    W, t = 2 * R * NX, case.model.thickness
+    assert case.specimen.area == pytest.approx(W * t, rel=1e-12)
+    law = make_law(tuff, f"laws.{b.contact.law}")
+    return {"case": case, "built": built, "K": K, "A": float(A_vert.mean()), "law": law,
+            "spec": tuff, "slope": K * case.specimen.length / case.specimen.area,
+            "area_ratio": NX * float(A_vert.mean()) / (W * t)}
+
+
+# displacement control in two ramps: to 0.995 of the ideal peak displacement in 10 steps,
+# then 1e-4 of it per step (60 steps to 1.001): the load-step resolution of the peak
+RESOLUTION = 1e-4
+RAMP = "loading.amplitudes.ramp=[[0.0, 0.0], [0.1, 0.995], [0.7, 1.001]]"
+
+
+def _run_macro(macro, tmp_path_factory, sign):
+    """sign -1: compression (top platen down), +1: tension. The top platen reaches the
+    displacement at which the ideal column's disk-disk bonds reach the 1D peak at a = 1."""
+    peak_1d = _law_peak(macro["law"], -sign)
+    u_peak = peak_1d * macro["A"] * NX / macro["K"]
+    sets = [*_macro_sets(), f"platens.top.uy={sign * u_peak!r}", RAMP, "loading.steps=70",
+            f"specimen.sign={1 if sign > 0 else -1}"]
+    drop = []
+    if sign < 0:  # compression: past the peak by the case's indirect control (auto)
+        sets += ['solver.path.method="auto"', "solver.path.step=2e-12",
+                 "solver.max_cutbacks=2"]
+    else:  # tension: brittle (c < sigma_t), nothing continuous to control
+        drop = ["solver.path"]
+        sets += ["loading.min_step=1e-3"]  # cut back to 1e-5 of the peak, not 1e-8
+    case = load_case(MACRO, sets, drop=drop)
+    out = tmp_path_factory.mktemp("macro_t" if sign > 0 else "macro_c") / "out"
+    summary, code = run_case(case, out, overwrite=True, log_file=False, checkpoint=False)
+    h = read_history(out / "history.csv")
+    return {"summary": summary, "code": code, "history": h, "peak_1d": peak_1d,
+            "expected": peak_1d * macro["area_ratio"]}
+
+
+@pytest.fixture(scope="module")
+def macro_compression(macro, tmp_path_factory):
+    return _run_macro(macro, tmp_path_factory, -1)
+
+
+@pytest.fixture(scope="module")
+def macro_tension(macro, tmp_path_factory):
+    return _run_macro(macro, tmp_path_factory, +1)
+
+
+def test_macro_elastic_slope_is_the_spring_estimate(macro, macro_compression):
+    h = macro_compression["history"]
+    e, s = h["specimen.strain"], h["specimen.stress"]
+    elastic = (h["specimen.contacts.yield_n"] == 0) & (np.arange(len(s)) < np.argmax(s))
+    assert elastic.sum() >= 5
+    slopes = s[elastic] / e[elastic]
+    # linear: every elastic step on one line through the origin
+    assert np.ptp(slopes) <= 1e-8 * slopes.mean()
+    rel = slopes[0] / macro["slope"] - 1.0
+    assert abs(rel) < 1e-4, rel  # the estimate is right to first order
+    precise(abs(rel) <= 1e-6, f"elastic slope / spring estimate - 1 = {rel:.3g}")
+
+
+def _check_peak(run, what):
+    h = run["history"]
+    s = h["specimen.stress"]
+    i = int(np.argmax(s))
+    deficit = 1.0 - s[i] / run["expected"]
+    # bound: the ideal lattice reaches the peak exactly at a = 1 and its stress there is the
+    # expected value; the steps around it are RESOLUTION of that displacement apart, and
+    # the stress rises elastically (slope = expected / 1) up to it, so the largest stress
+    # recorded is at most RESOLUTION below the expected peak, and never above it
+    assert -1e-6 <= deficit <= 2e-3, (what, deficit)  # the right peak, to first order
+    return i, deficit
+
+
+def test_macro_compression_peak(macro, macro_compression):
+    spec = macro["spec"]
+    assert macro_compression["peak_1d"] == pytest.approx(spec.compression.sigma_y, rel=1e-6)
+    h = macro_compression["history"]
+    i, deficit = _check_peak(macro_compression, "compression")
+    assert h["specimen.contacts.yield_n"][i] > 0  # the peak is where the bonds yield
+    # a perfect lattice has every bond of a column at its peak together: past it the path
+    # bifurcates (which bond localises, disk rotations) and is not traced; only the peak is
+    # checked here (docs/assemblies.md: post-peak of the macro specimen)
+    precise(deficit <= RESOLUTION + 1e-6,
+               f"compression peak {deficit:.3g} below the ideal (resolution {RESOLUTION:g})")
+
+
+def test_macro_tension_peak(macro, macro_tension):
+    spec = macro["spec"]
+    # the paper's macro set: c < sigma_t, so the bond breaks at the apex sigma_n = -c
+    assert spec.c < spec.tension.sigma_y
+    assert macro_tension["peak_1d"] == pytest.approx(spec.c, rel=1e-6)
+    h = macro_tension["history"]
+    i, deficit = _check_peak(macro_tension, "tension")
+    assert h["specimen.contacts.broken"][i] == 0  # the peak is the intact state
+    precise(deficit <= RESOLUTION + 1e-6,
+               f"tension peak {deficit:.3g} below the ideal (resolution {RESOLUTION:g})")
+
+
+# ------------------------------------------------------------------ 4: contact groups
+def _rigid_motion(sc, group, q):
+    """Unknowns U of a rigid motion q (N, 3) of every disk, for any body model."""
+    U = np.zeros(sc.n_dofs)
+    base = int(sc.body_offset[sc.body_index("specimen")])
+    if group.model == "rigid":
+        U[base:base + 3 * group.n_copies] = q.reshape(-1)
+        return U
+    Xl = group.X.reshape(group.n_copies, -1, 2) - group.centres[:, None, :]
+    u = np.stack([q[:, None, 0] - q[:, None, 2] * Xl[..., 1],
+                  q[:, None, 1] + q[:, None, 2] * Xl[..., 0]], axis=2)
+    U[base:base + group.n_dofs] = u.reshape(-1)
+    return U
+
+
+def _point_segment_distance(x, a, b):
+    d = b - a
+    xi = np.clip(np.einsum("ij,ij->i", x - a, d) / np.einsum("ij,ij->i", d, d), 0.0, 1.0)
+    return np.linalg.norm(a + xi[:, None] * d - x, axis=1)
+
+
+@pytest.mark.parametrize("model", ["rigid", "condensed"])
+def test_contact_search_stays_in_its_group(model):
+    # hex packing with the widest window (30 deg): a node at a window's edge is as close
+    # to the next neighbour as to its own pair's partner
+    sets = ['bodies.specimen.packing="hex"', "bodies.specimen.window=30.0",
+            "bodies.specimen.nx=3", "bodies.specimen.ny=3", f'bodies.specimen.model="{model}"',
+            'laws.slick={type = "frictionless", E_n = 1e14}',
+            'bodies.specimen.contact={law = "slick", algorithm = "one_pass"}']
+    case = load_case(LATTICE, sets, drop=["contacts"])
+    built = build(case)
+    sc = built.scene
+    group = sc.bodies[sc.body_index("specimen")]
+    off = int(sc.node_offset[sc.body_index("specimen")])
+    iface = built.contacts["specimen.contacts"][0]
+    assert len(iface.pairs) == 16  # 3 x 3 hex: 6 in rows + 10 between rows
+    R = case.bodies["specimen"].radius
+    rng = np.random.default_rng(1)
+    tempting = 0
+    for amp in (0.0, 0.02, 0.05, 0.1):  # random rigid motions: translations amp R, rotations amp
+        q = np.zeros((group.n_copies, 3))
+        q[:, :2] = amp * R * rng.standard_normal((group.n_copies, 2))
+        q[:, 2] = amp * rng.standard_normal(group.n_copies)
+        U = _rigid_motion(sc, group, q)
+        sc.begin_step(U)
+        sc.residual(U)
+        ev = iface.last
+        ps, pg = ev.pair_slave, ev.pair_seg
+        assert len(ps) > 0.4 * len(iface.slaves)
+        np.testing.assert_array_equal(iface.slave_group[ps], iface.seg_group[pg])
+        pr = iface.pairs[iface.slave_group[ps]]
+        disk_s = (iface.slaves[ps] - off) // group.n_local
+        disk_m = (iface.segments[pg] - off) // group.n_local
+        np.testing.assert_array_equal(disk_s, pr[:, 0])
+        np.testing.assert_array_equal(disk_m[:, 0], pr[:, 1])
+        np.testing.assert_array_equal(disk_m[:, 1], pr[:, 1])
+        # the scenario can catch a search that ignores the groups: some evaluated slaves
+        # are nearer to a segment of another group than to the one they are paired with
+        Uc = sc.contact_U(U)
+        x = sc.X + Uc[sc.dofs]
+        xs = x[iface.slaves[ps]]
+        own = _point_segment_distance(xs, x[iface.segments[pg, 0]], x[iface.segments[pg, 1]])
+        seg_a, seg_b = x[iface.segments[:, 0]], x[iface.segments[:, 1]]
+        for k in np.nonzero(own > 0)[0]:
+            other = iface.seg_group != iface.slave_group[ps[k]]
+            d = _point_segment_distance(np.repeat(xs[k:k + 1], other.sum(), 0), seg_a[other],
+                                        seg_b[other])
+            tempting += bool(d.min() < own[k])
+    assert tempting > 0
+
+
+# ------------------------------------------------------------------ 5: rigid node map
+def test_rigid_node_map():
+    built = build(load_case(LATTICE, ['bodies.specimen.model="rigid"']))
+    sc = built.scene
+    i_b = sc.body_index("specimen")
+    group = sc.bodies[i_b]
+    assert group.model == "rigid" and group.n_dofs == 3 * group.n_copies
+    T = sc.T
+    assert T is not None and T.shape == (2 * len(sc.X), sc.n_dofs)
+    base, off, n = int(sc.body_offset[i_b]), int(sc.node_offset[i_b]), group.n_local
+    N = group.n_copies
+    theta = 1e-4
+    for k in range(N):
+        q = np.zeros(sc.n_dofs)
+        q[base + 3 * k + 2] = theta
+        Uc = (T @ q).reshape(-1, 2)
+        nodes = off + k * n + np.arange(n)
+        Xc = group.centres[k]
+        rel = sc.X[nodes] - Xc
+        np.testing.assert_allclose(Uc[nodes], theta * np.column_stack([-rel[:, 1], rel[:, 0]]),
+                                   rtol=0, atol=1e-12 * theta * group.template.radius)
+        rest = np.ones(len(sc.X), dtype=bool)
+        rest[nodes] = False
+        assert not np.any(Uc[rest])  # other disks and the platens' end nodes do not move
+        # the output's displacement of every template node of that disk is the same motion
+        ud = group.template_displacements(q[base:base + group.n_dofs])
+        relt = group.template.body.X
+        np.testing.assert_allclose(ud[k], theta * np.column_stack([-relt[:, 1], relt[:, 0]]),
+                                   rtol=0, atol=1e-12 * theta * group.template.radius)
+        assert not np.any(np.delete(ud, k, axis=0))
+        # a translation moves every node of the disk by it
+        q[:] = 0.0
+        q[base + 3 * k: base + 3 * k + 2] = (2e-6, -1e-6)
+        Uc = (T @ q).reshape(-1, 2)
+        np.testing.assert_allclose(Uc[nodes], np.tile([2e-6, -1e-6], (n, 1)), rtol=1e-14)
+    # T^T: resultant force and moment about each centre
+    rng = np.random.default_rng(7)
+    f = rng.standard_normal((len(sc.X), 2))
+    g = T.T @ f.reshape(-1)
+    for k in range(N):
+        nodes = off + k * n + np.arange(n)
+        rel = sc.X[nodes] - group.centres[k]
+        fk = f[nodes]
+        want = [fk[:, 0].sum(), fk[:, 1].sum(), (rel[:, 0] * fk[:, 1] - rel[:, 1] * fk[:, 0]).sum()]
+        np.testing.assert_allclose(g[base + 3 * k: base + 3 * k + 3], want, rtol=1e-12,
+                                   atol=1e-12 * n * group.template.radius)
+    # unit x forces on the nodes of one disk: n in x, nothing in y, moment -sum(Y - Y_c)
+    k = N - 1
+    nodes = off + k * n + np.arange(n)
+    f = np.zeros((len(sc.X), 2))
+    f[nodes, 0] = 1.0
+    g = T.T @ f.reshape(-1)
+    rel = sc.X[nodes] - group.centres[k]
+    np.testing.assert_allclose(g[base + 3 * k: base + 3 * k + 3], [n, 0.0, -rel[:, 1].sum()],
+                               rtol=1e-12, atol=1e-12 * n * group.template.radius)
+    assert not np.any(np.delete(g, np.arange(base + 3 * k, base + 3 * k + 3)))
+    # the platens' two end nodes share the platen's DOFs: a force on each adds up
+    for p in sc.platens:
+        f = np.zeros((len(sc.X), 2))
+        f[sc.platen_node[p.name]] = [[1.0, 2.0], [3.0, 4.0]]
+        g = T.T @ f.reshape(-1)
+        np.testing.assert_allclose(g[sc.platen_dofs(p.name)], [4.0, 6.0])
+
+
+# ------------------------------------------------------------------ 6: bad input
+BLOCK = ('bodies.block={type = "block", material = "grain", width = 2.0e-3, height = 1.0e-3, '
+         'origin = [0.0, -1.0e-3], h = 2.5e-4}')
+
+
+@pytest.mark.parametrize("sets, key, words", [
+    (["bodies.specimen.window=45.5"], "bodies.specimen.window", "45"),
+    (['bodies.specimen.packing="hex"', "bodies.specimen.window=30.5"],
+     "bodies.specimen.window", "30"),
+    (["bodies.specimen.jitter=1.25e-4"], "bodies.specimen.jitter", "quarter"),
+    (['bodies.specimen.dirichlet=[{boundary = "bottom", ux = 0.0, uy = 0.0}]'],
+     "bodies.specimen.dirichlet", "platens"),
+    ([BLOCK, 'contacts.base.master="block.top"'], "contacts.base.master", "platen"),
+    ([BLOCK, 'contacts.base.slave="block.bottom"', 'contacts.base.master="specimen.bottom"'],
+     "contacts.base.master", "slave"),
+], ids=["window_square", "window_hex", "jitter", "dirichlet", "master_body", "assembly_master"])
+def test_bad_input_names_the_key(sets, key, words):
+    with pytest.raises(CaseError) as exc:
+        load_case(LATTICE, sets)
+    assert exc.value.key == key, str(exc.value)
+    assert words in str(exc.value)
+
+
+def test_limits_themselves_are_accepted():
+    load_case(LATTICE, ["bodies.specimen.window=45.0"])
+    load_case(LATTICE, ['bodies.specimen.packing="hex"', "bodies.specimen.window=30.0"])
+    # just below R/4 the jitter is allowed; then the bond tolerance (< 4 jitter) is at fault
+    with pytest.raises(CaseError) as exc:
+        load_case(LATTICE, ["bodies.specimen.jitter=1.2e-4"])
+    assert exc.value.key == "bodies.specimen.contact.bond.tolerance"
+
+
+def test_bonded_platen_contact_must_touch(tmp_path, capsys):
+    sets = ["platens.bottom.point=[1.0e-3, -1.0e-4]"]  # 0.1 mm below the bottom row
+    case = load_case(LATTICE, sets)  # geometry is only known when built
+    with pytest.raises(CaseError) as exc:
+        build(case)
+    assert exc.value.key == "contacts.base.bond", str(exc.value)
+    assert "bottom" in str(exc.value)
+    # through the CLI: exit 2, one line naming the key
+    capsys.readouterr()
+    rc = main(["run", str(LATTICE), "--set", sets[0], "--out", str(tmp_path / "out"),
+               "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "contacts.base.bond" in err
+    assert "Traceback" not in err
+    summary = tmp_path / "out" / "summary.json"
+    if summary.exists():  # if a summary is written, it says the run did not complete
+        assert json.loads(summary.read_text())["status"] != "completed"
