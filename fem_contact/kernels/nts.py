@@ -158,8 +158,11 @@ def element_vectors(kin: Kinematics, sigma_n, tau, D, area, l_n, l_t, *, tangent
     dsig = D[:, 0, 0, None] * deps_n + D[:, 0, 1, None] * deps_t
     dtau = D[:, 1, 0, None] * deps_n + D[:, 1, 1, None] * deps_t
     K = _outer(kin.ds, dtau) - _outer(kin.dg, dsig)
-    if kin.fixed is None or not kin.fixed.all():  # bond frames are linear: no Hessians
+    if kin.fixed is None:
         K += -sigma_n[:, None, None] * kin.d2g + tau[:, None, None] * kin.d2s
+    elif not kin.fixed.all():  # bond frames are linear: Hessian terms for the others only
+        f = ~kin.fixed
+        K[f] += -sigma_n[f, None, None] * kin.d2g[f] + tau[f, None, None] * kin.d2s[f]
     return res, a[:, None, None] * K
 
 

@@ -263,7 +263,7 @@ class ContactInterface:
         coef = np.stack([np.ones_like(xi0), -(1 - xi0), -xi0], axis=1)  # (k, 3)
         n = len(sl)
         qq = np.einsum("ij,ij->i", dm, dm)
-        z = np.zeros((n, 6, 6))
+        z = np.zeros((n, 6, 6))  # Hessians: none (element_vectors skips them for bonds)
         return nts.Kinematics(
             np.einsum("ij,ij->i", rel, nb), np.einsum("ij,ij->i", rm, dm) / qq,
             np.einsum("ij,ij->i", rel, tb) - self.bond_s0[sl], nb, tb, np.sqrt(qq),
@@ -683,10 +683,15 @@ def _merge_kinematics(kf, kb, fixed):
         out[fixed] = b
         return out
 
+    def hess(a):  # bonds have none (linear frames)
+        out = np.zeros((n,) + a.shape[1:], dtype=a.dtype)
+        out[nf] = a
+        return out
+
     return nts.Kinematics(put(kf.g, kb.g), put(kf.xi, kb.xi), put(kf.s, kb.s),
                           put(kf.normal, kb.normal), put(kf.tangent, kb.tangent),
                           put(kf.length, kb.length), put(kf.dg, kb.dg), put(kf.ds, kb.ds),
-                          put(kf.d2g, kb.d2g), put(kf.d2s, kb.d2s), fixed=fixed.copy())
+                          hess(kf.d2g), hess(kf.d2s), fixed=fixed.copy())
 
 
 def _order_chains(segments):
