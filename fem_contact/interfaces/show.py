@@ -343,6 +343,9 @@ def _scale(frame: Frame, scale: float | str) -> float:
 def _prepare(frame: Frame, field_name: str, scale: float | str,
              region: tuple[float, float, float, float] | None) -> _Scene2D:
     values, label = field_values(frame.point_data, field_name)
+    if field_name == DEFAULT_FIELD and len(values) and not np.isfinite(values).any():
+        # rigid grains have no stress: colour the default picture by displacement instead
+        values, label = field_values(frame.point_data, "displacement")
     s = _scale(frame, scale)
     if not math.isfinite(s):
         raise CaseError(f"must be a finite number or 'auto', got {scale!r}", key="--scale")
