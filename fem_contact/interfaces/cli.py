@@ -1,4 +1,4 @@
-"""Command line: ``fem-contact run|check|show|plot|bench``.
+"""Command line: ``fem-contact run|check|show|plot|bench|sweep|calibrate``.
 
 Exit status (DESIGN 3): 0 completed; 1 ran but did not complete (results up to the last
 converged step kept, ``summary.json`` says why); 2 bad input (one line naming the key or
@@ -10,6 +10,9 @@ stderr when stderr is a terminal and ``--quiet`` is not given; the run's log rec
 ``run --resume`` continues an interrupted run from the checkpoint in its output folder
 (exit 2 when there is none or the case differs; a run that has ended is not rerun: exit
 0 if it completed, 1 if it failed). Ctrl-C ends a run with exit status 130.
+``sweep`` and ``calibrate`` (:mod:`fem_contact.interfaces.study`, docs/studies.md) exit 0
+when every variant completed (the fit converged), 1 otherwise, 2 on bad input, 130 when
+interrupted (a sweep then says how to ``--resume``).
 """
 
 from __future__ import annotations
@@ -122,7 +125,85 @@ def _parser():
     b.add_argument("--repeat", type=int, default=3)
     b.add_argument("--out", type=Path, default=None, help="also write the table (Markdown)")
     b.add_argument("--quick", action="store_true", help="fewer refinements")
+    _study_parsers(sub)
     return p
+
+
+def _workers_arg(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {n}")
+    return n
+
+
+def _execution_args(p) -> None:
+    """Where the runs of a study go (``sweep``, ``calibrate``)."""
+    ex = p.add_mutually_exclusive_group()
+    ex.add_argument("--workers", type=_workers_arg, default=None, metavar="N",
+                    help="a local Dask cluster of N single-threaded worker processes, started "
+                         "and stopped by the command (default: as many as cores); 0: "
+                         "in-process, no Dask")
+    ex.add_argument("--serial", action="store_true", help="in-process, no Dask (--workers 0)")
+    ex.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                    help="run on an existing Dask cluster (e.g. tcp://host:8786); its workers "
+                         "need fem_contact and must see the case and the output folder")
+
+
+def _study_parsers(sub) -> None:
+    sw = sub.add_parser("sweep", help="run a grid or a sample of variants of a case")
+    sw.add_argument("case", type=Path)
+    sw.add_argument("--vary", action="append", default=[], metavar="KEY=V1,V2,...",
+                    help="values of a case key (TOML, as --set); several --vary: every "
+                         "combination (repeatable)")
+    sw.add_argument("--sample", action="append", default=[], metavar="KEY=LO:HI",
+                    help="a range of a case key for a Latin hypercube of --n points "
+                         "(repeatable)")
+    sw.add_argument("--n", type=int, default=None, metavar="N", help="--sample: points")
+    sw.add_argument("--seed", type=int, default=0, metavar="S",
+                    help="--sample: seed of the design (default 0)")
+    sw.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a case value for every variant (repeatable)")
+    sw.add_argument("--out", type=Path, default=None,
+                    help="output folder (default: results/<case file name>_sweep); each "
+                         "variant runs into OUT/runs/<id>/")
+    _execution_args(sw)
+    again = sw.add_mutually_exclusive_group()
+    again.add_argument("--overwrite", action="store_true",
+                       help="reuse an existing output folder (run every variant again)")
+    again.add_argument("--resume", action="store_true",
+                       help="continue the sweep in the output folder: skip the variants "
+                            "that have finished (the same case and options)")
+    sw.add_argument("--quiet", action="store_true", help="warnings only")
+    ca = sub.add_parser("calibrate",
+                        help="fit case values to a target stress-strain curve")
+    ca.add_argument("case", type=Path)
+    ca.add_argument("--target", type=Path, required=True, metavar="CURVE.csv",
+                    help="two columns: specimen strain, stress [Pa] (see --target-scale)")
+    ca.add_argument("--free", action="append", default=[], required=True, metavar="KEY=LO:HI",
+                    help="a case value to fit, within bounds; it starts from the case's "
+                         "value (repeatable)")
+    ca.add_argument("--weights", default=None, metavar="peak=W,post=W",
+                    help="weight of the peak point and of the points after the peak "
+                         "(default 1 and 1)")
+    ca.add_argument("--points", type=int, default=100, metavar="N",
+                    help="points of the strain grid the curves are compared on (default 100)")
+    ca.add_argument("--target-scale", type=float, default=1.0, metavar="F",
+                    help="factor to Pa of the target's stress column (1e6 for MPa)")
+    ca.add_argument("--max-nfev", type=int, default=50, metavar="N",
+                    help="function evaluations allowed (the Jacobian's runs aside; default 50)")
+    ca.add_argument("--diff-step", type=float, default=1e-3, metavar="H",
+                    help="finite-difference step of the Jacobian in the parameters scaled "
+                         "to [0, 1] by their bounds (default 1e-3)")
+    ca.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a case value for every run (repeatable)")
+    ca.add_argument("--out", type=Path, default=None,
+                    help="output folder (default: results/<case file name>_calibration)")
+    _execution_args(ca)
+    ca.add_argument("--overwrite", action="store_true", help="reuse an existing output folder")
+    ca.add_argument("--quiet", action="store_true", help="warnings only")
 
 
 class _NotFileOnly(logging.Filter):
@@ -173,6 +254,10 @@ def main(argv=None) -> int:
             return _show(args)
         if args.command == "plot":
             return _plot(args)
+        if args.command == "sweep":
+            return _sweep(args)
+        if args.command == "calibrate":
+            return _calibrate(args)
         if args.command == "bench":
             from fem_contact.interfaces.bench import main as bench_main
 
@@ -358,6 +443,64 @@ def _plot(args) -> int:
     path = plot_results(args.result_dir, out=args.out, x=args.x, y=args.y)
     print(f"wrote {path}")
     return 0
+
+
+def _workers(args) -> int | None:
+    return 0 if args.serial else args.workers
+
+
+def _sweep(args) -> int:
+    from fem_contact.interfaces.study import sweep
+
+    out = args.out or Path("results") / f"{args.case.stem}_sweep"
+    try:
+        res = sweep(args.case, out, vary=args.vary, sample=args.sample, n=args.n,
+                    seed=args.seed, sets=args.set, workers=_workers(args),
+                    scheduler=args.scheduler, resume=args.resume, overwrite=args.overwrite)
+    except KeyboardInterrupt:
+        opts = "".join(f" --vary {shlex.quote(x)}" for x in args.vary)
+        opts += "".join(f" --sample {shlex.quote(x)}" for x in args.sample)
+        if args.sample:
+            opts += f" --n {args.n} --seed {args.seed}"
+        opts += "".join(f" --set {shlex.quote(x)}" for x in args.set)
+        print(f"fem-contact: interrupted; the finished variants are in {out / 'sweep.csv'}; "
+              f"continue with: fem-contact sweep {shlex.quote(str(args.case))}{opts} --out "
+              f"{shlex.quote(str(out))} --resume", file=sys.stderr)
+        return 130
+    total = len(res.variants)
+    skipped = f" ({len(res.skipped)} had finished before)" if res.skipped else ""
+    print(f"sweep of {args.case}: {total} variants, {res.completed} completed, "
+          f"{len(res.failed)} failed{skipped}, {res.wall_time:.1f} s on {res.executor} -> "
+          f"{res.table}")
+    if res.plot is not None:
+        print(f"wrote {res.plot}")
+    for r in res.failed:
+        vals = ", ".join(f"{k}={r.get(k)}" for k in res.keys)
+        print(f"fem-contact: variant {r['id']} ({vals}) {r['status']}: {r['message']}",
+              file=sys.stderr)
+    return 0 if res.completed == total else 1
+
+
+def _calibrate(args) -> int:
+    from fem_contact.interfaces.study import calibrate
+
+    out = args.out or Path("results") / f"{args.case.stem}_calibration"
+    res = calibrate(args.case, out, target=args.target, free=args.free, weights=args.weights,
+                    sets=args.set, points=args.points, diff_step=args.diff_step,
+                    max_nfev=args.max_nfev, stress_scale=args.target_scale,
+                    workers=_workers(args), scheduler=args.scheduler,
+                    overwrite=args.overwrite)
+    print(f"calibration of {args.case}: {res.message} (status {res.status})")
+    for k in res.keys:
+        lo, hi = res.bounds[k]
+        print(f"  {k}: {res.start[k]:.6g} -> {res.values[k]:.6g}  (bounds {lo:g}:{hi:g})")
+    print(f"  misfit: cost {res.cost:.6g} (start {res.start_cost:.6g}), rms {res.rms:.4g}")
+    print(f"  runs: {res.runs} ({res.failed_runs} did not complete), nfev {res.nfev}, njev "
+          f"{res.njev}, {res.wall_time:.1f} s on {res.executor}")
+    print(f"wrote {res.json_path}" + (f", {res.plot}" if res.plot is not None else ""))
+    if not res.success:
+        print(f"fem-contact: calibration did not converge: {res.message}", file=sys.stderr)
+    return 0 if res.success else 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -729,7 +729,8 @@ def case_from_dict(
 # --------------------------------------------------------------------------------------
 
 
-def _parse_value(text: str) -> Any:
+def parse_value(text: str) -> Any:
+    """A ``--set`` value: TOML (number, string, array, ...), else the text itself."""
     try:
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
@@ -759,7 +760,7 @@ def apply_overrides(data: Mapping[str, Any], overrides: Iterable[str] | None) ->
         if raw == "":
             raise CaseError(f"override {item!r}: missing value after '='", key="--set")
         parts = [p.strip() for p in parts]
-        value = _parse_value(raw)
+        value = parse_value(raw)
         node: Any = root
         for i, part in enumerate(parts):
             last = i == len(parts) - 1
