@@ -424,6 +424,10 @@ def main(args) -> int:
     elif args.name == "solvers":
         text = (_table(bench_solvers(solver_systems(quick=args.quick), repeat=args.repeat))
                 + "\n\n" + _table(bench_solver_runs(repeat=args.repeat)))
+    elif args.name == "stall":
+        from fem_contact.interfaces import bench_specimen as bs
+
+        text = bs.bench_stall(*((6, 12) if args.quick else (10, 20)))
     elif args.name in ("scaling", "specimen", "models"):
         from fem_contact.interfaces import bench_specimen as bs
 

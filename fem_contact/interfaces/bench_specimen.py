@@ -124,31 +124,27 @@ def scaling_table(rows, fits) -> str:
 
 
 _RUNNER = """
-import json, resource, sys
+import json, sys
 from fem_contact.interfaces.config import load_case
 from fem_contact.interfaces.runner import run_case
 case = load_case(sys.argv[1], json.loads(sys.argv[3]))
-code = run_case(case, sys.argv[2], overwrite=True, log_file=False)
-print(json.dumps({"maxrss_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))
+run_case(case, sys.argv[2], overwrite=True, log_file=False)
 """
 
 
 def run_in_subprocess(case_path, overrides, out_dir):
-    """Run a case in a fresh Python process: (summary dict, peak RSS [MiB], wall [s])."""
+    """Run a case in a fresh Python process: (summary dict, peak RSS [MiB], wall [s]); the
+    peak is the summary's ``peak_memory_mib`` (the process ran only this case)."""
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-c", _RUNNER, str(case_path), str(out_dir),
                            json.dumps(list(overrides))], capture_output=True, text=True,
                           env={**os.environ, "PYTHONHASHSEED": "0"})
     wall = time.perf_counter() - t0
-    rss = None
-    for line in proc.stdout.splitlines()[::-1]:
-        if line.startswith("{"):
-            rss = json.loads(line)["maxrss_kib"] / 1024.0
-            break
     summ = Path(out_dir) / "summary.json"
     if not summ.is_file():
         raise RuntimeError(f"{case_path}: no summary ({proc.stderr.strip()[-400:]})")
-    return json.loads(summ.read_text()), rss, wall
+    s = json.loads(summ.read_text())
+    return s, s.get("peak_memory_mib"), wall
 
 
 def _peak(summary):
@@ -261,4 +257,38 @@ def models_table(rows) -> str:
                    f"{r['peak'] * 1e-6:.5f} | {r['peak_dev']:+.2%} | "
                    f"{r['eps_peak_dev']:+.2%} | {r['branch_dev']:.2%} | "
                    f"{r['min_after_peak']:.2f} |")
+    return "\n".join(out)
+
+
+def bench_stall(nx=10, ny=20, values=(0, 2)):
+    """The macro compression on an nx x ny specimen (rigid disks, to half the peak, VTK
+    off) for each ``solver.ls_stall``: what giving up attempts whose line search keeps
+    taking tiny steps saves (docs/solver.md), and that the curve stays the same."""
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for v in values:
+            out = Path(tmp) / f"ls_stall_{v}"
+            s, rss, wall = run_in_subprocess(
+                MACRO, specimen_overrides(nx, ny) + ["output.vtk=false",
+                                                     f"solver.ls_stall={v}"], out)
+            eps, sig = _curve(out)
+            rows.append({"ls_stall": v, "summary": s, "eps": eps, "sig": sig, "rss": rss})
+    ref = rows[0]
+    i_ref = int(np.argmax(ref["sig"]))
+    out = [f"Macro compression, {nx} x {ny} rigid disks, start to half the peak:", "",
+           "| solver.ls_stall | status | wall [s] | steps | Newton it. | cut-backs | "
+           "contact [s] | peak [MPa] | peak dev. | ascending branch dev. |",
+           "| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for r in rows:
+        s = r["summary"]
+        i = int(np.argmax(r["sig"]))
+        e_hi = 0.95 * min(r["eps"][i], ref["eps"][i_ref])
+        grid = np.linspace(0.0, e_hi, 50)
+        a = np.interp(grid, r["eps"][: i + 1], r["sig"][: i + 1])
+        b = np.interp(grid, ref["eps"][: i_ref + 1], ref["sig"][: i_ref + 1])
+        out.append(f"| {r['ls_stall']} | {s['status']} | {s['wall_time']:.1f} | {s['steps']} | "
+                   f"{s['newton_iterations']} | {s['cutbacks']} | "
+                   f"{s['time_split']['contact']:.1f} | {r['sig'][i] * 1e-6:.5f} | "
+                   f"{r['sig'][i] / ref['sig'][i_ref] - 1:+.4%} | "
+                   f"{np.max(np.abs(a - b)) / ref['sig'][i_ref]:.2e} |")
     return "\n".join(out)

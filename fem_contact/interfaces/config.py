@@ -567,6 +567,9 @@ class Solver(_Model):
     atol: NonNegative = 1e-10
     etol: Positive = 1e-16
     line_search: StrictBool = True
+    # give up an attempt (cut back) after this many iterations in a row whose line search
+    # took at most 1/16 of the Newton step with no contact state change (0: off)
+    ls_stall: _I(ge=0) = 0
     max_cutbacks: _I(ge=0) = 10
     growth: _F(gt=1) = 1.5
     easy_iterations: _I(ge=1) = 4

@@ -47,6 +47,12 @@ class NewtonOptions:
     # best one before them, so that the stepper cuts back instead of iterating on
     stall_after: int = 10
     stall_window: int = 5
+    # stop an attempt earlier when in ls_stall consecutive iterations the line search
+    # found no step longer than ls_stall_alpha and no contact changed its state (the
+    # iterate sits among the kinks of many yielding contacts: a smaller load step is what
+    # helps, measured on the macro lattice); 0: off
+    ls_stall: int = 0
+    ls_stall_alpha: float = 1.0 / 16.0
     linear_solver: str = "auto"
 
 
@@ -384,6 +390,7 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
     rows: list[dict] = []
     e0 = None
     e_last = None  # energy norm |du . R| of the last correction
+    short = 0  # consecutive short line-search steps (NewtonOptions.ls_stall)
     ref = max(ref_norm, float(np.linalg.norm(R)))
     sigs: list = []
     for it in range(opts.max_iterations + 1):
@@ -422,6 +429,10 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
         if cyc and not res_ok:
             rows.append(row)
             return NewtonResult(u, False, it, cyc, rows, info)
+        short = _ls_short(opts, rows, info, short)
+        if opts.ls_stall and short >= opts.ls_stall and not res_ok:
+            rows.append(row)
+            return NewtonResult(u, False, it, _ls_stall_reason(opts, rn, info), rows, info)
         if it == opts.max_iterations:
             rows.append(row)
             break
@@ -466,6 +477,23 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
                         rows, info)
 
 
+def _ls_short(opts: NewtonOptions, rows: list[dict], info: dict, count: int) -> int:
+    """The number of consecutive iterations, up to the current iterate, whose line search
+    took at most ``opts.ls_stall_alpha`` of the Newton step while no contact changed its
+    state (0 when ``opts.ls_stall`` is off)."""
+    if opts.ls_stall <= 0 or not rows:
+        return 0
+    if rows[-1]["alpha"] <= opts.ls_stall_alpha and info.get("changes", 0) == 0:
+        return count + 1
+    return 0
+
+
+def _ls_stall_reason(opts: NewtonOptions, rn: float, info: dict) -> str:
+    return (f"line search stalled: {opts.ls_stall} iterations in a row with steps of at "
+            f"most {opts.ls_stall_alpha:g} of Newton's and no contact state change "
+            f"(|R| = {rn:.3e})")
+
+
 def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float = 0.0,
                 solver: DirectSolver | None = None) -> NewtonResult:
     """Newton on the extended system R(u, t) = 0, g(u, t) = 0 (path following).
@@ -498,6 +526,7 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
     rows: list[dict] = []
     e0 = None
     e_last = None
+    short = 0
     ref = max(ref_norm, float(np.linalg.norm(R)))
     sigs: list = []
 
@@ -542,6 +571,11 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
         if cyc and not res_ok:
             rows.append(row)
             return NewtonResult(u, False, it, cyc, rows, {**info, "t": t})
+        short = _ls_short(opts, rows, info, short)
+        if opts.ls_stall and short >= opts.ls_stall and not res_ok:
+            rows.append(row)
+            return NewtonResult(u, False, it, _ls_stall_reason(opts, rn, info), rows,
+                                {**info, "t": t})
         if it == opts.max_iterations:
             rows.append(row)
             break
