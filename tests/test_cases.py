@@ -202,6 +202,11 @@ def test_case_vtk_series_open_with_pyvista(case_runs, path):
     s, h = run.summary, run.history
     written = [i for i, step in enumerate(h["step"]) if step % out_opts.vtk_every == 0]
     n_nodes = sum(b["nodes"] for b in s["bodies"].values())
+    # assemblies of rigid disks: stress is not computed (NaN), only on them
+    rigid = any(getattr(b, "type", None) == "assembly" and b.model == "rigid"
+                for b in run.case.bodies.values())
+    if rigid:
+        assert all(getattr(b, "type", None) == "assembly" for b in run.case.bodies.values())
 
     for series, arrays in (("bodies", ("displacement", "stress", "von_mises")),
                            ("contacts", ("gap", "sigma_n", "tau", "force"))):
@@ -219,6 +224,9 @@ def test_case_vtk_series_open_with_pyvista(case_runs, path):
                     f"has {list(grid.point_data)}")
                 a = np.asarray(grid.point_data[name])
                 assert a.shape[0] == grid.n_points
+                if series == "bodies" and name != "displacement" and rigid:
+                    assert np.all(np.isnan(a)), f"{series}.{name}: rigid grains have no stress"
+                    continue
                 assert np.all(np.isfinite(a)), f"{series}.{name} not finite"
             if series == "contacts" and any(
                     law.type == "elastoplastic" for law in run.case.laws.values()):
@@ -230,7 +238,7 @@ def test_case_vtk_series_open_with_pyvista(case_runs, path):
                 assert grid.n_points == n_nodes
                 assert grid.point_data["displacement"].shape == (n_nodes, 3)
                 assert grid.point_data["stress"].shape == (n_nodes, 4)
-                assert np.all(np.asarray(grid.point_data["von_mises"]) >= 0)
+                assert rigid or np.all(np.asarray(grid.point_data["von_mises"]) >= 0)
 
 
 # --------------------------------------------------------------------------- key numbers

@@ -270,25 +270,42 @@ class AssemblyContact(_Model):
 ASSEMBLY_BOUNDARIES = ("bottom", "top", "left", "right")
 
 
-class AssemblyBody(_BodyBase):
-    """``type = "assembly"``: a packing of equal disks, all copies of one meshed disk.
+LATTICE_KEYS = ("nx", "ny", "radius")
+RANDOM_KEYS = ("radii", "fractions", "width", "height")
 
-    ``packing``: ``square`` (``nx`` per row, ``ny`` rows, the paper's specimen is 25 x 50) or
-    ``hex`` (odd rows shifted by R). ``origin``: lower-left corner of the bounding box.
-    ``model``: ``full`` (FE disks), ``condensed`` (FE disks condensed onto their contact
-    windows) or ``rigid`` (three DOFs per disk). ``h``: element size away from the contact
-    points, ``h_contact`` at them (within ``refine_radius``). ``window`` [deg]: the arc about
-    each contact direction whose nodes can touch. ``jitter`` [m]: seeded random centre
-    offsets (radii shrink by it so that nothing overlaps; touching pairs open by up to
-    4 jitter: bond them with ``bond.tolerance >= 4 jitter``). Boundaries for contacts with
-    platens: the disks of the ``bottom``/``top`` row and ``left``/``right`` column.
+
+class AssemblyBody(_BodyBase):
+    """``type = "assembly"``: a packing of disks, all copies of one meshed disk per size.
+
+    ``packing``: ``square`` (``nx`` per row, ``ny`` rows of equal disks of ``radius``, the
+    paper's specimen is 25 x 50), ``hex`` (odd rows shifted by R) or ``random`` (a seeded
+    random packing of a ``width`` x ``height`` rectangle, radii from the size classes
+    ``radii`` with number ``fractions``, neighbours exactly touching:
+    ``model.packing.random_packing``; one template disk per class). ``origin``: lower-left
+    corner of the bounding box. ``model``: ``full`` (FE disks), ``condensed`` (FE disks
+    condensed onto their contact windows) or ``rigid`` (three DOFs per disk). ``h``:
+    element size away from the contact points, ``h_contact`` at them (within
+    ``refine_radius``; random packings: along the whole boundary, sizes absolute, the same
+    for every class). ``window`` [deg]: the arc about each contact direction whose nodes can
+    touch (random packings: the same angle on every class, at most
+    ``asin(r_min / (r_max + r_min))``).
+    ``jitter`` [m] (lattices): seeded random centre offsets (radii shrink by it so that
+    nothing overlaps; touching pairs open by up to 4 jitter: bond them with
+    ``bond.tolerance >= 4 jitter``). Boundaries for contacts with platens: the disks of the
+    ``bottom``/``top`` row and ``left``/``right`` column (random packings: the disks
+    touching that side of the bounding box; ``top``: whose top is within the smallest
+    radius of the highest one, the top being rough).
     """
 
     type: Literal["assembly"]
-    packing: Literal["square", "hex"] = "square"
-    nx: _I(ge=1)
-    ny: _I(ge=1)
-    radius: Positive
+    packing: Literal["square", "hex", "random"] = "square"
+    nx: _I(ge=1) | None = None
+    ny: _I(ge=1) | None = None
+    radius: Positive | None = None
+    radii: tuple[Positive, ...] | None = None
+    fractions: tuple[NonNegative, ...] | None = None
+    width: Positive | None = None
+    height: Positive | None = None
     origin: Point = (0.0, 0.0)
     model: Literal["full", "condensed", "rigid"] = "rigid"
     h: Positive
@@ -304,8 +321,19 @@ class AssemblyBody(_BodyBase):
         return ASSEMBLY_BOUNDARIES
 
     @property
+    def r_min(self) -> float:
+        """The smallest disk radius (lattices: ``radius``)."""
+        if self.packing == "random":
+            f = self.fractions or (1.0,) * len(self.radii)
+            return float(min(r for r, x in zip(self.radii, f, strict=False) if x > 0))
+        return float(self.radius)
+
+    @property
     def bbox(self) -> tuple[float, float, float, float]:
-        (x0, y0), r = self.origin, self.radius
+        (x0, y0) = self.origin
+        if self.packing == "random":
+            return (x0, y0, x0 + self.width, y0 + self.height)
+        r = self.radius
         if self.packing == "square":
             return (x0, y0, x0 + 2 * r * self.nx, y0 + 2 * r * self.ny)
         w = 2 * r * self.nx + (r if self.ny > 1 else 0.0)
@@ -1324,10 +1352,48 @@ def _check_overlaps(case: Case) -> None:
                 raise CaseError(f"overlaps body {na!r} ({why})", key=f"bodies.{nb}")
 
 
+def _check_packing_keys(body: AssemblyBody, bkey: str) -> None:
+    """The keys of the chosen packing are given, the other packings' keys are not (a
+    ``jitter`` of 0, as a resolved case file writes it, is no jitter)."""
+    given = body.model_fields_set - ({"jitter"} if body.jitter == 0 else set())
+    random = body.packing == "random"
+    need, other = (("radii", "width", "height"), LATTICE_KEYS + ("jitter",)) if random \
+        else (LATTICE_KEYS, RANDOM_KEYS)
+    for k in other:
+        if k in given:
+            owner = ("square / hex" if k in LATTICE_KEYS + ("jitter",) else "random")
+            raise CaseError(f"{k!r} does not apply to packing {body.packing!r} (it is a key "
+                            f"of packing {owner})", key=f"{bkey}.{k}")
+    for k in need:
+        if getattr(body, k) is None:
+            raise CaseError(f"missing required key (packing {body.packing!r})",
+                            key=f"{bkey}.{k}")
+    if not random:
+        return
+    r = body.radii
+    if not r:
+        raise CaseError("give at least one radius", key=f"{bkey}.radii")
+    if len(set(r)) != len(r):
+        raise CaseError(f"radii {list(map(_num, r))} repeat a size class", key=f"{bkey}.radii")
+    f = body.fractions
+    if f is not None:
+        if len(f) != len(r):
+            raise CaseError(f"{len(f)} fractions for {len(r)} radii (one number fraction per "
+                            "size class)", key=f"{bkey}.fractions")
+        if sum(f) <= 0:
+            raise CaseError("the fractions are all 0", key=f"{bkey}.fractions")
+    rmax = max(x for x, fx in zip(r, f or (1.0,) * len(r), strict=True) if fx > 0)
+    for k in ("width", "height"):
+        if getattr(body, k) < 4 * rmax:
+            raise CaseError(f"{k} {_num(getattr(body, k))} is below two of the largest disks "
+                            f"(4 x {_num(rmax)})", key=f"{bkey}.{k}")
+
+
 def _check_assembly(case: Case, body: AssemblyBody, bkey: str) -> None:
     if body.dirichlet:
         raise CaseError("an assembly is held through contacts with platens, not by "
                         "dirichlet conditions", key=f"{bkey}.dirichlet")
+    _check_packing_keys(body, bkey)
     c = body.contact
     if c.law not in case.laws:
         raise CaseError(f"unknown law {c.law!r}{_suggest(c.law, case.laws)}",
@@ -1338,17 +1404,33 @@ def _check_assembly(case: Case, body: AssemblyBody, bkey: str) -> None:
     if body.h_contact is not None and body.h_contact > body.h:
         raise CaseError(f"h_contact {_num(body.h_contact)} exceeds h {_num(body.h)}",
                         key=f"{bkey}.h_contact")
-    if body.h > body.radius:
-        raise CaseError(f"h {_num(body.h)} exceeds the radius {_num(body.radius)}",
+    what = "the smallest radius" if body.packing == "random" else "the radius"
+    if body.h > body.r_min:
+        raise CaseError(f"h {_num(body.h)} exceeds {what} {_num(body.r_min)}",
                         key=f"{bkey}.h")
-    if body.jitter >= 0.25 * body.radius:
+    if body.packing != "random" and body.jitter >= 0.25 * body.radius:
         raise CaseError(f"jitter {_num(body.jitter)} must be below a quarter of the radius",
                         key=f"{bkey}.jitter")
-    half = 45.0 if body.packing == "square" else 30.0
-    if body.window > half:
-        raise CaseError(f"window {_num(body.window)} deg exceeds half the angle between "
-                        f"neighbours of a {body.packing} packing ({_num(half)} deg): a node "
-                        "would belong to two contacts", key=f"{bkey}.window")
+    if body.packing == "random":
+        # two disks of the smallest class touching each other and a disk of the largest
+        # one are 2 asin(r_min / (r_max + r_min)) apart seen from its centre: the closest
+        # two neighbours can be (equal disks: 60 deg, as hex)
+        f = body.fractions or (1.0,) * len(body.radii)
+        r_max = max(r for r, x in zip(body.radii, f, strict=True) if x > 0)
+        half = math.degrees(math.asin(body.r_min / (r_max + body.r_min)))
+        if body.window > half:
+            dflt = "" if "window" in body.model_fields_set else " (the default)"
+            raise CaseError(f"window {_num(body.window)} deg{dflt} exceeds half the smallest "
+                            f"angle between two neighbours of a disk of radius {_num(r_max)} "
+                            f"(asin(r_min / (r_max + r_min)) = {half:.4g} deg): a node "
+                            "would belong to two contacts; give a smaller window",
+                            key=f"{bkey}.window")
+    else:
+        half = 45.0 if body.packing == "square" else 30.0
+        if body.window > half:
+            raise CaseError(f"window {_num(body.window)} deg exceeds half the angle between "
+                            f"neighbours of a {body.packing} packing ({_num(half)} deg): a "
+                            "node would belong to two contacts", key=f"{bkey}.window")
     if c.bond is not None and body.jitter > 0 and c.bond.tolerance < 4 * body.jitter:
         raise CaseError(f"bond tolerance {_num(c.bond.tolerance)} is below 4 x jitter "
                         f"({_num(4 * body.jitter)}): jittered neighbours would not be bonded",

@@ -347,10 +347,7 @@ def _force_chain(sc, iface, U):
         nb = np.bincount(iface.slave_group[b], minlength=P)
         nbr = np.bincount(iface.slave_group[b], weights=iface.state["broken"][b], minlength=P)
         broken = np.where(nb > 0, nbr / np.maximum(nb, 1), np.nan)
-    u = group.template_displacements(U[sc.body_dofs(group.name)])
-    centre = group.template.body.X
-    ic = int(np.argmin(np.linalg.norm(centre, axis=1)))  # the template node nearest the centre
-    pts = C + u[:, ic, :]
+    pts = C + group.centre_displacements(U[sc.body_dofs(group.name)])
     return VtkGrid(pts, [("line", pairs)], {},
                    {"normal_force": [fn], "shear_force": [ft], "broken": [broken]})
 
@@ -641,7 +638,10 @@ def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, check
                     checkpoint=identity if checkpoint else None)
     summary = {"case": case.case.name, "status": "running", "message": "running",
                "dofs": int(sc.n_dofs),
-               "bodies": {n: {"nodes": int(b.n_nodes), "elements": int(b.n_elements)}
+               # nodes and elements of the output mesh (an assembly's contact node table
+               # is fewer nodes: contact_slave_nodes)
+               "bodies": {n: {"nodes": int(getattr(b, "n_output_nodes", b.n_nodes)),
+                              "elements": int(getattr(b, "n_output_elements", b.n_elements))}
                           for n, b in zip(sc.body_names, sc.bodies, strict=True)},
                "contact_slave_nodes": {i.name: int(len(i.slaves)) for i in sc.interfaces}}
     if ck is not None:

@@ -1,12 +1,15 @@
-"""Assemblies of disks: many copies of one meshed disk, as full, condensed or rigid bodies.
+"""Assemblies of disks: copies of meshed template disks, as full, condensed or rigid bodies.
 
 A :class:`DiskTemplate` is one scikit-fem disk (centred at the origin) with its boundary
-ring in counter-clockwise order; every disk of an assembly is a translated copy of it, so
-everything per disk (stiffness, condensation, windows) is computed once and broadcast.
+ring in counter-clockwise order; every disk of an assembly is a translated copy of the
+template of its *size class* (one class for lattices of equal disks, a few for random
+polydisperse packings), so everything per disk (stiffness, condensation, windows) is
+computed once per class and broadcast over its copies.
 
 A :class:`DiskGroup` is all the copies as *one* scene body (no Python loop over disks):
 
-* ``full``: every FE node of every copy is an unknown; ``K = I_N (x) K_template``;
+* ``full``: every FE node of every copy is an unknown; ``K`` is block diagonal, one
+  template stiffness per copy (``K = I_N (x) K_template`` for one class);
 * ``condensed``: only the boundary nodes that can touch (the contact windows) are unknowns;
   the interior is eliminated exactly by static condensation,
   ``S = K_bb - K_bi K_ii^-1 K_ib`` (computed once per template, dense, reused for every
@@ -19,8 +22,9 @@ A :class:`DiskGroup` is all the copies as *one* scene body (no Python loop over 
 
 :func:`pair_contacts` builds one :class:`~fem_contact.model.contact.ContactInterface` for
 all disk-disk pairs (one contact group per pair), :func:`platen_contacts` one for the
-disks against rigid platens. Bonds are geometric (half-width ``lambda R`` about the
-initial contact point of each pair, as in ``orchestration.build._bond``).
+disks against rigid platens. Bonds are geometric (half-width ``lambda min(R_i, R_j)``
+about the initial contact point of each pair, as in ``orchestration.build._bond`` and in
+bonded-particle models).
 """
 
 from __future__ import annotations
@@ -38,6 +42,10 @@ from fem_contact.model.contact import ContactInterface
 log = logging.getLogger(__name__)
 
 BODY_MODELS = ("full", "condensed", "rigid")
+#: rigid grains are written to VTK as a fan of this many triangles about the centre (their
+#: motion is three numbers; the meshed template, refined at the contacts, would make the
+#: bodies file ~30 x larger: 15.6 MB per step for the 1250-disk specimen, measured)
+RIGID_OUTPUT_SEGMENTS = 32
 
 
 def _angle_diff(a, b):
@@ -106,73 +114,214 @@ class DiskTemplate:
 
 
 class DiskGroup:
-    """All copies of a template at ``centres`` (N, 2), as one scene body (see module doc).
+    """All copies of one or more templates at ``centres`` (N, 2), as one scene body (see
+    module doc).
+
+    ``template``: a :class:`DiskTemplate` (every copy the same disk), or a sequence of them,
+    one per size class, with ``classes`` (N,) the class of each copy (default all 0).
+    Copy ``c``'s table nodes are ``copy_offset[c] + arange(n_local_class[classes[c]])``
+    (``table_nodes`` maps a template node of a copy to its table node through the padded
+    slot table ``slot_table`` (n_classes, max template nodes)); ``K`` is block diagonal in
+    copy order, one block per copy (its class's stiffness or condensed stiffness); a rigid
+    copy has three unknowns whatever its class. With one template everything is as for
+    equal disks: ``n_local`` is the (one) number of table nodes per copy and ``template``
+    the template; with several ``n_local`` is None and ``template`` is the first one.
 
     Scene protocol: ``n_nodes``, ``n_dofs``, ``X`` (the contact node table's part),
     ``K`` (constant), ``order``, ``thickness``, :meth:`node_map`, :meth:`output`.
     """
 
-    def __init__(self, template: DiskTemplate, centres, model: str = "rigid",
-                 name: str = "assembly"):
+    def __init__(self, template, centres, model: str = "rigid", name: str = "assembly",
+                 classes=None):
         if model not in BODY_MODELS:
             raise ValueError(f"unknown body model {model!r}; choose one of {BODY_MODELS}")
-        self.template = t = template
+        templates = [template] if isinstance(template, DiskTemplate) else list(template)
+        if not templates:
+            raise ValueError("a disk group needs at least one template")
+        self.templates = templates
+        self.template = t = templates[0]
+        self.n_classes = nk = len(templates)
         self.centres = np.asarray(centres, dtype=float).reshape(-1, 2)
         self.model = model
         self.name = name
         self.order = t.body.order
         self.thickness = t.thickness
+        if any(tk.body.order != self.order or tk.thickness != self.thickness
+               for tk in templates):
+            raise ValueError("the templates of a disk group must share element order and "
+                             "thickness")
         N = len(self.centres)
         self.n_copies = N
-        b = t.body
-        if model == "full":
-            self.local = np.arange(b.n_nodes)  # table slot -> template node
-            Kt = b.K
+        cl = (np.zeros(N, dtype=np.int64) if classes is None
+              else np.asarray(classes, dtype=np.int64).reshape(-1))
+        if cl.shape != (N,) or (N and (cl.min() < 0 or cl.max() >= nk)):
+            raise ValueError(f"classes must be (N,) = ({N},) integers in [0, {nk})")
+        self.classes = cl
+        self.radii = np.array([tk.radius for tk in templates])[cl]
+        locs, Kts = [], []
+        for tk in templates:  # set-up, once per size class
+            b = tk.body
+            if model == "full":
+                locs.append(np.arange(b.n_nodes))  # table slot -> template node
+                Kts.append(b.K)
+            else:
+                locs.append(tk.ring[tk.retained_ring])
+                Kts.append(sp.csr_matrix(tk.condensation()[0]) if model == "condensed"
+                           else None)
+        self.locals = locs
+        self.local = locs[0]
+        self.n_local_class = np.array([len(x) for x in locs], dtype=np.int64)
+        self.n_local = int(self.n_local_class[0]) if nk == 1 else None
+        nt = np.array([tk.body.n_nodes for tk in templates], dtype=np.int64)
+        self.slot_table = -np.ones((nk, int(nt.max())), dtype=np.int64)
+        for k, x in enumerate(locs):
+            self.slot_table[k, x] = np.arange(len(x))
+        self.slot = self.slot_table[0, :nt[0]]  # template node -> table slot (class 0)
+        counts = self.n_local_class[cl]
+        self.copy_offset = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        self.n_nodes = int(counts.sum())
+        self.node_copy = np.repeat(np.arange(N), counts)  # table node -> copy
+        if nk == 1:
+            Xl = t.body.X[self.local]
+            self.X_local = np.tile(Xl, (N, 1))
+            self.X = (self.centres[:, None, :] + Xl[None, :, :]).reshape(-1, 2)
         else:
-            self.local = t.ring[t.retained_ring]
-            Kt = sp.csr_matrix(t.condensation()[0]) if model == "condensed" else None
-        n_loc = len(self.local)
-        self.n_local = n_loc
-        self.slot = -np.ones(b.n_nodes, dtype=np.int64)  # template node -> table slot
-        self.slot[self.local] = np.arange(n_loc)
-        Xl = b.X[self.local]
-        self.X = (self.centres[:, None, :] + Xl[None, :, :]).reshape(-1, 2)
-        self.n_nodes = N * n_loc
-        self.n_elements = N * b.n_elements  # of the output mesh
+            Xpad = np.zeros((nk, int(self.n_local_class.max()), 2))
+            for k, tk in enumerate(templates):
+                Xpad[k, :len(locs[k])] = tk.body.X[locs[k]]
+            rank = np.arange(self.n_nodes) - self.copy_offset[self.node_copy]
+            self.X_local = Xpad[cl[self.node_copy], rank]  # relative to the copy's centre
+            self.X = self.centres[self.node_copy] + self.X_local
+        self.n_elements = int(np.array([tk.body.n_elements for tk in templates])[cl].sum())
         if model == "rigid":
             self.n_dofs = 3 * N
             self.K = sp.csr_matrix((self.n_dofs, self.n_dofs))
         else:
             self.n_dofs = 2 * self.n_nodes
-            self.K = sp.kron(sp.identity(N, format="csr"), Kt, format="csr")
+            if nk == 1:
+                self.K = sp.kron(sp.identity(N, format="csr"), Kts[0], format="csr")
+            else:  # block diagonal in copy order: one COO block per class, shifted
+                rows, cols, vals = [], [], []
+                d0 = 2 * self.copy_offset
+                for k, Kt in enumerate(Kts):
+                    ck = np.nonzero(cl == k)[0]
+                    if not len(ck):
+                        continue
+                    c = sp.coo_matrix(Kt)
+                    rows.append((d0[ck][:, None] + c.row[None, :]).ravel())
+                    cols.append((d0[ck][:, None] + c.col[None, :]).ravel())
+                    vals.append(np.tile(c.data, len(ck)))
+                self.K = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows),
+                                                               np.concatenate(cols))),
+                                       shape=(self.n_dofs, self.n_dofs))
+        self._ring_tables = None
+
+    @property
+    def n_output_nodes(self) -> int:
+        """Points of :meth:`output`: every FE node of every copy, or for rigid copies the
+        centre and the fan's rim (``n_nodes`` is the contact node table's part)."""
+        if self.model == "rigid":
+            return int(np.array([len(_rigid_fan(tk)[0]) for tk in self.templates])
+                       [self.classes].sum())
+        return int(np.array([tk.body.n_nodes for tk in self.templates])[self.classes].sum())
+
+    @property
+    def n_output_elements(self) -> int:
+        """Cells of :meth:`output`."""
+        if self.model == "rigid":
+            return int(np.array([len(_rigid_fan(tk)[1]) for tk in self.templates])
+                       [self.classes].sum())
+        return int(np.array([tk.body.n_elements for tk in self.templates])
+                   [self.classes].sum())
 
     # ------------------------------------------------------------------ maps
     def table_nodes(self, copies, template_nodes):
         """Group-local table node of template node(s) of copy(ies) (broadcast; -1: none)."""
-        s = self.slot[np.asarray(template_nodes)]
-        return np.where(s >= 0, np.asarray(copies) * self.n_local + s, -1)
+        copies = np.asarray(copies)
+        if self.n_classes == 1:
+            s = self.slot[np.asarray(template_nodes)]
+            return np.where(s >= 0, copies * self.n_local + s, -1)
+        s = self.slot_table[self.classes[copies], np.asarray(template_nodes)]
+        return np.where(s >= 0, self.copy_offset[copies] + s, -1)
+
+    def ring_tables(self):
+        """Per class ring data padded to the longest ring (n_classes, n_ring_max): ring
+        node -> template node, its angle, weight, retained flag, the ring's segments
+        (n_classes, n_ring_max, 2) and their validity, the ring lengths, windows, radii."""
+        if self._ring_tables is None:
+            T = self.templates
+            nr = np.array([len(tk.ring) for tk in T], dtype=np.int64)
+            m = int(nr.max())
+            nk = len(T)
+            ring = np.zeros((nk, m), dtype=np.int64)
+            th = np.zeros((nk, m))
+            w = np.zeros((nk, m))
+            inr = np.zeros((nk, m), dtype=bool)
+            rs = np.zeros((nk, m, 2), dtype=np.int64)
+            sv = np.zeros((nk, m), dtype=bool)
+            for k, tk in enumerate(T):  # a handful of classes
+                n = nr[k]
+                ring[k, :n], th[k, :n], w[k, :n] = tk.ring, tk.ring_theta, tk.ring_weight
+                inr[k, tk.retained_ring] = True
+                rs[k, :n], sv[k, :n] = tk.ring_segments, True
+            self._ring_tables = {
+                "ring": ring, "theta": th, "weight": w, "retained": inr, "segments": rs,
+                "seg_valid": sv, "n_ring": nr,
+                "window": np.array([tk.window for tk in T]),
+                "radius": np.array([tk.radius for tk in T])}
+        return self._ring_tables
 
     def node_map(self):
         """None (the table's DOFs are unknowns), or for rigid disks (cols, coef)
         (2 n_nodes, 2): ``u_x = u_c - theta (Y - Y_c)``, ``u_y = v_c + theta (X - X_c)``."""
         if self.model != "rigid":
             return None
-        N, n = self.n_copies, self.n_local
-        Xl = self.template.body.X[self.local]  # relative to the centre
-        j = np.repeat(np.arange(N), n)
-        cols = np.empty((2 * N * n, 2), dtype=np.int64)
-        coef = np.empty((2 * N * n, 2))
+        n_t = self.n_nodes
+        Xl = self.X_local  # relative to the centre
+        j = self.node_copy
+        cols = np.empty((2 * n_t, 2), dtype=np.int64)
+        coef = np.empty((2 * n_t, 2))
         cols[0::2, 0], cols[0::2, 1] = 3 * j, 3 * j + 2
         cols[1::2, 0], cols[1::2, 1] = 3 * j + 1, 3 * j + 2
-        coef[0::2, 0], coef[0::2, 1] = 1.0, -np.tile(Xl[:, 1], N)
-        coef[1::2, 0], coef[1::2, 1] = 1.0, np.tile(Xl[:, 0], N)
+        coef[0::2, 0], coef[0::2, 1] = 1.0, -Xl[:, 1]
+        coef[1::2, 0], coef[1::2, 1] = 1.0, Xl[:, 0]
         return cols, coef
 
     # ------------------------------------------------------------------ output
+    def _class_displacements(self, u, k):
+        """(copies of class k, (N_k, n_template_nodes_k, 2) displacements of their FE
+        nodes)."""
+        tk = self.templates[k]
+        b = tk.body
+        ck = np.nonzero(self.classes == k)[0]
+        if self.model == "rigid":
+            q = u.reshape(-1, 3)[ck]
+            ux = q[:, 0:1] - q[:, 2:3] * b.X[None, :, 1]
+            uy = q[:, 1:2] + q[:, 2:3] * b.X[None, :, 0]
+            return ck, np.stack([ux, uy], axis=2)
+        n = int(self.n_local_class[k])
+        ub = u[(2 * self.copy_offset[ck])[:, None] + np.arange(2 * n)[None, :]]
+        if self.model == "full":
+            return ck, ub.reshape(len(ck), b.n_nodes, 2)
+        S, P, bd, idof = tk.condensation()
+        full = np.empty((len(ck), b.n_dofs))
+        full[:, bd] = ub
+        full[:, idof] = ub @ P.T
+        return ck, full.reshape(len(ck), b.n_nodes, 2)
+
     def template_displacements(self, u) -> np.ndarray:
-        """(N, n_template_nodes, 2) displacement of every FE node of every copy."""
+        """(N, n_template_nodes, 2) displacement of every FE node of every copy. Several
+        classes: (N, largest template, 2), copy c's first rows its class's nodes, the rest
+        padded with its :meth:`centre_displacements`."""
         b = self.template.body
         N = self.n_copies
+        if self.n_classes > 1:
+            nt = max(tk.body.n_nodes for tk in self.templates)
+            out = np.repeat(self.centre_displacements(u)[:, None, :], nt, axis=1)
+            for k, tk in enumerate(self.templates):
+                ck, ud = self._class_displacements(u, k)
+                out[ck, :tk.body.n_nodes] = ud
+            return out
         if self.model == "full":
             return u.reshape(N, b.n_nodes, 2)
         if self.model == "rigid":
@@ -188,9 +337,28 @@ class DiskGroup:
         full[:, idof] = ub @ P.T
         return full.reshape(N, b.n_nodes, 2)
 
+    def centre_displacements(self, u) -> np.ndarray:
+        """(N, 2) displacement of each copy's centre: the rigid unknowns, or for FE disks
+        that of its template's node nearest the centre."""
+        if self.model == "rigid":
+            return u.reshape(-1, 3)[:, :2].copy()
+        out = np.zeros((self.n_copies, 2))
+        for k, tk in enumerate(self.templates):
+            ic = int(np.argmin(np.linalg.norm(tk.body.X, axis=1)))
+            ck, ud = self._class_displacements(u, k)
+            out[ck] = ud[:, ic]
+        return out
+
     def output(self, u):
         """(points (N n_t, 2), (cell type, connectivity), point fields) of all copies:
-        displacement and stress (nodal average per disk; NaN for rigid disks)."""
+        displacement and stress (nodal average per disk; NaN for rigid disks). Several
+        classes: copy after copy, each with its class's mesh. Rigid copies: a fan of
+        :data:`RIGID_OUTPUT_SEGMENTS` triangles between the centre and ring nodes of the
+        template (their motion is exact at every point; stress NaN)."""
+        if self.model == "rigid":
+            return self._output_rigid(u)
+        if self.n_classes > 1:
+            return self._output_classes(u)
         b = self.template.body
         N, nt = self.n_copies, b.n_nodes
         ud = self.template_displacements(u)
@@ -207,6 +375,78 @@ class DiskGroup:
             vm = st["von_mises"]
         fields = {"displacement": ud.reshape(-1, 2), "stress": stress, "von_mises": vm}
         return pts, (ctype, cells), fields
+
+    def _output_classes(self, u):
+        T = self.templates
+        nt = np.array([tk.body.n_nodes for tk in T], dtype=np.int64)[self.classes]
+        off = np.concatenate([[0], np.cumsum(nt)[:-1]]).astype(np.int64)
+        n_pts = int(nt.sum())
+        pts = np.empty((n_pts, 2))
+        disp = np.empty((n_pts, 2))
+        stress = np.full((n_pts, 4), np.nan)
+        vm = np.full(n_pts, np.nan)
+        cells, cell_copy, ctypes = [], [], set()
+        for k, tk in enumerate(T):  # once per size class
+            b = tk.body
+            ck, ud = self._class_displacements(u, k)
+            if not len(ck):
+                continue
+            idx = off[ck][:, None] + np.arange(b.n_nodes)[None, :]
+            pts[idx] = self.centres[ck][:, None, :] + b.X[None]
+            disp[idx] = ud
+            if self.model != "rigid":
+                st = _nodal_stress_batched(b, ud)
+                stress[idx.ravel()] = np.stack([st["sigma_xx"], st["sigma_yy"],
+                                                st["sigma_xy"], st["sigma_zz"]], axis=1)
+                vm[idx.ravel()] = st["von_mises"]
+            ctype, conn = b.vtk_cells()
+            ctypes.add(ctype)
+            cells.append((conn[None] + off[ck][:, None, None]).reshape(-1, conn.shape[1]))
+            cell_copy.append(np.repeat(ck, len(conn)))
+        if len(ctypes) != 1:
+            raise ValueError(f"the templates' cell types differ: {sorted(ctypes)}")
+        order = np.argsort(np.concatenate(cell_copy), kind="stable")  # copy after copy
+        cells = np.concatenate(cells)[order]
+        fields = {"displacement": disp, "stress": stress, "von_mises": vm}
+        return pts, (ctypes.pop(), cells), fields
+
+
+    def _output_rigid(self, u):
+        q = u.reshape(-1, 3)
+        fans = [_rigid_fan(tk) for tk in self.templates]
+        npt = np.array([len(f[0]) for f in fans], dtype=np.int64)[self.classes]
+        off = np.concatenate([[0], np.cumsum(npt)[:-1]]).astype(np.int64)
+        n_pts = int(npt.sum())
+        pts = np.empty((n_pts, 2))
+        disp = np.empty((n_pts, 2))
+        cells, cell_copy = [], []
+        for k, (Xo, tri) in enumerate(fans):  # once per size class
+            ck = np.nonzero(self.classes == k)[0]
+            if not len(ck):
+                continue
+            idx = off[ck][:, None] + np.arange(len(Xo))[None, :]
+            pts[idx] = self.centres[ck][:, None, :] + Xo[None]
+            qk = q[ck]
+            disp[idx, 0] = qk[:, 0:1] - qk[:, 2:3] * Xo[None, :, 1]
+            disp[idx, 1] = qk[:, 1:2] + qk[:, 2:3] * Xo[None, :, 0]
+            cells.append((tri[None] + off[ck][:, None, None]).reshape(-1, 3))
+            cell_copy.append(np.repeat(ck, len(tri)))
+        order = np.argsort(np.concatenate(cell_copy), kind="stable")  # copy after copy
+        fields = {"displacement": disp, "stress": np.full((n_pts, 4), np.nan),
+                  "von_mises": np.full(n_pts, np.nan)}
+        return pts, ("triangle", np.concatenate(cells)[order]), fields
+
+
+def _rigid_fan(template: DiskTemplate):
+    """(points (m + 1, 2) relative to the centre: the centre, then m ring nodes evenly
+    spaced along the ring; triangles (m, 3)), m = min(RIGID_OUTPUT_SEGMENTS, ring)."""
+    nr = len(template.ring)
+    m = min(RIGID_OUTPUT_SEGMENTS, nr)
+    pick = template.ring[np.floor(np.arange(m) * nr / m).astype(np.int64)]
+    Xo = np.vstack([np.zeros((1, 2)), template.body.X[pick]])
+    i = np.arange(m)
+    tri = np.stack([np.zeros(m, dtype=np.int64), 1 + i, 1 + (i + 1) % m], axis=1)
+    return Xo, tri
 
 
 def _nodal_stress_batched(body: ElasticBody, ud):
@@ -244,40 +484,47 @@ def pair_contacts(name, group: DiskGroup, node_offset: int, X_table, dofs_table,
                   *, algorithm="modified", bond=None, bond_scale=None, search_distance=None):
     """One interface for all disk pairs ``pairs`` (P, 2) (i < j): disk i's window nodes
     toward j are slaves against disk j's window segments toward i; contact group = pair.
+    Each disk takes its own class's ring and window (unequal disks: their own angles).
 
-    ``bond``: (radius_factor, tolerance) or None; a pair whose gap is within the tolerance
-    is bonded over ``radius_factor * R`` about its contact point (scaled per pair by
-    ``bond_scale`` (P,), the bond-size scatter). Returns the interface (bonds set).
+    ``bond``: (radius_factor, tolerance) or None; a pair whose gap
+    ``|c_i - c_j| - R_i - R_j`` is within the tolerance is bonded over
+    ``radius_factor * min(R_i, R_j)`` about its contact point (``R_i + gap / 2`` from
+    ``c_i`` on the line of centres; scaled per pair by ``bond_scale`` (P,), the bond-size
+    scatter). Returns the interface (bonds set).
     """
-    t = group.template
+    rt = group.ring_tables()
     C = group.centres
+    cl = group.classes
+    Rk = rt["radius"]
     pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
     P = len(pairs)
     i, j = pairs[:, 0], pairs[:, 1]
+    ci, cj = cl[i], cl[j]
     e = C[j] - C[i]
     dist = np.linalg.norm(e, axis=1)
     phi = np.arctan2(e[:, 1], e[:, 0])
-    th = t.ring_theta
-    inr = np.zeros(len(t.ring), dtype=bool)
-    inr[t.retained_ring] = True
+    th, inr, win = rt["theta"], rt["retained"], rt["window"]
     # slave ring nodes of disk i toward j; master ring segments of disk j toward i
-    s_mask = (_angle_diff(th[None, :], phi[:, None]) <= t.window) & inr[None, :]
-    m_node = (_angle_diff(th[None, :], phi[:, None] + np.pi) <= t.window) & inr[None, :]
-    rs = t.ring_segments
-    m_mask = m_node[:, rs[:, 0]] & m_node[:, rs[:, 1]]
+    s_mask = (_angle_diff(th[ci], phi[:, None]) <= win[ci][:, None]) & inr[ci]
+    m_node = (_angle_diff(th[cj], phi[:, None] + np.pi) <= win[cj][:, None]) & inr[cj]
+    rs = rt["segments"][cj]  # (P, n_ring_max, 2)
+    m_mask = (np.take_along_axis(m_node, rs[..., 0], axis=1)
+              & np.take_along_axis(m_node, rs[..., 1], axis=1) & rt["seg_valid"][cj])
     if not (s_mask.any(axis=1).all() and m_mask.any(axis=1).all()):
         raise ValueError(f"contact {name}: a pair has no window nodes (window too narrow "
                          "for the packing's directions?)")
     sp_, sk = np.nonzero(s_mask)  # pair, ring position
     mp_, mk = np.nonzero(m_mask)
-    slaves = node_offset + group.table_nodes(i[sp_], t.ring[sk])
-    seg = np.stack([group.table_nodes(j[mp_], t.ring[rs[mk, 0]]),
-                    group.table_nodes(j[mp_], t.ring[rs[mk, 1]])], axis=1) + node_offset
-    w = t.ring_weight[sk].copy()
+    ring = rt["ring"]
+    slaves = node_offset + group.table_nodes(i[sp_], ring[ci[sp_], sk])
+    seg = np.stack([group.table_nodes(j[mp_], ring[cj[mp_], rs[mp_, mk, 0]]),
+                    group.table_nodes(j[mp_], ring[cj[mp_], rs[mp_, mk, 1]])],
+                   axis=1) + node_offset
+    w = rt["weight"][ci[sp_], sk].copy()
     # neighbours of each slave along its own ring, within the same pair's window
     S = len(sp_)
-    nring = len(t.ring)
-    pos = -np.ones((P, nring), dtype=np.int64)
+    nring = rt["n_ring"][ci[sp_]]
+    pos = -np.ones((P, ring.shape[1]), dtype=np.int64)
     pos[sp_, sk] = np.arange(S)
     nb = np.stack([pos[sp_, (sk - 1) % nring], pos[sp_, (sk + 1) % nring]], axis=1)
     iface = ContactInterface(name, X_table, dofs_table, slaves, w, seg, law,
@@ -285,12 +532,13 @@ def pair_contacts(name, group: DiskGroup, node_offset: int, X_table, dofs_table,
                              slave_neighbours=nb, slave_group=sp_, seg_group=mp_)
     if bond is not None:
         radius_factor, tol = bond
-        gap = dist - 2.0 * t.radius
+        Ri, Rj = Rk[ci], Rk[cj]
+        gap = dist - (Ri + Rj)
         closed = gap <= tol
-        lam = radius_factor * t.radius * (np.ones(P) if bond_scale is None
-                                          else np.asarray(bond_scale, float))
-        cpt = C[i] + (t.radius + 0.5 * gap)[:, None] * (e / dist[:, None])
-        frac = _bond_fraction(X_table[slaves], cpt[sp_], w, t.thickness, lam[sp_])
+        lam = radius_factor * np.minimum(Ri, Rj) * (np.ones(P) if bond_scale is None
+                                                     else np.asarray(bond_scale, float))
+        cpt = C[i] + (Ri + 0.5 * gap)[:, None] * (e / dist[:, None])
+        frac = _bond_fraction(X_table[slaves], cpt[sp_], w, group.thickness, lam[sp_])
         bonded = (frac > 0.0) & closed[sp_]
         iface.weights = np.where(bonded, w * frac, w)
         iface.bond_id = sp_
@@ -305,30 +553,34 @@ def platen_contacts(name, group: DiskGroup, node_offset: int, X_table, dofs_tabl
                     law, *, algorithm="one_pass", bond=None, search_distance=None):
     """One interface for disks against rigid platens: ``platens`` is a list of
     (platen table nodes (2,), outward normal of the platen (2,), disks (k,)); the slaves
-    are those disks' window nodes facing the platen (contact group = platen)."""
-    t = group.template
+    are those disks' window nodes facing the platen (contact group = platen). A bond is
+    made for a disk whose circle touches the platen's line within the tolerance, over
+    ``radius_factor * R`` of that disk."""
+    rt = group.ring_tables()
     C = group.centres
-    th = t.ring_theta
-    inr = np.zeros(len(t.ring), dtype=bool)
-    inr[t.retained_ring] = True
+    cl = group.classes
+    th, inr, win, Rk = rt["theta"], rt["retained"], rt["window"], rt["radius"]
     sl, grp, seg_rows, bonded_info = [], [], [], []
     for g, (pnodes, normal, disks) in enumerate(platens):  # a few platens: set-up only
         n = np.asarray(normal, float) / np.linalg.norm(normal)
         phi = np.arctan2(-n[1], -n[0])  # from the disk centre toward the platen
-        mask = (_angle_diff(th, phi) <= t.window) & inr
-        k = np.nonzero(mask)[0]
         d = np.asarray(disks, dtype=np.int64)
-        sl.append((np.repeat(d, len(k)), np.tile(k, len(d))))
-        grp.append(np.full(len(d) * len(k), g))
+        for k in range(group.n_classes):  # and a few size classes
+            dk = d[cl[d] == k] if group.n_classes > 1 else d
+            kk = np.nonzero((_angle_diff(th[k], phi) <= win[k]) & inr[k])[0]
+            sl.append((np.repeat(dk, len(kk)), np.tile(kk, len(dk))))
+            grp.append(np.full(len(dk) * len(kk), g))
         seg_rows.append(np.asarray(pnodes, dtype=np.int64).reshape(1, 2))
         bonded_info.append((d, n))
     dsk = np.concatenate([s[0] for s in sl])
     ks = np.concatenate([s[1] for s in sl])
     grp = np.concatenate(grp)
-    slaves = node_offset + group.table_nodes(dsk, t.ring[ks])
-    w = t.ring_weight[ks].copy()
-    nring = len(t.ring)
-    key = dsk * nring + ks
+    ck = cl[dsk]
+    slaves = node_offset + group.table_nodes(dsk, rt["ring"][ck, ks])
+    w = rt["weight"][ck, ks].copy()
+    nmax = rt["ring"].shape[1]
+    nring = rt["n_ring"][ck]
+    key = dsk * nmax + ks
     order = np.argsort(key)
 
     def find(k2):
@@ -337,7 +589,7 @@ def platen_contacts(name, group: DiskGroup, node_offset: int, X_table, dofs_tabl
         hit = key[order][p] == k2
         return np.where(hit, order[p], -1)
 
-    nb = np.stack([find(dsk * nring + (ks - 1) % nring), find(dsk * nring + (ks + 1) % nring)],
+    nb = np.stack([find(dsk * nmax + (ks - 1) % nring), find(dsk * nmax + (ks + 1) % nring)],
                   axis=1)
     seg = np.concatenate(seg_rows)
     iface = ContactInterface(name, X_table, dofs_table, slaves, w, seg, law,
@@ -350,9 +602,10 @@ def platen_contacts(name, group: DiskGroup, node_offset: int, X_table, dofs_tabl
         ends = X_table[seg[grp]]  # (S, 2, 2) platen end points
         # a disk is bonded to the platen if its circle touches the platen's line within tol
         # (analytic, not the mesh's chord sag); contact point: its centre moved by R
-        gap = np.einsum("ij,ij->i", C[dsk] - ends[:, 0], nvec) - t.radius
-        cpt = C[dsk] - t.radius * nvec
-        frac = _bond_fraction(X_table[slaves], cpt, w, t.thickness, radius_factor * t.radius)
+        R = Rk[ck]
+        gap = np.einsum("ij,ij->i", C[dsk] - ends[:, 0], nvec) - R
+        cpt = C[dsk] - R[:, None] * nvec
+        frac = _bond_fraction(X_table[slaves], cpt, w, group.thickness, radius_factor * R)
         bonded = (frac > 0.0) & (gap <= tol)
         iface.weights = np.where(bonded, w * frac, w)
         iface.bond_id = dsk * len(platens) + grp

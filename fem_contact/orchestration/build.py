@@ -237,10 +237,18 @@ def build(case) -> Built:
     return Built(scene, prescribed, nopts, sopts, groups, contacts, materials, loads)
 
 
-def _lattice(b):
-    """The packing of an assembly body (seeded jitter applied) and its contact directions."""
+def _lattice(b, key="bodies"):
+    """The packing of an assembly body (seeded jitter applied) and its contact directions
+    (None for a random packing: any direction). ``key``: the body's, for errors."""
     from fem_contact.model import packing as pk
 
+    if b.packing == "random":
+        try:
+            p = pk.random_packing(b.width, b.height, b.radii, b.fractions, seed=b.seed,
+                                  origin=b.origin)
+        except ValueError as exc:
+            raise CaseError(f"random packing: {exc}", key=key) from exc
+        return p, None
     if b.packing == "square":
         p = pk.square_lattice(b.nx, b.ny, b.radius, b.origin)
         dirs = np.deg2rad([0.0, 90.0, 180.0, 270.0])
@@ -252,26 +260,60 @@ def _lattice(b):
     return p, dirs
 
 
+def _template_refine(R, dirs, hc, h, rr):
+    """Refinement points of a template disk of radius R: at the contact directions, or
+    (``dirs`` None) all along the boundary, points at most ``rr`` apart, each refined to
+    ``hc`` within ``rr``."""
+    if not hc < h:
+        return []
+    if dirs is None:
+        m = max(8, int(np.ceil(2 * np.pi * R / rr)))
+        dirs = 2 * np.pi * np.arange(m) / m
+    return [meshing.Refine((R * np.cos(a), R * np.sin(a)), hc, rr, max(h, 0.5 * R))
+            for a in dirs]
+
+
 def _make_assembly(case, name, b, cache):
-    """The template disk (meshed once, refined at the contact directions) and the group."""
+    """The template disk(s) (meshed once per size class, refined at the contact
+    directions, or along the boundary for random packings) and the group."""
     from fem_contact.model.assembly import DiskGroup, DiskTemplate
 
-    packing, dirs = _lattice(b)
-    R = float(packing.radii[0])
-    hc = b.h_contact or b.h
-    rr = b.refine_radius or 0.25 * R
-    ref = [meshing.Refine((R * np.cos(a), R * np.sin(a)), hc, rr, max(b.h, 0.5 * R))
-           for a in dirs] if hc < b.h else []
-    path = meshing.disk_mesh(R, b.h, refine=ref, order=b.order, cache_dir=cache)
-    mesh = load_mesh(path)
+    packing, dirs = _lattice(b, f"bodies.{name}")
     mat = case.materials[b.material]
-    body = ElasticBody(mesh, mat.E, mat.nu, thickness=case.model.thickness, order=b.order,
-                       name=f"{name}[template]")
-    template = DiskTemplate(body, R, directions=dirs, window=np.deg2rad(b.window))
-    group = DiskGroup(template, packing.centres, model=b.model, name=name)
-    log.info("bodies.%s: %s packing of %d disks (%s), template %d nodes (%d in contact "
-             "windows), %d unknowns, mesh %s", name, b.packing, packing.n, b.model,
-             body.n_nodes, len(template.retained_ring), group.n_dofs, path.name)
+    hc = b.h_contact or b.h
+    if b.packing == "random":
+        # one template per class present (a class of fraction 0 is not meshed)
+        present, classes = np.unique(packing.classes, return_inverse=True)
+        radii = np.asarray(b.radii, dtype=float)[present]
+        classes = classes.astype(np.int64)
+        r_min = float(radii.min())
+        # the same angle on every class: a bond covers at most radius_factor rad of
+        # either disk (its half-width is radius_factor * min(R_i, R_j)); config checks the
+        # window against the closest two neighbours can be (no node in two windows)
+        windows = np.full(len(radii), np.deg2rad(b.window))
+        rr = b.refine_radius or 0.25 * r_min
+    else:
+        radii = np.array([float(packing.radii[0])])
+        classes = None
+        windows = np.array([np.deg2rad(b.window)])
+        rr = b.refine_radius or 0.25 * radii[0]
+    templates, paths = [], []
+    for k, R in enumerate(radii):  # once per size class
+        ref = _template_refine(R, dirs, hc, b.h, rr)
+        path = meshing.disk_mesh(R, b.h, refine=ref, order=b.order, cache_dir=cache)
+        body = ElasticBody(load_mesh(path), mat.E, mat.nu, thickness=case.model.thickness,
+                           order=b.order, name=f"{name}[template {k}]" if len(radii) > 1
+                           else f"{name}[template]")
+        templates.append(DiskTemplate(body, R, directions=dirs, window=windows[k]))
+        paths.append(path)
+    group = DiskGroup(templates if len(templates) > 1 else templates[0], packing.centres,
+                      model=b.model, name=name, classes=classes)
+    for k, tk in enumerate(templates):
+        log.info("bodies.%s: %s packing, class %d: R = %.4g m, %d disks (%s), template %d "
+                 "nodes (%d in contact windows), mesh %s", name, b.packing, k, tk.radius,
+                 int(np.sum(group.classes == k)), b.model, tk.body.n_nodes,
+                 len(tk.retained_ring), paths[k].name)
+    log.info("bodies.%s: %d disks, %d unknowns", name, packing.n, group.n_dofs)
     return group, packing
 
 
@@ -282,7 +324,7 @@ def _assembly_pairs(case, scene, name, group, packing):
     b = case.bodies[name]
     c = b.contact
     law = make_law(case.laws[c.law], f"laws.{c.law}")
-    R = float(packing.radii[0])
+    R = float(packing.radii.min())  # lattices: the radius; random packings: the smallest
     tol = max(c.bond.tolerance if c.bond else 0.0, 4 * b.jitter, 0.05 * R)
     pairs = packing.contacts(tol)
     if not len(pairs):
@@ -307,12 +349,16 @@ def _assembly_platen(case, scene, cname, c, law, group, packing):
     side = c.slave_ref.boundary
     C, r = packing.centres, packing.radii
     xmin, xmax, ymin, ymax = packing.bbox()
-    slack = 4 * b.jitter + 1e-6 * b.radius
-    edge = {"bottom": C[:, 1] - r <= ymin + slack, "top": C[:, 1] + r >= ymax - slack,
+    R = float(r.min())
+    slack = 4 * b.jitter + 1e-6 * R
+    # a random packing's top is rough (docs/assemblies.md): its top boundary is the disks
+    # whose top is within the smallest radius of the highest one (none of them is under a
+    # neighbour); which of them are bonded is the contact's bond tolerance's choice
+    top_slack = R if b.packing == "random" else slack
+    edge = {"bottom": C[:, 1] - r <= ymin + slack, "top": C[:, 1] + r >= ymax - top_slack,
             "left": C[:, 0] - r <= xmin + slack, "right": C[:, 0] + r >= xmax - slack}[side]
     disks = np.nonzero(edge)[0]
     p = case.platens[c.master_ref.name]
-    R = float(r[0])
     iface = platen_contacts(cname, group, int(scene.node_offset[scene.body_index(b_name :=
                             c.slave_ref.name)]), scene.X, scene.dofs,
                             [(scene.platen_node[c.master_ref.name], p.unit_normal, disks)], law,
