@@ -21,7 +21,7 @@ from fem_contact.interfaces.config import load_case
 from fem_contact.interfaces.runner import run_case
 
 REPO = Path(__file__).resolve().parents[1]
-TIMING_KEYS = {"wall_time", "time_build", "time_output", "time_split"}
+TIMING_KEYS = {"wall_time", "time_build", "time_output", "time_split", "peak_memory_mib"}
 CASES = {
     # bonded contact, the paper's law: plastic history fields in contacts.vtu
     "uniform_block": ("uniform_block.toml", []),

@@ -9,6 +9,7 @@
 * ``cases/hard/floating_disk.toml``: a disk held only by initially open contacts.
 """
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -253,3 +254,18 @@ def test_newton_path_traces_an_analytic_snap_back():
         us.append(u)
     assert np.all(np.diff(us) > 0)  # it went on along the path, through the turning points
     assert us[-1] > 6.0
+
+
+def test_vtk_series_times_are_the_steps_under_path_following(tmp_path):
+    # the load factor falls on the snap-back; ParaView orders a series by its times
+    sets = [s for s in SOFT if not s.startswith("output.vtk")]
+    case, summary, code, h = _run(tmp_path, BLOCK, [*sets, 'solver.path={method="arc_length"}',
+                                                    "output.vtk=true", "output.vtk_every=1"])
+    assert code == 0, summary["message"]
+    t = np.asarray(h["time"])
+    assert np.any(np.diff(t) < 0)  # the load factor did fall
+    pvd = (tmp_path / "out" / "bodies.pvd").read_text()
+    times = [float(x) for x in re.findall(r'timestep="([^"]+)"', pvd)]
+    files = re.findall(r'file="vtk/bodies_(\d+)\.vtu"', pvd)
+    assert len(times) == len(files) > 10
+    assert times == [float(int(f)) for f in files]

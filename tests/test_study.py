@@ -30,6 +30,7 @@ from fem_contact.interfaces.config import load_case
 from fem_contact.interfaces.output import read_history
 from fem_contact.interfaces.runner import run_case
 from fem_contact.interfaces.study import (
+    RUN_DEFAULTS,
     TIMING_COLUMNS,
     CurveMisfit,
     grid_design,
@@ -155,12 +156,16 @@ def test_sweep_equals_runs_one_by_one(tmp_path):
     assert [v["id"] for v in design["variants"]] == [r["id"] for r in rows]
     one = []
     for v in grid_design([parse_vary(g) for g in GRID]):
-        summary, code = run_case(load_case(CASE, [*FAST, *v.overrides]), tmp_path / "one" / v.id,
-                                 log_file=False)
+        # as `fem-contact run --set output.plots=false ...` (study.RUN_DEFAULTS)
+        summary, code = run_case(load_case(CASE, [*RUN_DEFAULTS, *FAST, *v.overrides]),
+                                 tmp_path / "one" / v.id, log_file=False)
         assert code == 0
         one.append(sweep_row(v.id, v.values, summary))
         assert _results(tmp_path / "one" / v.id) == _results(tmp_path / "sw" / "runs" / v.id)
     assert _untimed(rows) == _untimed(one)
+    # the variants skip the per-run plots
+    assert not (tmp_path / "sw" / "runs" / "0000" / "newton.png").exists()
+    assert "plots = false" in (tmp_path / "sw" / "runs" / "0000" / "case.toml").read_text()
     peaks = {(r["laws.tuff.E_n"], r["laws.tuff.compression.sigma_y"]): r["peak_stress"]
              for r in rows}
     assert peaks[(3.6e9, 1.13e6)] > peaks[(3.6e9, 1.0e6)]  # the table is the variants'

@@ -631,6 +631,8 @@ class Output(_Model):
 
     vtk: StrictBool = True
     vtk_every: _I(ge=1) = 1
+    # curve.png and newton.png at the end of the run (fem-contact plot makes them later)
+    plots: StrictBool = True
     curve: Curve | None = None
 
 

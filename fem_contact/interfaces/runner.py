@@ -25,6 +25,7 @@ import json
 import logging
 import logging.handlers
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,7 +57,7 @@ log = logging.getLogger(__name__)
 FILE_ONLY = "fem_contact_file_only"
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 #: summary.json keys that change from run to run (and between a run and its resumption)
-TIMING_KEYS = ("wall_time", "time_build", "time_output", "time_split")
+TIMING_KEYS = ("wall_time", "time_build", "time_output", "time_split", "peak_memory_mib")
 RESUME_KEYS = ("resumed_from_step",)
 CHECKPOINT_FORMAT = "fem_contact checkpoint"
 CHECKPOINT_VERSION = 1
@@ -241,8 +242,11 @@ class _Observer:
             raise _output_error(exc, self.w.out_dir / "history.csv") from exc
         out = self.case.output
         if out.vtk and (step % out.vtk_every == 0):
+            # the .pvd time: the load factor, or the step number where path following can
+            # make the load factor fall (ParaView orders a series by its times)
+            tv = float(step) if self.case.solver.path is not None else t
             try:
-                self.write_vtk(step, t, U)
+                self.write_vtk(step, tv, U)
             except OSError as exc:
                 raise _output_error(exc, self.w.out_dir / "vtk") from exc
         self.steps = step
@@ -515,6 +519,17 @@ def resume_point(case, out_dir) -> ResumePoint:
                        ck.get("summary"), ck)
 
 
+def _peak_memory_mib() -> float | None:
+    """The process' peak resident memory so far [MiB] (Linux/macOS; None elsewhere): the
+    run's peak when the process ran only this case (the CLI)."""
+    try:
+        import resource
+    except ImportError:  # pragma: no cover (Windows)
+        return None
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return rss / (1024.0 * 1024.0) if sys.platform == "darwin" else rss / 1024.0
+
+
 def run_case(case, out_dir, *, overwrite=False, progress=None, log_file=True,
              resume=False, checkpoint=True) -> tuple[dict, int]:
     """Run ``case`` into ``out_dir``; returns (summary, exit status 0 or 1).
@@ -701,6 +716,7 @@ def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, check
                                  "assembly": sc.timing["assembly"],
                                  "linear_solve": solve_time[0],
                                  "output": obs.timing["output"]}
+        summary["peak_memory_mib"] = _peak_memory_mib()
         if obs.checkpoints:
             log.info("checkpoints: %d written, %.2f ms each", obs.checkpoints,
                      1e3 * obs.timing["checkpoint"] / obs.checkpoints,
@@ -761,6 +777,8 @@ def _hertz(case, built, U):
 
 
 def _curve(case, writer):
+    if not case.output.plots:
+        return
     if (writer.out_dir / "newton.csv").exists():
         writer.plot_newton()
     hist = writer.out_dir / "history.csv"

@@ -49,6 +49,10 @@ from fem_contact.errors import CaseError, FemContactError
 
 log = logging.getLogger(__name__)
 
+#: overrides every run of a study starts from (its --set and values come after): no per-run
+#: plots (the study plots the family; `fem-contact plot OUT/runs/<id>` makes them later)
+RUN_DEFAULTS = ("output.plots=false",)
+
 __all__ = [
     "CalibrationResult",
     "CurveMisfit",
@@ -414,7 +418,7 @@ def _execute(task: RunTask) -> dict:
     out = Path(task.out_dir)
     case = None
     try:
-        case = load_case(task.case_path, list(task.overrides))
+        case = load_case(task.case_path, [*RUN_DEFAULTS, *task.overrides])
         resume = task.resume and _resumable(case, out)
         summary, _code = run_case(case, out, overwrite=not resume, resume=resume,
                                   log_file=task.log_file, checkpoint=task.checkpoint)
@@ -439,7 +443,7 @@ def _record_from_folder(task: RunTask) -> dict:
     from fem_contact.interfaces.config import load_case
 
     try:
-        case = load_case(task.case_path, list(task.overrides))
+        case = load_case(task.case_path, [*RUN_DEFAULTS, *task.overrides])
     except CaseError:
         case = None
     summary = _read_json(Path(task.out_dir) / "summary.json")
