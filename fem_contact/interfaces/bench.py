@@ -424,6 +424,12 @@ def main(args) -> int:
     elif args.name == "solvers":
         text = (_table(bench_solvers(solver_systems(quick=args.quick), repeat=args.repeat))
                 + "\n\n" + _table(bench_solver_runs(repeat=args.repeat)))
+    elif args.name == "residual":
+        from fem_contact.interfaces import bench_specimen as bs
+
+        models = tuple(args.models.split(",")) if args.models else ("rigid", "condensed")
+        text = bs.bench_residual(models, *((10, 20) if args.quick else (25, 50)),
+                                 repeat=max(args.repeat, 5))
     elif args.name == "stall":
         from fem_contact.interfaces import bench_specimen as bs
 

@@ -292,3 +292,36 @@ def bench_stall(nx=10, ny=20, values=(0, 2)):
                    f"{r['sig'][i] / ref['sig'][i_ref] - 1:+.4%} | "
                    f"{np.max(np.abs(a - b)) / ref['sig'][i_ref]:.2e} |")
     return "\n".join(out)
+
+
+def bench_residual(models=("rigid",), nx=25, ny=50, repeat=15):
+    """Time of one residual (with and without the tangent) of the macro specimen at a
+    generic small displacement, median of ``repeat``, split into contact evaluation and
+    assembly (Scene.timing): what an iteration costs outside the linear solver."""
+    from fem_contact.interfaces.config import load_case
+    from fem_contact.orchestration.build import build
+
+    rows = []
+    for model in models:
+        case = load_case(MACRO, specimen_overrides(nx, ny) + [f'bodies.specimen.model="{model}"',
+                                                              "output.vtk=false"])
+        sc = build(case).scene
+        U = 1e-10 * np.random.default_rng(0).standard_normal(sc.n_dofs)
+        for tangent in (True, False):
+            times, split = [], []
+            for _ in range(repeat):
+                c0, a0 = sc.timing["contact"], sc.timing["assembly"]
+                t0 = time.perf_counter()
+                sc.residual(U, tangent=tangent)
+                times.append(time.perf_counter() - t0)
+                split.append((sc.timing["contact"] - c0, sc.timing["assembly"] - a0))
+            i = int(np.argsort(times)[len(times) // 2])
+            rows.append({"model": model, "disks": nx * ny, "dofs": sc.n_dofs,
+                         "tangent": tangent, "residual_ms": 1e3 * times[i],
+                         "contact_ms": 1e3 * split[i][0], "assembly_ms": 1e3 * split[i][1]})
+    out = ["| body model | disks | DOFs | tangent | residual [ms] | contact [ms] | "
+           "assembly [ms] |", "| --- | ---: | ---: | --- | ---: | ---: | ---: |"]
+    for r in rows:
+        out.append(f"| {r['model']} | {r['disks']} | {r['dofs']} | {r['tangent']} | "
+                   f"{r['residual_ms']:.1f} | {r['contact_ms']:.1f} | {r['assembly_ms']:.1f} |")
+    return "\n".join(out)

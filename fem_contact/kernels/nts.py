@@ -49,7 +49,9 @@ _I2 = np.eye(2)
 class Kinematics:
     """Gap, projection and slip of n pairs, with exact first and second derivatives.
 
-    Gradients have shape (n, 6), Hessians (n, 6, 6), w.r.t. ``[x_s, x_1, x_2]``.
+    Gradients have shape (n, 6), Hessians (n, 6, 6), w.r.t. ``[x_s, x_1, x_2]``. With
+    ``fixed`` given, the Hessians hold only the pairs whose frame is not fixed (``~fixed``,
+    in order: fixed frames are linear, their Hessians zero), or are None (not computed).
     """
 
     g: np.ndarray
@@ -60,8 +62,8 @@ class Kinematics:
     length: np.ndarray  # (n,)
     dg: np.ndarray
     ds: np.ndarray
-    d2g: np.ndarray
-    d2s: np.ndarray
+    d2g: np.ndarray | None
+    d2s: np.ndarray | None
     fixed: np.ndarray | None = None  # (n,) bool: pairs whose frame (normal, tangent) is fixed
 
 
@@ -73,7 +75,7 @@ def kinematics(xs, x1, x2, xi_ref, *, second: bool = True) -> Kinematics:
     """Evaluate the NTS kinematics of n pairs.
 
     ``xs, x1, x2``: (n, 2) current coordinates; ``xi_ref``: (n,) reference projection.
-    ``second=False`` skips the Hessians (zeros are returned), for residual-only evaluations.
+    ``second=False`` skips the Hessians (None is returned), for residual-only evaluations.
     """
     xs = np.asarray(xs, dtype=float)
     x1 = np.asarray(x1, dtype=float)
@@ -104,8 +106,7 @@ def kinematics(xs, x1, x2, xi_ref, *, second: bool = True) -> Kinematics:
     dg = gq @ _B
     ds = sq @ _B
     if not second:
-        z = np.zeros((n, 6, 6))
-        return Kinematics(g, xi, s, nrm, t, l, dg, ds, z, z)
+        return Kinematics(g, xi, s, nrm, t, l, dg, ds, None, None)
 
     l3 = l**3
     # Hessian of g in q
@@ -158,11 +159,13 @@ def element_vectors(kin: Kinematics, sigma_n, tau, D, area, l_n, l_t, *, tangent
     dsig = D[:, 0, 0, None] * deps_n + D[:, 0, 1, None] * deps_t
     dtau = D[:, 1, 0, None] * deps_n + D[:, 1, 1, None] * deps_t
     K = _outer(kin.ds, dtau) - _outer(kin.dg, dsig)
+    if kin.d2g is None:
+        raise ValueError("element_vectors: the tangent needs the Hessians (second=True)")
     if kin.fixed is None:
         K += -sigma_n[:, None, None] * kin.d2g + tau[:, None, None] * kin.d2s
     elif not kin.fixed.all():  # bond frames are linear: Hessian terms for the others only
         f = ~kin.fixed
-        K[f] += -sigma_n[f, None, None] * kin.d2g[f] + tau[f, None, None] * kin.d2s[f]
+        K[f] += -sigma_n[f, None, None] * kin.d2g + tau[f, None, None] * kin.d2s
     return res, a[:, None, None] * K
 
 

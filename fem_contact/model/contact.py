@@ -158,6 +158,7 @@ class ContactInterface:
         self._trial_state = None
         self._trial_seg = None
         self._trial_xi = None
+        self._k_pattern = None  # (pair DOFs, K_rows, K_cols) of the last tangent
         self.last: ContactEvaluation | None = None
         self._last_flags = np.zeros(S, dtype=np.uint8)  # per slave, previous evaluation
         self.changes = 0  # slave nodes whose state flags changed since the last evaluation
@@ -263,7 +264,7 @@ class ContactInterface:
         coef = np.stack([np.ones_like(xi0), -(1 - xi0), -xi0], axis=1)  # (k, 3)
         n = len(sl)
         qq = np.einsum("ij,ij->i", dm, dm)
-        z = np.zeros((n, 6, 6))  # Hessians: none (element_vectors skips them for bonds)
+        z = np.zeros((0, 6, 6))  # Hessians: none (linear frames; Kinematics.fixed)
         return nts.Kinematics(
             np.einsum("ij,ij->i", rel, nb), np.einsum("ij,ij->i", rm, dm) / qq,
             np.einsum("ij,ij->i", rel, tb) - self.bond_s0[sl], nb, tb, np.sqrt(qq),
@@ -588,8 +589,15 @@ class ContactInterface:
             rows = pdofs.reshape(-1)
             vals = res.reshape(-1)
             if tangent:
-                K_rows = np.repeat(pdofs, 6, axis=1).reshape(-1)
-                K_cols = np.tile(pdofs, (1, 6)).reshape(-1)
+                # the same pairs on the same segments: the same index arrays (the scene
+                # then reuses its tangent's pattern, Scene.TangentPattern)
+                kp = self._k_pattern
+                if kp is not None and np.array_equal(kp[0], pdofs):
+                    K_rows, K_cols = kp[1], kp[2]
+                else:
+                    K_rows = np.repeat(pdofs, 6, axis=1).reshape(-1)
+                    K_cols = np.tile(pdofs, (1, 6)).reshape(-1)
+                    self._k_pattern = (pdofs, K_rows, K_cols)
                 K_vals = Ke.reshape(-1)
         else:
             rows, vals, K_rows, K_cols, K_vals = self._assemble_pieces(
@@ -683,15 +691,11 @@ def _merge_kinematics(kf, kb, fixed):
         out[fixed] = b
         return out
 
-    def hess(a):  # bonds have none (linear frames)
-        out = np.zeros((n,) + a.shape[1:], dtype=a.dtype)
-        out[nf] = a
-        return out
-
+    # the Hessians are the free pairs' only, in their order (Kinematics.fixed)
     return nts.Kinematics(put(kf.g, kb.g), put(kf.xi, kb.xi), put(kf.s, kb.s),
                           put(kf.normal, kb.normal), put(kf.tangent, kb.tangent),
                           put(kf.length, kb.length), put(kf.dg, kb.dg), put(kf.ds, kb.ds),
-                          hess(kf.d2g), hess(kf.d2s), fixed=fixed.copy())
+                          kf.d2g, kf.d2s, fixed=fixed.copy())
 
 
 def _order_chains(segments):

@@ -62,6 +62,81 @@ class Prescribed:
     amplitude: object  # callable t -> factor, or None for constant 1
 
 
+class TangentPattern:
+    """The tangent ``K = K_bodies + T^T K_c T + diag(springs)`` as a linear map of the
+    contact entries' values, for one sparsity pattern.
+
+    ``K_c`` is the sum of the contact interfaces' entries ``(rows, cols, vals)`` (duplicates
+    add) in the contact node table's DOFs; ``T`` maps the unknowns to them (rigid bodies;
+    None: the identity). Built once (:meth:`__init__`: the union pattern of ``K`` in
+    canonical CSR order and a sparse matrix ``M`` with ``K.data = base + M vals``), it is
+    reused while the interfaces return the same rows and columns (the same contact pairs
+    on the same segments: every iteration of a bonded assembly), so that an iteration costs
+    one sparse mat-vec instead of a COO -> CSR conversion (a sort) and, with ``T``, two
+    sparse matrix products. The result equals the direct assembly to round-off (a test).
+    """
+
+    def __init__(self, K_bodies, T, rows, cols, stab):
+        n = K_bodies.shape[0]
+        self.n = n
+        self.rows = [np.asarray(r) for r in rows]
+        self.cols = [np.asarray(c) for c in cols]
+        r = np.concatenate(self.rows) if rows else np.zeros(0, dtype=np.int64)
+        c = np.concatenate(self.cols) if cols else np.zeros(0, dtype=np.int64)
+        nv = len(r)
+        if T is None:
+            a, b, coef, src = r, c, np.ones(nv), np.arange(nv)
+        else:  # T^T e_r e_c^T T: the products of T's entries in rows r and c
+            Tc = sp.csr_matrix(T)
+            Tc.sum_duplicates()
+            nnz = np.diff(Tc.indptr)
+            na, nb = nnz[r], nnz[c]
+            cnt = na * nb
+            src = np.repeat(np.arange(nv), cnt)
+            p = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+            nbs = nb[src]
+            ia = Tc.indptr[r[src]] + p // nbs
+            ib = Tc.indptr[c[src]] + p % nbs
+            a, b, coef = Tc.indices[ia], Tc.indices[ib], Tc.data[ia] * Tc.data[ib]
+        kb = sp.coo_matrix(K_bodies)
+        self.stab_idx = None if stab is None else np.asarray(stab[1])
+        extra = np.zeros(0, dtype=np.int64) if stab is None else self.stab_idx
+        keys_b = kb.row.astype(np.int64) * n + kb.col
+        keys_c = np.asarray(a, dtype=np.int64) * n + b
+        keys_s = extra.astype(np.int64) * (n + 1)
+        ukeys = np.unique(np.concatenate([keys_b, keys_c, keys_s]))  # row-major sorted
+        self.indices = (ukeys % n).astype(np.int32)
+        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(ukeys // n, minlength=n))]
+                                     ).astype(np.int32)
+        self.base = np.bincount(np.searchsorted(ukeys, keys_b), weights=kb.data,
+                                minlength=len(ukeys))
+        self.M = sp.csr_matrix((coef, (np.searchsorted(ukeys, keys_c), src)),
+                               shape=(len(ukeys), nv))
+        self.stab_pos = np.searchsorted(ukeys, keys_s)
+
+    def matches(self, rows, cols, stab) -> bool:
+        """Whether ``rows``/``cols`` (one array per interface) are this pattern's."""
+        if len(rows) != len(self.rows) or (stab is None) != (self.stab_idx is None):
+            return False
+        if stab is not None and not np.array_equal(stab[1], self.stab_idx):
+            return False
+        for new, old in zip((*rows, *cols), (*self.rows, *self.cols), strict=True):
+            if new is not old and not np.array_equal(new, old):
+                return False
+        return True
+
+    def matrix(self, vals, stab=None):
+        data = self.base + self.M @ (np.concatenate(vals) if vals else np.zeros(0))
+        if stab is not None:
+            np.add.at(data, self.stab_pos, stab[0])
+        # the pattern's index arrays are shared by every K it makes (canonical: sorted, no
+        # duplicates, so scipy does not sort them in place); only the data is new
+        K = sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n),
+                          copy=False)
+        K.has_canonical_format = True
+        return K
+
+
 @dataclass
 class Scene:
     bodies: list = field(default_factory=list)  # ElasticBody
@@ -76,6 +151,8 @@ class Scene:
         # wall time [s] spent in contact evaluation (search, kinematics, law, element
         # vectors) and in assembly (scatter, sparse matrix, node map) by residual()
         self.timing = {"contact": 0.0, "assembly": 0.0}
+        self._pattern = None  # TangentPattern of the last tangent's contact entries
+        self.pattern_builds = 0  # how often it was built (a new set of contact pairs)
 
     def stabilise(self, names, factor: float):
         """Hold bodies that only contacts hold (no Dirichlet condition) with weak springs.
@@ -142,6 +219,7 @@ class Scene:
                             for j, p in enumerate(self.platens)}
         blocks = [b.K for b in self.bodies] + [sp.csr_matrix((2 * len(self.platens),) * 2)]
         self.K_bodies = sp.block_diag(blocks, format="csr")
+        self._pattern = None  # a new K_bodies: the tangent's pattern is built again
         self._finalised = True
 
     def _build_map(self):
@@ -270,20 +348,18 @@ class Scene:
         if self.T is not None:
             R += self.TT @ Rc
         K = None
-        if tangent:
-            if rows:
-                Kc = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows),
-                                    np.concatenate(cols))), shape=(nc,) * 2).tocsr()
-                if self.T is not None:
-                    Kc = self.TT @ Kc @ self.T
-                K = self.K_bodies + Kc
-            else:
-                K = self.K_bodies.copy()
-        if self.stabilisation is not None:
-            k, idx, U_n = self.stabilisation
+        stab = self.stabilisation
+        if stab is not None:
+            k, idx, U_n = stab
             R[idx] += k * (U[idx] - U_n[idx])
-            if tangent:
-                K = K + sp.csr_matrix((k, (idx, idx)), shape=K.shape)
+        if tangent:
+            # K = K_bodies + T^T K_c T (+ springs): the contact entries' map to K's data is
+            # built once per set of contact pairs and reused while it holds (TangentPattern)
+            pat = self._pattern
+            if pat is None or not pat.matches(rows, cols, stab):
+                pat = self._pattern = TangentPattern(self.K_bodies, self.T, rows, cols, stab)
+                self.pattern_builds += 1
+            K = pat.matrix(vals, stab)
         self.timing["contact"] += t_contact
         self.timing["assembly"] += time.perf_counter() - t_start - t_contact
         changes = sum(i.changes for i in self.interfaces)

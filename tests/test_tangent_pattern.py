@@ -1,0 +1,63 @@
+"""Scene.TangentPattern: the tangent assembled through the reused sparsity pattern equals
+the direct assembly (COO -> CSR, T^T K_c T) to round-off, and is built once while the
+contact pairs stay the same."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from fem_contact.interfaces.bench_specimen import specimen_overrides
+from fem_contact.interfaces.config import load_case
+from fem_contact.orchestration.build import build
+
+MACRO = Path(__file__).resolve().parents[1] / "cases" / "tuff_macro_compression.toml"
+
+
+def _direct(sc, U):
+    Uc = sc.contact_U(U)
+    rows, cols, vals = [], [], []
+    for iface in sc.interfaces:
+        ev = iface.evaluate(Uc)
+        rows.append(ev.K_rows)
+        cols.append(ev.K_cols)
+        vals.append(ev.K_vals)
+    nc = len(Uc)
+    Kc = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                       shape=(nc, nc)).tocsr()
+    if sc.T is not None:
+        Kc = sc.TT @ Kc @ sc.T
+    K = sc.K_bodies + Kc
+    if sc.stabilisation is not None:
+        k, idx, _ = sc.stabilisation
+        K = K + sp.csr_matrix((k, (idx, idx)), shape=K.shape)
+    return K
+
+
+@pytest.mark.parametrize("model", ["rigid", "condensed"])
+def test_pattern_tangent_equals_direct_assembly(model):
+    case = load_case(MACRO, specimen_overrides(3, 6) + [f'bodies.specimen.model="{model}"'])
+    sc = build(case).scene
+    rng = np.random.default_rng(1)
+    for _ in range(3):  # generic points: bonds yield and soften at a few 1e-10 m
+        U = 3e-10 * rng.standard_normal(sc.n_dofs)
+        _, K, _ = sc.residual(U)
+        Kd = _direct(sc, U)
+        scale = abs(Kd).max()
+        assert scale > 0
+        assert abs(K - Kd).max() <= 1e-13 * scale
+        assert K.has_canonical_format
+    assert sc.pattern_builds == 1  # bonded pairs: one pattern for every iteration
+
+
+def test_pattern_is_built_again_when_the_pairs_change():
+    case = load_case(MACRO, specimen_overrides(2, 3) + ['bodies.specimen.model="rigid"'])
+    sc = build(case).scene
+    U = np.zeros(sc.n_dofs)
+    _, K0, _ = sc.residual(U)
+    iface = sc.interfaces[0]
+    iface.search_distance = 0.0  # the unbonded slave nodes leave the contact pairs
+    _, K1, _ = sc.residual(U)
+    assert sc.pattern_builds == 2
+    assert abs(K1 - _direct(sc, U)).max() <= 1e-13 * abs(K1).max()
