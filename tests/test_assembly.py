@@ -66,6 +66,16 @@ def mesh_cache(tmp_path_factory):
     mp.undo()
 
 
+def run_specimen(case, out: Path) -> dict:
+    """Run ``case`` into ``out`` (it must complete): summary, history and the platens'
+    final forces (bottom fx, fy, top fx, fy)."""
+    summary, code = run_case(case, out, overwrite=True, log_file=False, checkpoint=False)
+    assert code == 0, summary["message"]
+    h = read_history(out / "history.csv")
+    f = np.array([h[c][-1] for c in ("bottom.fx", "bottom.fy", "top.fx", "top.fy")])
+    return {"summary": summary, "history": h, "forces": f, "out": out}
+
+
 def _vtu(out: Path, what: str):
     import meshio
 
@@ -89,13 +99,7 @@ def lattice(tmp_path_factory):
         if key not in cache:
             case = load_case(LATTICE, [f'bodies.specimen.model="{model}"',
                                        f"materials.grain.E={E!r}"])
-            out = root / f"{model}_{E:.0e}"
-            summary, code = run_case(case, out, overwrite=True, log_file=False,
-                                     checkpoint=False)
-            assert code == 0, summary["message"]
-            h = read_history(out / "history.csv")
-            f = np.array([h[c][-1] for c in ("bottom.fx", "bottom.fy", "top.fx", "top.fy")])
-            cache[key] = {"summary": summary, "history": h, "forces": f, "out": out}
+            cache[key] = run_specimen(case, root / f"{model}_{E:.0e}")
         return cache[key]
 
     return run

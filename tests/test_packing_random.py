@@ -21,11 +21,10 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
+from test_assembly import _vtu, run_specimen  # the tied lattice's run and VTK reader
 
 from fem_contact.errors import CaseError
 from fem_contact.interfaces.config import load_case
-from fem_contact.interfaces.output import read_history
-from fem_contact.interfaces.runner import run_case
 from fem_contact.model.packing import class_sequence, random_packing
 from fem_contact.orchestration.build import build
 
@@ -166,25 +165,10 @@ def random_runs(tmp_path_factory):
     def run(model):
         if model not in cache:
             sets, drop, _ = _random_sets(model)
-            case = load_case(LATTICE, sets, drop=drop)
-            out = root / model
-            summary, code = run_case(case, out, overwrite=True, log_file=False,
-                                     checkpoint=False)
-            assert code == 0, summary["message"]
-            h = read_history(out / "history.csv")
-            f = np.array([h[c][-1] for c in ("bottom.fx", "bottom.fy", "top.fx", "top.fy")])
-            cache[model] = {"summary": summary, "history": h, "forces": f, "out": out}
+            cache[model] = run_specimen(load_case(LATTICE, sets, drop=drop), root / model)
         return cache[model]
 
     return run
-
-
-def _vtu(out: Path, what: str):
-    import meshio
-
-    files = sorted((out / "vtk").glob(f"{what}_*.vtu"))
-    assert files, f"no {what}_*.vtu in {out / 'vtk'}"
-    return meshio.read(files[-1])
 
 
 def test_condensed_equals_full_for_several_classes(random_runs):

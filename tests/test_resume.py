@@ -48,7 +48,8 @@ SNAP_SETS = ["output.vtk=true", "output.vtk_every=3"]
 # a soft block bonded by the softening law: it snaps back (see test_path_following.py)
 SOFT = ["materials.grain.E=3e9", "loading.amplitudes.programme=[[0.0,0.0],[1.0,-60.0]]",
         "output.vtk=false"]
-IGNORED_KEYS = {"wall_time", "time_build", "time_output", "time_split", "resumed_from_step"}
+IGNORED_KEYS = {"wall_time", "time_build", "time_output", "time_split", "peak_memory_mib",
+                "resumed_from_step"}
 
 
 # --------------------------------------------------------------------------- helpers

@@ -595,6 +595,7 @@ def _finish_ended(case, point, capture, t_start):
     summary["resumed_from_step"] = point.step
     for k in TIMING_KEYS:
         summary[k] = 0.0
+    summary["peak_memory_mib"] = _peak_memory_mib()
     try:
         _curve(case, writer)
     except Exception as exc:  # a plot must never lose results
