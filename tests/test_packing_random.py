@@ -21,7 +21,11 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
-from test_assembly import _vtu, run_specimen  # the tied lattice's run and VTK reader
+from test_assembly import (  # the tied lattice's run, VTK reader and mesh cache (autouse)
+    _vtu,
+    mesh_cache,  # noqa: F401
+    run_specimen,
+)
 
 from fem_contact.errors import CaseError
 from fem_contact.interfaces.config import load_case
@@ -32,15 +36,6 @@ DATA = Path(__file__).resolve().parent / "data" / "assembly"
 LATTICE = DATA / "tied_lattice.toml"  # glued platens, tied law; turned into a random one
 
 RADII = (3.0e-4, 4.0e-4, 5.0e-4)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def mesh_cache(tmp_path_factory):
-    mp = pytest.MonkeyPatch()
-    d = tmp_path_factory.mktemp("mesh_cache")
-    mp.setenv("FEM_CONTACT_MESH_CACHE", str(d))
-    yield d
-    mp.undo()
 
 
 # ------------------------------------------------------------------ 1: the generator
