@@ -63,24 +63,25 @@ class Prescribed:
 
 
 class TangentPattern:
-    """The tangent ``K = K_bodies + T^T K_c T + diag(springs)`` as a linear map of the
-    contact entries' values, for one sparsity pattern.
+    """The contact part of the tangent, ``T^T K_c T``, as a linear map of the contact
+    entries' values, for one sparsity pattern.
 
     ``K_c`` is the sum of the contact interfaces' entries ``(rows, cols, vals)`` (duplicates
     add) in the contact node table's DOFs; ``T`` maps the unknowns to them (rigid bodies;
-    None: the identity). Built once (:meth:`__init__`: the union pattern of ``K`` in
-    canonical CSR order and a sparse matrix ``M`` with ``K.data = base + M vals``), it is
-    reused while the interfaces return the same rows and columns (the same contact pairs
-    on the same segments: every iteration of a bonded assembly), so that an iteration costs
-    one sparse mat-vec instead of a COO -> CSR conversion (a sort) and, with ``T``, two
-    sparse matrix products. The result equals the direct assembly to round-off (a test).
+    None: the identity). Built once (:meth:`__init__`: the pattern in canonical CSR order and
+    a sparse matrix ``M`` with ``data = M vals``), it is reused while the interfaces return
+    the same rows and columns (the same contact pairs on the same segments: every iteration
+    of a bonded assembly), so that an iteration costs one sparse mat-vec instead of a
+    COO -> CSR conversion (a sort) and, with ``T``, two sparse matrix products. The result
+    equals the direct assembly to round-off (a test). The scene builds one only for a
+    pattern it has seen twice in a row (:meth:`Scene.residual`), so that contact pairs that
+    change at every evaluation cost no more than the direct assembly.
     """
 
-    def __init__(self, K_bodies, T, rows, cols, stab):
-        n = K_bodies.shape[0]
+    def __init__(self, n, T, rows, cols):
         self.n = n
-        self.rows = [np.asarray(r) for r in rows]
-        self.cols = [np.asarray(c) for c in cols]
+        self.rows = list(rows)
+        self.cols = list(cols)
         r = np.concatenate(self.rows) if rows else np.zeros(0, dtype=np.int64)
         c = np.concatenate(self.cols) if cols else np.zeros(0, dtype=np.int64)
         nv = len(r)
@@ -98,43 +99,30 @@ class TangentPattern:
             ia = Tc.indptr[r[src]] + p // nbs
             ib = Tc.indptr[c[src]] + p % nbs
             a, b, coef = Tc.indices[ia], Tc.indices[ib], Tc.data[ia] * Tc.data[ib]
-        kb = sp.coo_matrix(K_bodies)
-        self.stab_idx = None if stab is None else np.asarray(stab[1])
-        extra = np.zeros(0, dtype=np.int64) if stab is None else self.stab_idx
-        keys_b = kb.row.astype(np.int64) * n + kb.col
-        keys_c = np.asarray(a, dtype=np.int64) * n + b
-        keys_s = extra.astype(np.int64) * (n + 1)
-        ukeys = np.unique(np.concatenate([keys_b, keys_c, keys_s]))  # row-major sorted
+        keys = np.asarray(a, dtype=np.int64) * n + b
+        ukeys, pos = np.unique(keys, return_inverse=True)  # row-major sorted
         self.indices = (ukeys % n).astype(np.int32)
         self.indptr = np.concatenate([[0], np.cumsum(np.bincount(ukeys // n, minlength=n))]
                                      ).astype(np.int32)
-        self.base = np.bincount(np.searchsorted(ukeys, keys_b), weights=kb.data,
-                                minlength=len(ukeys))
-        self.M = sp.csr_matrix((coef, (np.searchsorted(ukeys, keys_c), src)),
-                               shape=(len(ukeys), nv))
-        self.stab_pos = np.searchsorted(ukeys, keys_s)
+        self.M = sp.csr_matrix((coef, (pos.ravel(), src)), shape=(len(ukeys), nv))
 
-    def matches(self, rows, cols, stab) -> bool:
+    def matches(self, rows, cols) -> bool:
         """Whether ``rows``/``cols`` (one array per interface) are this pattern's."""
-        if len(rows) != len(self.rows) or (stab is None) != (self.stab_idx is None):
-            return False
-        if stab is not None and not np.array_equal(stab[1], self.stab_idx):
-            return False
-        for new, old in zip((*rows, *cols), (*self.rows, *self.cols), strict=True):
-            if new is not old and not np.array_equal(new, old):
-                return False
-        return True
+        return _same_arrays(self.rows, rows) and _same_arrays(self.cols, cols)
 
-    def matrix(self, vals, stab=None):
-        data = self.base + self.M @ (np.concatenate(vals) if vals else np.zeros(0))
-        if stab is not None:
-            np.add.at(data, self.stab_pos, stab[0])
-        # the pattern's index arrays are shared by every K it makes (canonical: sorted, no
-        # duplicates, so scipy does not sort them in place); only the data is new
+    def matrix(self, vals):
+        data = self.M @ (np.concatenate(vals) if vals else np.zeros(0))
+        # the pattern's index arrays are shared by every matrix it makes (canonical: sorted,
+        # no duplicates, so scipy does not sort them in place); only the data is new
         K = sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n),
                           copy=False)
         K.has_canonical_format = True
         return K
+
+
+def _same_arrays(a, b) -> bool:
+    return len(a) == len(b) and all(x is y or np.array_equal(x, y)
+                                    for x, y in zip(a, b, strict=True))
 
 
 @dataclass
@@ -151,8 +139,9 @@ class Scene:
         # wall time [s] spent in contact evaluation (search, kinematics, law, element
         # vectors) and in assembly (scatter, sparse matrix, node map) by residual()
         self.timing = {"contact": 0.0, "assembly": 0.0}
-        self._pattern = None  # TangentPattern of the last tangent's contact entries
-        self.pattern_builds = 0  # how often it was built (a new set of contact pairs)
+        self._pattern = None  # TangentPattern of the last tangents' contact entries
+        self._last_entries = None  # (rows, cols) of the last directly assembled tangent
+        self.pattern_builds = 0  # how often one was built (a new set of contact pairs)
 
     def stabilise(self, names, factor: float):
         """Hold bodies that only contacts hold (no Dirichlet condition) with weak springs.
@@ -219,7 +208,7 @@ class Scene:
                             for j, p in enumerate(self.platens)}
         blocks = [b.K for b in self.bodies] + [sp.csr_matrix((2 * len(self.platens),) * 2)]
         self.K_bodies = sp.block_diag(blocks, format="csr")
-        self._pattern = None  # a new K_bodies: the tangent's pattern is built again
+        self._pattern = self._last_entries = None  # built again for the new scene
         self._finalised = True
 
     def _build_map(self):
@@ -348,18 +337,16 @@ class Scene:
         if self.T is not None:
             R += self.TT @ Rc
         K = None
-        stab = self.stabilisation
-        if stab is not None:
-            k, idx, U_n = stab
-            R[idx] += k * (U[idx] - U_n[idx])
         if tangent:
-            # K = K_bodies + T^T K_c T (+ springs): the contact entries' map to K's data is
-            # built once per set of contact pairs and reused while it holds (TangentPattern)
-            pat = self._pattern
-            if pat is None or not pat.matches(rows, cols, stab):
-                pat = self._pattern = TangentPattern(self.K_bodies, self.T, rows, cols, stab)
-                self.pattern_builds += 1
-            K = pat.matrix(vals, stab)
+            if rows:
+                K = self.K_bodies + self._contact_tangent(nc, rows, cols, vals)
+            else:
+                K = self.K_bodies.copy()
+        if self.stabilisation is not None:
+            k, idx, U_n = self.stabilisation
+            R[idx] += k * (U[idx] - U_n[idx])
+            if tangent:
+                K = K + sp.csr_matrix((k, (idx, idx)), shape=K.shape)
         self.timing["contact"] += t_contact
         self.timing["assembly"] += time.perf_counter() - t_start - t_contact
         changes = sum(i.changes for i in self.interfaces)
@@ -370,6 +357,23 @@ class Scene:
         if reasons:
             info["failed_reason"] = "local return mapping failed at " + "; ".join(reasons)
         return R, K, info
+
+    def _contact_tangent(self, nc, rows, cols, vals):
+        """``T^T K_c T`` of the contact entries: through the TangentPattern while the
+        pairs are those of the last evaluations (built when a pattern comes twice in a
+        row), else assembled directly (COO -> CSR)."""
+        pat = self._pattern
+        if pat is not None and pat.matches(rows, cols):
+            return pat.matrix(vals)
+        last = self._last_entries
+        if last is not None and _same_arrays(last[0], rows) and _same_arrays(last[1], cols):
+            self._pattern = TangentPattern(self.n_dofs, self.T, rows, cols)
+            self.pattern_builds += 1
+            return self._pattern.matrix(vals)
+        self._last_entries = (list(rows), list(cols))
+        Kc = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows),
+                            np.concatenate(cols))), shape=(nc,) * 2).tocsr()
+        return Kc if self.T is None else self.TT @ Kc @ self.T
 
     def yielding_bonds(self) -> set:
         """(interface index, bond) of the bonds with a node yielding in the normal direction
