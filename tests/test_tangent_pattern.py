@@ -1,6 +1,6 @@
 """Scene.TangentPattern: the tangent assembled through the reused sparsity pattern equals
-the direct assembly (COO -> CSR, T^T K_c T) to round-off; it is built when the same contact
-pairs come twice in a row and reused while they stay."""
+the direct assembly (COO -> CSR, T^T K_c T) to round-off; it is built for new contact pairs
+and reused while they stay."""
 
 from pathlib import Path
 
@@ -47,10 +47,10 @@ def test_pattern_tangent_equals_direct_assembly(model):
         scale = abs(Kd).max()
         assert scale > 0
         assert abs(K - Kd).max() <= 1e-13 * scale
-    assert sc.pattern_builds == 1  # bonded pairs: one pattern for the iterations after the first
+    assert sc.pattern_builds == 1  # bonded pairs: one pattern for every iteration
 
 
-def test_pattern_is_built_for_pairs_seen_twice_and_again_when_they_change():
+def test_pattern_is_built_again_when_the_pairs_change():
     case = load_case(MACRO, specimen_overrides(2, 3) + ['bodies.specimen.model="rigid"'])
     sc = build(case).scene
     U = np.zeros(sc.n_dofs)
@@ -61,5 +61,5 @@ def test_pattern_is_built_for_pairs_seen_twice_and_again_when_they_change():
         _, K, _ = sc.residual(U)
         builds.append(sc.pattern_builds)
         assert abs(K - _direct(sc, U)).max() <= 1e-13 * abs(K).max()
-    # direct, built (the same pairs twice), direct (new pairs), built again
-    assert builds == [0, 1, 1, 2]
+    # built, reused, built again for the new pairs, reused
+    assert builds == [1, 1, 2, 2]

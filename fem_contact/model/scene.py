@@ -73,9 +73,9 @@ class TangentPattern:
     the same rows and columns (the same contact pairs on the same segments: every iteration
     of a bonded assembly), so that an iteration costs one sparse mat-vec instead of a
     COO -> CSR conversion (a sort) and, with ``T``, two sparse matrix products. The result
-    equals the direct assembly to round-off (a test). The scene builds one only for a
-    pattern it has seen twice in a row (:meth:`Scene.residual`), so that contact pairs that
-    change at every evaluation cost no more than the direct assembly.
+    equals the direct assembly to round-off (a test); the scene always goes through one
+    (a new one for new pairs: about the cost of the direct assembly's sort), so that the
+    round-off of a tangent depends on its entries only (resumed runs are bit-identical).
     """
 
     def __init__(self, n, T, rows, cols):
@@ -139,8 +139,7 @@ class Scene:
         # wall time [s] spent in contact evaluation (search, kinematics, law, element
         # vectors) and in assembly (scatter, sparse matrix, node map) by residual()
         self.timing = {"contact": 0.0, "assembly": 0.0}
-        self._pattern = None  # TangentPattern of the last tangents' contact entries
-        self._last_entries = None  # (rows, cols) of the last directly assembled tangent
+        self._pattern = None  # TangentPattern of the last tangent's contact entries
         self.pattern_builds = 0  # how often one was built (a new set of contact pairs)
 
     def stabilise(self, names, factor: float):
@@ -208,7 +207,7 @@ class Scene:
                             for j, p in enumerate(self.platens)}
         blocks = [b.K for b in self.bodies] + [sp.csr_matrix((2 * len(self.platens),) * 2)]
         self.K_bodies = sp.block_diag(blocks, format="csr")
-        self._pattern = self._last_entries = None  # built again for the new scene
+        self._pattern = None  # built again for the new scene
         self._finalised = True
 
     def _build_map(self):
@@ -359,21 +358,15 @@ class Scene:
         return R, K, info
 
     def _contact_tangent(self, nc, rows, cols, vals):
-        """``T^T K_c T`` of the contact entries: through the TangentPattern while the
-        pairs are those of the last evaluations (built when a pattern comes twice in a
-        row), else assembled directly (COO -> CSR)."""
+        """``T^T K_c T`` of the contact entries, always through a TangentPattern (built
+        for new pairs, reused while they hold): the tangent's round-off then depends on
+        the current entries only, not on what was evaluated before, so that a resumed run
+        is bit for bit the uninterrupted one."""
         pat = self._pattern
-        if pat is not None and pat.matches(rows, cols):
-            return pat.matrix(vals)
-        last = self._last_entries
-        if last is not None and _same_arrays(last[0], rows) and _same_arrays(last[1], cols):
-            self._pattern = TangentPattern(self.n_dofs, self.T, rows, cols)
+        if pat is None or not pat.matches(rows, cols):
+            pat = self._pattern = TangentPattern(self.n_dofs, self.T, rows, cols)
             self.pattern_builds += 1
-            return self._pattern.matrix(vals)
-        self._last_entries = (list(rows), list(cols))
-        Kc = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows),
-                            np.concatenate(cols))), shape=(nc,) * 2).tocsr()
-        return Kc if self.T is None else self.TT @ Kc @ self.T
+        return pat.matrix(vals)
 
     def yielding_bonds(self) -> set:
         """(interface index, bond) of the bonds with a node yielding in the normal direction
