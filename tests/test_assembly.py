@@ -105,11 +105,11 @@ def lattice(tmp_path_factory):
     return run
 
 
-def test_condensed_equals_full_for_linear_bodies(lattice):
-    full, cond = lattice("full", E_GRAIN[0]), lattice("condensed", E_GRAIN[0])
-    # the two models really differ in their unknowns (the condensed one keeps only the
-    # contact windows' nodes) and the load step did something
-    assert cond["summary"]["dofs"] < 0.5 * full["summary"]["dofs"]
+def assert_same_platen_forces(full: dict, cond: dict, dof_ratio: float) -> None:
+    """Two runs of run_specimen (full, condensed): the models really differ in their
+    unknowns (the condensed one keeps only the contact nodes), the load step did
+    something (contacts closed, x and y loaded), and the platen forces agree to 1e-9."""
+    assert cond["summary"]["dofs"] < dof_ratio * full["summary"]["dofs"]
     for r in (full, cond):
         assert r["summary"]["steps"] == 1
         assert r["history"]["specimen.contacts.closed"][-1] > 0
@@ -117,6 +117,11 @@ def test_condensed_equals_full_for_linear_bodies(lattice):
     scale = np.abs(f_full).max()
     assert scale > 0 and abs(f_full[1]) > 0 and abs(f_full[0]) > 0  # x and y loaded
     np.testing.assert_allclose(f_cond, f_full, rtol=0, atol=1e-9 * scale)
+
+
+def test_condensed_equals_full_for_linear_bodies(lattice):
+    full, cond = lattice("full", E_GRAIN[0]), lattice("condensed", E_GRAIN[0])
+    assert_same_platen_forces(full, cond, 0.5)
 
     # every contact point: same points (current positions) and the same force on each
     ca, cb = _vtu(full["out"], "contacts"), _vtu(cond["out"], "contacts")

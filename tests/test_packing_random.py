@@ -23,6 +23,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from test_assembly import (  # the tied lattice's run, VTK reader and mesh cache (autouse)
     _vtu,
+    assert_same_platen_forces,
     mesh_cache,  # noqa: F401
     run_specimen,
 )
@@ -168,14 +169,7 @@ def random_runs(tmp_path_factory):
 
 def test_condensed_equals_full_for_several_classes(random_runs):
     full, cond = random_runs("full"), random_runs("condensed")
-    assert cond["summary"]["dofs"] < 0.6 * full["summary"]["dofs"]
-    for r in (full, cond):
-        assert r["summary"]["steps"] == 1
-        assert r["history"]["specimen.contacts.closed"][-1] > 0
-    f_full, f_cond = full["forces"], cond["forces"]
-    scale = np.abs(f_full).max()
-    assert scale > 0 and abs(f_full[0]) > 0 and abs(f_full[1]) > 0
-    np.testing.assert_allclose(f_cond, f_full, rtol=0, atol=1e-9 * scale)
+    assert_same_platen_forces(full, cond, 0.6)
     ca, cb = _vtu(full["out"], "contacts"), _vtu(cond["out"], "contacts")
     assert len(ca.points) == len(cb.points) > 0
     np.testing.assert_allclose(cb.points, ca.points, rtol=0, atol=1e-12 * 5e-4)
