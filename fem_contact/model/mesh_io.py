@@ -33,6 +33,7 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
+import re
 import threading
 from collections import OrderedDict
 from collections.abc import Iterable
@@ -80,6 +81,8 @@ def _read_meshio(path: Path):
     except SystemExit:
         # meshio prints and exits when a reader for the deduced format fails
         text = " ".join(out.getvalue().split())
+        # meshio's console wraps at 80 columns, inside a long path too: put the path back
+        text = re.sub(r"\s*".join(map(re.escape, str(path))), lambda _: str(path), text)
         raise MeshError(
             f"cannot read mesh file (not a valid file of its format{': ' + text if text else ''})",
             key=str(path),
