@@ -40,6 +40,26 @@ def _strict_json(path: Path):
     return json.loads(path.read_text(), parse_constant=reject)
 
 
+# --------------------------------------------------------------------------- durability
+
+
+@pytest.mark.parametrize(("env", "synced"), [(None, True), ("1", True), ("0", False)])
+def test_every_file_is_fsynced_unless_switched_off(tmp_path, monkeypatch, env, synced):
+    """By default each file and its folder are fsynced before and after the rename;
+    FEM_CONTACT_FSYNC=0 (the test suite's setting, conftest.py) skips both."""
+    if env is None:
+        monkeypatch.delenv("FEM_CONTACT_FSYNC", raising=False)
+    else:
+        monkeypatch.setenv("FEM_CONTACT_FSYNC", env)
+    calls = []
+    real = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (calls.append(fd), real(fd))[1])
+    with ResultWriter(tmp_path / "out") as w:
+        w.write_summary({"status": "completed"})
+    assert json.loads((tmp_path / "out" / "summary.json").read_text())["status"] == "completed"
+    assert (len(calls) >= 2) if synced else (calls == [])
+
+
 # --------------------------------------------------------------------------- summary
 
 
@@ -92,6 +112,7 @@ def test_summary_rejects_unserialisable_value(writer):
 
 @pytest.mark.parametrize("fail", ["replace", "fsync"])
 def test_summary_write_failure_keeps_previous_file(writer, monkeypatch, fail):
+    monkeypatch.setenv("FEM_CONTACT_FSYNC", "1")  # the fsync path is under test
     path = writer.write_summary({"status": "running", "steps": 1})
     before = path.read_bytes()
 
@@ -166,6 +187,7 @@ def test_csv_append_after_close_continues_the_file(tmp_path):
 def test_csv_disk_full_raises_output_error_and_keeps_the_table(writer, monkeypatch, fail):
     """A CSV table is replaced atomically at every row: a failed write (disk full) leaves the
     file as it was, every earlier row complete, and the next row goes on from there."""
+    monkeypatch.setenv("FEM_CONTACT_FSYNC", "1")  # the fsync path is under test
     writer.append_history({"step": 1, "load": 0.5})
     path = writer.out_dir / "history.csv"
     before = path.read_bytes()

@@ -17,7 +17,9 @@ Guarantees that users and their scripts rely on:
 * Every file (``summary.json``, ``case.toml``, ``history.csv``, ``newton.csv``, ``*.pvd``,
   ``*.vtu``, ``*.png``) is replaced atomically (a temporary file ``.NAME.*.tmp`` in the same
   folder, fsync, ``os.replace``): a reader, a kill or a crash sees the old file or the new
-  one, never half of one.
+  one, never half of one. ``FEM_CONTACT_FSYNC=0`` in the environment skips the fsyncs
+  (the test suite sets it): a killed run still leaves whole files (the rename is atomic),
+  only a crash of the machine itself may then lose the files of the last steps.
 * The CSV tables are rewritten that way at every row, so a crash keeps every row already
   appended, each complete. Floats are written with ``repr`` (shortest string that
   round-trips exactly), so a result read back is bit-identical to the one computed.
@@ -133,8 +135,15 @@ def _check_name(name: str, what: str = "name") -> str:
     return name
 
 
+def _durable() -> bool:
+    """False when ``FEM_CONTACT_FSYNC=0``: no fsync (read at every write)."""
+    return os.environ.get("FEM_CONTACT_FSYNC", "1").strip() != "0"
+
+
 def _fsync_dir(folder: Path) -> None:
     """Make a rename durable (best effort: not every platform can open a folder)."""
+    if not _durable():
+        return
     try:
         fd = os.open(folder, os.O_RDONLY)
     except OSError:
@@ -176,11 +185,12 @@ def _atomic_path(final: Path):
         # create it ourselves (0o666 & ~umask, unlike mkstemp's 0o600)
         os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
         yield tmp
-        fd = os.open(tmp, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+        if _durable():
+            fd = os.open(tmp, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
         os.replace(tmp, final)
     except BaseException as exc:
         try:
