@@ -98,7 +98,7 @@ def lattice(tmp_path_factory):
         key = (model, E)
         if key not in cache:
             case = load_case(LATTICE, [f'bodies.specimen.model="{model}"',
-                                       f"materials.grain.E={E!r}"])
+                                       f"materials.grain.E={E!r}", "output.plots=false"])
             cache[key] = run_specimen(case, root / f"{model}_{E:.0e}")
         return cache[key]
 
@@ -190,7 +190,8 @@ def _macro_sets(R=5.0e-4):
             "bodies.specimen.contact.bond_scatter=0.0",
             f"platens.bottom.point=[{W / 2!r}, 0.0]", f"platens.top.point=[{W / 2!r}, {H!r}]",
             f"platens.bottom.length={1.25 * W!r}", f"platens.top.length={1.25 * W!r}",
-            f"specimen.area={W * 1.0e-3!r}", f"specimen.length={H!r}", "output.vtk=false"]
+            f"specimen.area={W * 1.0e-3!r}", f"specimen.length={H!r}", "output.vtk=false",
+            "output.plots=false"]
 
 
 def _bond_areas(iface, disk_of_slave=None):

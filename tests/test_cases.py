@@ -6,27 +6,23 @@ this file. Skipped: files under a ``hard/`` or ``slow/`` folder of ``cases/``, a
 a comment line ``# pytest: slow`` (set ``FEM_CONTACT_RUN_SLOW=1`` to run those too).
 
 Each case is run ONCE per session, through the CLI in-process
-(``cli.main(["run", CASE, "--out", DIR, "--quiet"])``), lazily, by the module-scoped
-``case_runs`` fixture; every test then checks that one output folder.
+(``cli.main(["run", CASE, "--out", DIR, "--quiet"])``), lazily, by conftest.py's
+``shipped_run`` (shared with test_tuff_micro.py and test_resume.py, across xdist workers);
+every test then checks that one output folder.
 """
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
-import logging
 import math
 import os
 import re
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from fem_contact.interfaces import cli
 from fem_contact.interfaces.config import load_case
 from fem_contact.interfaces.output import read_history
 
@@ -73,7 +69,7 @@ class CaseRun:
     stdout: str
     stderr: str
     wall: float
-    error: BaseException | None = None
+    error: str | None = None  # repr of an exception cli.main raised
 
     @property
     def name(self) -> str:
@@ -81,7 +77,7 @@ class CaseRun:
 
     def require_ok(self) -> CaseRun:
         if self.error is not None:
-            raise AssertionError(f"{self.name}: cli.main raised {self.error!r}") from self.error
+            raise AssertionError(f"{self.name}: cli.main raised {self.error}")
         assert self.rc == 0, (
             f"{self.name}: exit {self.rc}\nstdout: {self.stdout}\nstderr: {self.stderr}\n"
             f"summary: {self.summary_text()}"
@@ -109,41 +105,15 @@ class CaseRun:
         return load_case(self.path)
 
 
-@contextlib.contextmanager
-def _restored_logging():
-    """cli.main() installs its own handlers on the 'fem_contact' logger; put the old ones
-    back so that later tests do not log into a dead capture stream."""
-    logger = logging.getLogger("fem_contact")
-    handlers, level = logger.handlers[:], logger.level
-    try:
-        yield
-    finally:
-        logger.handlers[:] = handlers
-        logger.setLevel(level)
-
-
 @pytest.fixture(scope="module")
-def case_runs(tmp_path_factory):
-    """``get(path) -> CaseRun``: runs the case from the CLI the first time it is asked for,
-    then returns the cached result (a failed run is cached too, not re-run)."""
-    cache: dict[Path, CaseRun] = {}
+def case_runs(shipped_run):
+    """``get(path) -> CaseRun``: the case run from the CLI the first time any test of the
+    session asks for it (conftest.py ``shipped_run``), then the same run; a failed run is
+    kept too, not run again."""
 
     def get(path) -> CaseRun:
-        path = Path(path)
-        if path not in cache:
-            out = tmp_path_factory.mktemp(path.stem) / "out"
-            so, se = io.StringIO(), io.StringIO()
-            rc, error = None, None
-            t0 = time.perf_counter()
-            with (_restored_logging(), contextlib.redirect_stdout(so),
-                  contextlib.redirect_stderr(se)):
-                try:
-                    rc = cli.main(["run", str(path), "--out", str(out), "--quiet"])
-                except BaseException as exc:  # noqa: BLE001 - reported by require_ok()
-                    error = exc
-            cache[path] = CaseRun(path, out, rc, so.getvalue(), se.getvalue(),
-                                  time.perf_counter() - t0, error)
-        return cache[path]
+        r = shipped_run(path)
+        return CaseRun(Path(path), r.out, r.rc, r.stdout, r.stderr, r.wall, r.error)
 
     return get
 

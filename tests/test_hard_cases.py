@@ -12,6 +12,7 @@ folder. The snap-back and floating-body cases have their own tests.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 
@@ -31,7 +32,9 @@ def run(tmp_path_factory):
     def get(v: Variant) -> hard.HardRun:
         if v not in _RUNS:
             out = tmp_path_factory.mktemp(re.sub(r"[^A-Za-z0-9]+", "_", v.label)[:40]) / "out"
-            _RUNS[v] = hard.run_variant(v, out)
+            # the runs' own plots are not checked here (fem-contact bench hard draws them)
+            quiet = dataclasses.replace(v, overrides=(*v.overrides, "output.plots=false"))
+            _RUNS[v] = hard.run_variant(quiet, out)
         return _RUNS[v]
 
     return get
@@ -106,6 +109,7 @@ def test_penalty_sweep_reports_iterations_and_condition(sweep):
     assert 30 < c[1e20] / c[1e18] < 300, c
 
 
+@pytest.mark.slow  # 32 s for a known limitation (run with -m slow)
 @pytest.mark.xfail(strict=True, reason=(
     "E_n = 1e21 Pa/m (2.5e5 x E/h_c): completes only after cut-backs (11 cut-backs, 33 "
     "steps instead of 4; at e93c09e: 7, 37 steps). newton.csv, step 1 attempt 0: |R| 4.4e4 "

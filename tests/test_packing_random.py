@@ -161,7 +161,8 @@ def random_runs(tmp_path_factory):
     def run(model):
         if model not in cache:
             sets, drop, _ = _random_sets(model)
-            cache[model] = run_specimen(load_case(LATTICE, sets, drop=drop), root / model)
+            case = load_case(LATTICE, [*sets, "output.plots=false"], drop=drop)
+            cache[model] = run_specimen(case, root / model)
         return cache[model]
 
     return run

@@ -28,7 +28,7 @@ FLOAT = REPO / "cases" / "hard" / "floating_disk.toml"
 # E = 3 GPa: block stiffness E w t / H = 3e6 N/m < the softening slope of the bond,
 # E_n |H'| / (E_n + H') * A / l_n = 9.2e6 N/m: snap-back
 SOFT = ["materials.grain.E=3e9", "loading.amplitudes.programme=[[0.0,0.0],[1.0,-60.0]]",
-        "output.vtk=false"]
+        "output.vtk=false", "output.plots=false"]
 SIGMA_Y = 1.13e6
 
 
@@ -56,7 +56,8 @@ def _law_deviation(case, h):
     'solver.path={method="indirect",control={"glue.opening"=1.0}}',
 ])
 def test_snap_back_of_a_softening_block_is_traced_exactly(tmp_path, path):
-    case, summary, code, h = _run(tmp_path, BLOCK, [*SOFT, path])
+    vtk = ["output.vtk=true", "output.vtk_every=1"] if "arc_length" in path else []
+    case, summary, code, h = _run(tmp_path, BLOCK, [*SOFT, path, *vtk])
     assert code == 0, summary["message"]
     assert summary["path_following_from_step"] == 1
     assert _law_deviation(case, h) < 1e-8
@@ -68,6 +69,14 @@ def test_snap_back_of_a_softening_block_is_traced_exactly(tmp_path, path):
     assert t[i:].min() < 0.5 * t[i]
     assert np.all(np.diff(t[i:int(np.argmin(t[i:])) + i]) <= 1e-12)
     assert abs(s[-1]) < 1e-6 * SIGMA_Y and t[-1] == pytest.approx(1.0)
+    if vtk:
+        # the load factor falls on the snap-back; ParaView orders a series by its times,
+        # which are therefore the step numbers under path following
+        pvd = (tmp_path / "out" / "bodies.pvd").read_text()
+        times = [float(x) for x in re.findall(r'timestep="([^"]+)"', pvd)]
+        files = re.findall(r'file="vtk/bodies_(\d+)\.vtu"', pvd)
+        assert len(times) == len(files) > 10
+        assert times == [float(int(f)) for f in files]
 
 
 def test_displacement_control_stops_at_the_snap_back_with_a_reason(tmp_path):
@@ -254,18 +263,3 @@ def test_newton_path_traces_an_analytic_snap_back():
         us.append(u)
     assert np.all(np.diff(us) > 0)  # it went on along the path, through the turning points
     assert us[-1] > 6.0
-
-
-def test_vtk_series_times_are_the_steps_under_path_following(tmp_path):
-    # the load factor falls on the snap-back; ParaView orders a series by its times
-    sets = [s for s in SOFT if not s.startswith("output.vtk")]
-    case, summary, code, h = _run(tmp_path, BLOCK, [*sets, 'solver.path={method="arc_length"}',
-                                                    "output.vtk=true", "output.vtk_every=1"])
-    assert code == 0, summary["message"]
-    t = np.asarray(h["time"])
-    assert np.any(np.diff(t) < 0)  # the load factor did fall
-    pvd = (tmp_path / "out" / "bodies.pvd").read_text()
-    times = [float(x) for x in re.findall(r'timestep="([^"]+)"', pvd)]
-    files = re.findall(r'file="vtk/bodies_(\d+)\.vtu"', pvd)
-    assert len(times) == len(files) > 10
-    assert times == [float(int(f)) for f in files]

@@ -118,7 +118,7 @@ def _pty_run(args, columns=200, timeout=300):
 @pytest.mark.skipif(not hasattr(os, "openpty"), reason="needs a pseudo-terminal")
 def test_progress_line_on_a_terminal(tmp_path):
     rc, out, term = _pty_run(["run", str(BLOCK), "--out", str(tmp_path / "out"),
-                              "--set", "loading.steps=3"])
+                              "--set", "loading.steps=3", "--set", "output.plots=false"])
     assert rc == 0, term
     assert "completed" in out
     assert "step " in term and "Newton" in term and "cut-backs 0" in term
@@ -126,7 +126,7 @@ def test_progress_line_on_a_terminal(tmp_path):
     assert "\r" in term or "\x1b[" in term  # the line is redrawn in place
     assert "Traceback" not in term
     rc, out, term = _pty_run(["run", str(BLOCK), "--out", str(tmp_path / "q"), "--quiet",
-                              "--set", "loading.steps=3"])
+                              "--set", "loading.steps=3", "--set", "output.plots=false"])
     assert rc == 0 and "elapsed" not in term and "Newton" not in term
 
 

@@ -7,7 +7,7 @@ uninterrupted run, byte for byte (``history.csv``, ``newton.csv``, every ``.vtu`
 ``.pvd`` files, the plots, the final ``checkpoint.npz``), ``summary.json`` equal apart from
 its timing keys and ``resumed_from_step``; only ``run.log`` (timestamps) differs.
 
-* real processes killed by real signals (SIGKILL, twice in a row; SIGINT) mid-way through
+* real processes killed by real signals (SIGKILL, then SIGINT while resuming) mid-way through
   ``tuff_micro_compression`` (VTK on), and SIGKILL in the snap-back of
   ``hard/snapback_tension`` (indirect path following); after each kill every file left
   is readable;
@@ -47,7 +47,7 @@ BLOCK = REPO / "cases" / "uniform_block.toml"
 SNAP_SETS = ["output.vtk=true", "output.vtk_every=3"]
 # a soft block bonded by the softening law: it snaps back (see test_path_following.py)
 SOFT = ["materials.grain.E=3e9", "loading.amplitudes.programme=[[0.0,0.0],[1.0,-60.0]]",
-        "output.vtk=false"]
+        "output.vtk=false", "output.plots=false"]
 IGNORED_KEYS = {"wall_time", "time_build", "time_output", "time_split", "peak_memory_mib",
                 "resumed_from_step"}
 
@@ -151,17 +151,21 @@ def _resume(case, out, sets, cwd) -> subprocess.CompletedProcess:
 
 
 @pytest.fixture(scope="module")
-def tuff_ref(tmp_path_factory):
-    """tuff_micro_compression run once, uninterrupted (in this process)."""
-    out = tmp_path_factory.mktemp("tuff") / "ref"
-    summary, code = run_case(load_case(TUFF), out)
-    assert code == 0, summary["message"]
-    return out
+def tuff_ref(shipped_run):
+    """tuff_micro_compression run once, uninterrupted, from the CLI in this process (the
+    run test_cases.py checks; conftest.py)."""
+    r = shipped_run(TUFF)
+    assert r.error is None and r.rc == 0, (r.error, r.stderr)
+    return r.out
 
 
 # --------------------------------------------------------------------------- real kills
 
-def test_sigkill_twice_then_resume_gives_the_uninterrupted_results(tuff_ref, tmp_path):
+def test_sigkill_then_sigint_while_resuming_then_resume_gives_the_uninterrupted_results(
+        tuff_ref, tmp_path):
+    """SIGKILL mid-way, then Ctrl-C (SIGINT) while resuming, then resumed to the end: the
+    same files as the uninterrupted run. (One test for both signals: each kill needs its own
+    real process, and each run of this case costs ~20 s.)"""
     out = tmp_path / "out"
     cmd = _cli_cmd(TUFF, out, [])
     p = _interrupt(cmd, tmp_path, out, lambda h: len(h["step"]) >= 5, signal.SIGKILL)
@@ -170,36 +174,23 @@ def test_sigkill_twice_then_resume_gives_the_uninterrupted_results(tuff_ref, tmp
     assert _summary(out)["status"] == "running"
     first = resume_point(load_case(TUFF), out)
     assert not first.ended and 4 <= first.step < 40
-    # killed again while resuming, then resumed to the end
+    # interrupted again while resuming, by Ctrl-C this time
     p = _interrupt(_cli_cmd(TUFF, out, [], "--resume"), tmp_path, out,
-                   lambda h: len(h["step"]) >= first.step + 6, signal.SIGKILL)
-    assert p.returncode == -signal.SIGKILL
-    assert_readable(out)
-    second = resume_point(load_case(TUFF), out)
-    assert first.step < second.step < 40
-    p = _resume(TUFF, out, [], tmp_path)
-    assert f"resumed from step {second.step}" in p.stdout
-    assert_same_results(tuff_ref, out)
-    assert _summary(out)["resumed_from_step"] == second.step
-    log = (out / "run.log").read_text()
-    assert log.count("resuming from the checkpoint") == 2
-
-
-def test_sigint_then_resume_gives_the_uninterrupted_results(tuff_ref, tmp_path):
-    out = tmp_path / "out"
-    p = _interrupt(_cli_cmd(TUFF, out, []), tmp_path, out, lambda h: len(h["step"]) >= 8,
-                   signal.SIGINT)
+                   lambda h: len(h["step"]) >= first.step + 6, signal.SIGINT)
     assert p.returncode == 130, p.stderr
     assert "Traceback" not in p.stderr
     assert "--resume" in p.stderr  # says how to continue
     assert_readable(out)
     s = _summary(out)
     assert s["status"] == "interrupted" and "--resume" in s["message"]
-    step = resume_point(load_case(TUFF), out).step
-    assert s["steps"] >= step >= 7
+    second = resume_point(load_case(TUFF), out)
+    assert first.step + 5 <= second.step < 40 and s["steps"] >= second.step
     p = _resume(TUFF, out, [], tmp_path)
-    assert f"resumed from step {step}" in p.stdout
+    assert f"resumed from step {second.step}" in p.stdout
     assert_same_results(tuff_ref, out)
+    assert _summary(out)["resumed_from_step"] == second.step
+    log = (out / "run.log").read_text()
+    assert log.count("resuming from the checkpoint") == 2
 
 
 def test_sigkill_in_the_snap_back_then_resume(tmp_path):
@@ -333,7 +324,8 @@ def test_resume_without_checkpoint(cli, tuff_ref, tmp_path):
     _one_line_error(rc, err, "no checkpoint", "--overwrite")
 
 
-def test_resume_with_another_case(cli, tuff_ref):
+def test_resume_with_another_case(cli, tuff_ref, tmp_path):
+    tuff_ref = shutil.copytree(tuff_ref, tmp_path / "ref")  # the shared run stays as it is
     before = {f: (tuff_ref / f).read_bytes() for f in _files(tuff_ref)}
     rc, _, err = cli("run", TUFF, "--out", tuff_ref, "--resume", "--set", "loading.steps=41")
     _one_line_error(rc, err, "differs", "steps = 40", "steps = 41")
@@ -342,7 +334,8 @@ def test_resume_with_another_case(cli, tuff_ref):
     assert before == {f: (tuff_ref / f).read_bytes() for f in _files(tuff_ref)}
 
 
-def test_resume_of_a_completed_run_runs_nothing(cli, tuff_ref):
+def test_resume_of_a_completed_run_runs_nothing(cli, tuff_ref, tmp_path):
+    tuff_ref = shutil.copytree(tuff_ref, tmp_path / "ref")  # the shared run stays as it is
     before = {f: (tuff_ref / f).read_bytes() for f in _files(tuff_ref)}
     log = (tuff_ref / "run.log").read_bytes()
     rc, out, err = cli("run", TUFF, "--out", tuff_ref, "--resume")

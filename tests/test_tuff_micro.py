@@ -9,6 +9,7 @@ tensile yield: the bond breaks (brittle) below sigma_t, all of it, and carries n
 Shear under a constant normal force (mixed control): slope G, brittle peak, then Coulomb.
 """
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -26,21 +27,29 @@ SOFT = E_N * H_C / (E_N + H_C)  # softening slope in contact strain
 
 
 def _run(tmp_path_factory, name, sets=()):
-    case = load_case(CASES / f"{name}.toml", ["output.vtk=false", *sets])
+    case = load_case(CASES / f"{name}.toml", ["output.vtk=false", "output.plots=false", *sets])
     out = tmp_path_factory.mktemp(name) / "out"
     summary, code = run_case(case, out)
     assert code == 0, summary["message"]
     return summary, read_history(out / "history.csv"), read_history(out / "newton.csv")
 
 
-@pytest.fixture(scope="module")
-def compression(tmp_path_factory):
-    return _run(tmp_path_factory, "tuff_micro_compression")
+def _shipped(shipped_run, name):
+    """The shipped case's own run (the same run test_cases.py checks; conftest.py)."""
+    r = shipped_run(CASES / f"{name}.toml")
+    assert r.error is None and r.rc == 0, (r.error, r.stderr)
+    summary = json.loads((r.out / "summary.json").read_text())
+    return summary, read_history(r.out / "history.csv"), read_history(r.out / "newton.csv")
 
 
 @pytest.fixture(scope="module")
-def tension(tmp_path_factory):
-    return _run(tmp_path_factory, "tuff_micro_tension")
+def compression(shipped_run):
+    return _shipped(shipped_run, "tuff_micro_compression")
+
+
+@pytest.fixture(scope="module")
+def tension(shipped_run):
+    return _shipped(shipped_run, "tuff_micro_tension")
 
 
 def test_compression_ascending_branch_is_linear(compression):
@@ -100,8 +109,8 @@ def test_tension_is_brittle_below_sigma_t(tension):
 
 
 @pytest.fixture(scope="module")
-def shear(tmp_path_factory):
-    return _run(tmp_path_factory, "tuff_micro_shear")
+def shear(shipped_run):
+    return _shipped(shipped_run, "tuff_micro_shear")
 
 
 def test_shear_under_constant_normal_force(shear):
@@ -139,6 +148,7 @@ def test_bond_area_is_a_model_property_not_a_mesh_property():
     assert np.ptp(areas) < 1e-4 * areas.mean()
 
 
+@pytest.mark.slow  # 45 s; G(F_N) through the contact element: test_hard_cases (gfn_through_zero)
 def test_shear_with_normal_force_dependent_shear_modulus(tmp_path):
     """The paper's G = (F_N^(1/3) - R) m end to end (the contact passes each point's area
     to the law): the shear test still converges in few iterations, breaks below the peak
@@ -148,7 +158,7 @@ def test_shear_with_normal_force_dependent_shear_modulus(tmp_path):
     text = text.replace("\nG = 1.0e9\n",
                         "\nG_FN = { R = 0.0, m = 7.5e9, G_min = 1.0e7, F_reg = 1.0e-6 }\n")
     (tmp_path / "shear_gfn.toml").write_text(text)
-    case = load_case(tmp_path / "shear_gfn.toml", ["output.vtk=false"])
+    case = load_case(tmp_path / "shear_gfn.toml", ["output.vtk=false", "output.plots=false"])
     summary, code = run_case(case, tmp_path / "out")
     assert code == 0, summary["message"]
     assert summary["cutbacks"] == 0
