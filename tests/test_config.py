@@ -172,6 +172,15 @@ def error(path, overrides=()):
 # ---------------------------------------------------------------- valid cases
 
 
+def test_apex_reading_default_choice_and_bad_value(full):
+    assert load_case(full).laws["tuff"].apex == "break"
+    assert load_case(full, ['laws.tuff.apex="slip"']).laws["tuff"].apex == "slip"
+    e = error(full, ['laws.tuff.apex="tension"'])
+    assert e.key == "laws.tuff.apex" and "slip" in str(e)
+
+
+
+
 def test_full_case_reads_and_round_trips(full, tmp_path):
     case = load_case(full)
     assert isinstance(case, Case)

@@ -1092,3 +1092,85 @@ def test_parameter_validation():
         dataclasses.replace(LAW, shear_H=3.0)
     with pytest.raises(ValueError, match="state_old"):
         LAW.update(np.zeros(1), np.zeros(1), {"eps_t": np.zeros(1)})
+
+
+# ---------------------------------------------------------------------------------------------
+# apex = "slip": past the apex of the Coulomb envelope a bond in tension slips, it does not break
+# ---------------------------------------------------------------------------------------------
+RES_S = 5.0e4
+LAW_SLIP = dataclasses.replace(LAW, apex="slip", shear_residual=RES_S)
+LAW_SLIP0 = dataclasses.replace(LAW, apex="slip")  # no residual: slips at tau = 0
+
+
+@pytest.mark.parametrize("normal", ["tens_elastic", "tens_plastic"])
+@pytest.mark.parametrize(("law", "stick"), [(LAW_SLIP, True), (LAW_SLIP, False),
+                                             (LAW_SLIP0, False)], ids=["stick", "slip", "slip0"])
+@SETTINGS
+@given(data=st.data())
+def test_apex_slip_tangent_matches_finite_differences(normal, law, stick, data):
+    """An intact bond in tension past the apex (eta (c + sigma_n) + H_t < 0): on the tension
+    branch it was on (elastic or softening), with tau on the floored shear strength (stick
+    below it, slip on it); still intact. The tangent equals central finite differences."""
+    # tension between -c and the tension strength (above c while alpha_tn < 5.5e-5)
+    enp = data.draw(fl(-3e-4, 6e-4), label="eps_n_p")
+    a_tn = data.draw(fl(0.0, 4e-5), label="alpha_tn")
+    if normal == "tens_elastic":
+        sig = -(C + 2e4 + data.draw(fl(0.0, 1.0)) * (S_t(a_tn) - C - 3e4))
+    else:
+        sig = -(S_t(a_tn) + data.draw(fl(1e3, 1e5), label="overshoot"))
+    en, f = enp + sig / E, dict(eps_n_p=enp, alpha_tn=a_tn)
+    sn = sigma_after_normal(law, en, f, 1.0, None)
+    a_s = data.draw(fl(0.0, 1e-3), label="alpha_s")
+    assume(ETA * (C + sn) + Hs(a_s) < -1e4)  # past the apex, not at it
+    et_p = data.draw(fl(-2e-3, 2e-3), label="eps_t_p")
+    if stick:
+        et = et_p + data.draw(fl(-0.9, 0.9)) * RES_S / G0
+    else:
+        et = et_p + sign(data) * data.draw(fl(1.1, 50.0)) * max(law.shear_residual, 1e3) / G0
+    state = make_state(law, 1.0, eps_t_p=et_p, alpha_s=a_s, **f)
+    nb = NB.TENS_ELASTIC if normal == "tens_elastic" else NB.TENS_PLASTIC
+    tb = TB.STICK if stick else TB.SLIP_FLOOR
+    res, _ = check_case(Case(law, en, et, state, None, (nb,), (tb,)))
+    assert res.flags[0] & FLAG_BONDED and not res.flags[0] & FLAG_BROKEN
+    assert res.sigma_n[0] == pytest.approx(sn, rel=1e-12)
+    assert abs(res.tau[0]) <= law.shear_residual * (1 + 1e-12)
+    if not stick:
+        assert abs(res.tau[0]) == pytest.approx(law.shear_residual, abs=1e-9)
+        assert res.D[0, 1, 1] == 0.0 and res.D[0, 1, 0] == 0.0
+
+
+def test_apex_slip_pure_pull_reaches_the_tension_branch_and_breaks_there():
+    """A pull with a little slip: "break" breaks the bond at sigma_n = -c (the apex);
+    "slip" carries the tension on to sigma_t, softens on H(alpha_tn) and breaks where that is
+    exhausted, with |tau| at most the residual past the apex."""
+    eps = np.linspace(0.0, -1.2e-3, 241)
+    et = 1e-6 * np.linspace(0.0, 1.0, eps.size)
+    brk = drive_path(LAW, eps, et, bonded=True)
+    kb = int(np.argmax(brk.state["broken"] > 0))
+    assert kb > 0 and -brk.sigma_n[:kb].min() < C * (1 + 1e-12)  # broke at the apex
+    for law in (LAW_SLIP, LAW_SLIP0):
+        p = drive_path(law, eps, et, bonded=True)
+        ks = int(np.argmax(p.state["broken"] > 0))
+        assert ks > kb
+        assert -p.sigma_n[:ks].min() == pytest.approx(ST, rel=0.01)  # the tension peak
+        assert p.state["alpha_tn"][ks] == pytest.approx(alpha_star_t(), rel=1e-12)
+        past = p.sigma_n < -C  # past the apex (H_t <= 0 for these small slips)
+        assert past.sum() > 10
+        assert np.all(np.abs(p.tau[past]) <= law.shear_residual * (1 + 1e-12))
+        assert np.all(p.flags[:ks] & FLAG_BONDED)
+        assert np.all(p.sigma_n[ks:] == 0.0) and np.all(p.flags[ks:] & FLAG_BROKEN)
+
+
+def test_apex_slip_still_breaks_in_shear_under_compression():
+    sn = 0.5e6
+    et = np.linspace(0.0, 6e-3, 601)
+    a = drive_path(LAW, np.full(et.shape, sn / E), et, bonded=True)
+    b = drive_path(LAW_SLIP0, np.full(et.shape, sn / E), et, bonded=True)
+    assert np.any(b.state["broken"] > 0)
+    np.testing.assert_array_equal(a.tau, b.tau)
+    np.testing.assert_array_equal(a.state["broken"], b.state["broken"])
+
+
+def test_apex_reading_is_validated():
+    with pytest.raises(ValueError, match="apex"):
+        dataclasses.replace(LAW, apex="tension")

@@ -446,6 +446,7 @@ class ElastoplasticLaw(_Model):
     c: NonNegative
     eta: NonNegative
     mu_broken: NonNegative | None = None
+    apex: Literal["break", "slip"] = "break"
 
     @model_validator(mode="after")
     def _defaults(self) -> ElastoplasticLaw:

@@ -469,6 +469,9 @@ class LawInfo:
 # --------------------------------------------------------------------------------------------
 # the law
 # --------------------------------------------------------------------------------------------
+#: readings of the apex of the Coulomb envelope in tension (``ElastoPlastic.apex``)
+APEX_READINGS = ("break", "slip")
+
 #: The paper's parameter sets (2.1, 2.2) in SI, ``b`` and ``c`` read in MPa (DESIGN 1.6, 1.7)
 PAPER_SETS: dict[str, dict] = {
     "micro": dict(
@@ -509,7 +512,12 @@ class ElastoPlastic(ContactLaw):
     tangential :class:`Hardening` ``H_t(alpha_s)`` and ``shear_residual`` [Pa] >= 0 its floor;
     ``c`` [Pa] cohesion and ``eta`` [-] in ``r(sigma_n) = eta (c + sigma_n)``; ``G`` [Pa]
     constant, or a :class:`ShearModulusFN`; ``mu_broken`` [-] friction coefficient of broken
-    and unbonded contacts (default ``eta``).
+    and unbonded contacts (default ``eta``). ``apex``: what an intact bond in tension does
+    where its shear strength ``eta (c + sigma_n) + H_t`` is exhausted (``sigma_n <= -c`` for
+    ``H_t = 0``): ``"break"`` (default; docs/law.md 6) breaks and opens it, whatever its slip;
+    ``"slip"`` keeps it, its shear strength floored at ``shear_residual`` (a bond that slips
+    freely), until the tension branch's capacity is exhausted; a slipping bond in
+    compression still breaks when its shear capacity is exhausted.
 
     History (each (n,) float): ``eps_t``, ``eps_t_p``, ``eps_n_p``, ``alpha_c``, ``alpha_tn``,
     ``alpha_s`` (accumulated tangential plastic slip; ``H_t`` acts only while bonded),
@@ -533,6 +541,7 @@ class ElastoPlastic(ContactLaw):
     eta: float = 0.0
     G: float | ShearModulusFN
     mu_broken: float | None = None
+    apex: str = "break"
 
     state_fields = (
         "eps_t",
@@ -562,6 +571,9 @@ class ElastoPlastic(ContactLaw):
             pass
         elif not (np.isfinite(self.G) and self.G > 0):
             raise ValueError(f"ElastoPlastic.G must be > 0 or a ShearModulusFN, got {self.G!r}")
+        if self.apex not in APEX_READINGS:
+            raise ValueError(f"ElastoPlastic.apex must be one of {APEX_READINGS}, "
+                             f"got {self.apex!r}")
         if self.mu_broken is None:
             object.__setattr__(self, "mu_broken", float(self.eta))
         if not (np.isfinite(self.mu_broken) and self.mu_broken >= 0):
@@ -746,7 +758,10 @@ class ElastoPlastic(ContactLaw):
             # pull takes sigma_n below -c (eta (c + sigma_n) + H_t <= 0: the failure
             # criterion cuts off tension there) whatever the shear: otherwise a pure pull
             # breaks bonds on the round-off of tau (found by cases/hard/bond_break_many)
-            brk = exh & (r.plastic | (sn < 0))
+            if self.apex == "break":
+                brk = exh & (r.plastic | (sn < 0))
+            else:  # "slip": in tension the floored strength holds; the tension branch breaks
+                brk = exh & r.plastic & (sn > 0)
             dg = r.dgamma
             Sp = r.slope
             with np.errstate(divide="ignore", invalid="ignore"):
@@ -926,4 +941,5 @@ def law_from_config(spec) -> ElastoPlastic:
         eta=spec.eta,
         G=G,
         mu_broken=getattr(spec, "mu_broken", None),
+        apex=getattr(spec, "apex", "break"),
     )
