@@ -350,6 +350,36 @@ def test_macro_tension_peak(macro, macro_tension):
                f"tension peak {deficit:.3g} below the ideal (resolution {RESOLUTION:g})")
 
 
+TENSION = REPO / "cases" / "tuff_macro_tension.toml"
+
+
+def test_macro_tension_case_is_traced_past_the_peak_to_half_of_it(tmp_path):
+    """The shipped tension case (its law reads the apex as "slip", with its path following)
+    on 4 x 8 disks with its bond scatter: the bonds carry their tension past -c up to
+    sigma_t and yield on the tension branch, and the run is traced from the start to below
+    half of its peak. The peak is the tension branch's: the same, to 1e-9, as with c raised
+    above sigma_t (no apex on the way). (The apex read as "break": test_macro_tension_peak.)"""
+    sets = [x for x in _macro_sets() if "bond_scatter" not in x]
+    sets.append(f"platens.top.uy={1.6e-8 * NY / 50 * 1.5!r}")
+    runs = {}
+    for c in (1.0e6, 1.3e6):
+        case = load_case(TENSION, [*sets, f"laws.tuff.c={c!r}"])
+        law = case.laws["tuff"]
+        assert law.apex == "slip" and law.shear.residual > 0 and case.solver.path is not None
+        runs[c] = run_specimen(case, tmp_path / f"c{c:.1e}")
+    shipped = load_case(TENSION).laws["tuff"]
+    assert shipped.c == 1.0e6 < shipped.tension.sigma_y  # the paper's c is below sigma_t
+    r = runs[1.0e6]
+    s, h = r["summary"], r["history"]
+    stress = np.asarray(h["specimen.stress"])
+    assert s["path_following_from_step"] == 1
+    assert "fell below 0.5 of its peak" in s["message"]
+    assert stress[-1] < 0.5 * stress.max()
+    assert h["specimen.contacts.yield_n"].max() > 0  # the tension branch, not the apex
+    assert s["specimen"]["peak_stress"] == pytest.approx(
+        runs[1.3e6]["summary"]["specimen"]["peak_stress"], rel=1e-9)
+
+
 # ------------------------------------------------------------------ 4: contact groups
 def _rigid_motion(sc, group, q):
     """Unknowns U of a rigid motion q (N, 3) of every disk, for any body model."""
