@@ -8,6 +8,8 @@ files (the rename is atomic), which the resume tests check; test_output.py check
 run fsyncs by default.
 """
 
+from __future__ import annotations
+
 import contextlib
 import io
 import json
@@ -55,6 +57,45 @@ class ShippedRun:
     stderr: str
     wall: float
     error: str | None = None  # repr of an exception cli.main raised
+
+    @property
+    def name(self) -> str:
+        return self.path.stem
+
+    def require_ok(self) -> ShippedRun:
+        if self.error is not None:
+            raise AssertionError(f"{self.name}: cli.main raised {self.error}")
+        assert self.rc == 0, (
+            f"{self.name}: exit {self.rc}\nstdout: {self.stdout}\nstderr: {self.stderr}\n"
+            f"summary: {self.summary_text()}"
+        )
+        return self
+
+    def summary_text(self) -> str:
+        p = self.out / "summary.json"
+        return p.read_text() if p.exists() else "<no summary.json>"
+
+    @property
+    def summary(self) -> dict:
+        return json.loads((self.out / "summary.json").read_text())
+
+    @property
+    def history(self) -> dict:
+        from fem_contact.interfaces.output import read_history
+
+        return read_history(self.out / "history.csv")
+
+    @property
+    def newton(self) -> dict:
+        from fem_contact.interfaces.output import read_history
+
+        return read_history(self.out / "newton.csv")
+
+    @property
+    def case(self):
+        from fem_contact.interfaces.config import load_case
+
+        return load_case(self.path)
 
 
 def _run_shipped(path: Path, out: Path) -> ShippedRun:

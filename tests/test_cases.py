@@ -13,7 +13,6 @@ every test then checks that one output folder.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import re
@@ -22,9 +21,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from fem_contact.interfaces.config import load_case
-from fem_contact.interfaces.output import read_history
 
 REPO = Path(__file__).resolve().parents[1]
 CASES = REPO / "cases"
@@ -61,61 +57,12 @@ def test_shipped_cases_are_discovered():
 # --------------------------------------------------------------------------- one run per case
 
 
-@dataclass
-class CaseRun:
-    path: Path
-    out: Path
-    rc: int | None
-    stdout: str
-    stderr: str
-    wall: float
-    error: str | None = None  # repr of an exception cli.main raised
-
-    @property
-    def name(self) -> str:
-        return self.path.stem
-
-    def require_ok(self) -> CaseRun:
-        if self.error is not None:
-            raise AssertionError(f"{self.name}: cli.main raised {self.error}")
-        assert self.rc == 0, (
-            f"{self.name}: exit {self.rc}\nstdout: {self.stdout}\nstderr: {self.stderr}\n"
-            f"summary: {self.summary_text()}"
-        )
-        return self
-
-    def summary_text(self) -> str:
-        p = self.out / "summary.json"
-        return p.read_text() if p.exists() else "<no summary.json>"
-
-    @property
-    def summary(self) -> dict:
-        return json.loads((self.out / "summary.json").read_text())
-
-    @property
-    def history(self) -> dict[str, np.ndarray]:
-        return read_history(self.out / "history.csv")
-
-    @property
-    def newton(self) -> dict[str, np.ndarray]:
-        return read_history(self.out / "newton.csv")
-
-    @property
-    def case(self):
-        return load_case(self.path)
-
-
 @pytest.fixture(scope="module")
 def case_runs(shipped_run):
-    """``get(path) -> CaseRun``: the case run from the CLI the first time any test of the
+    """``get(path) -> ShippedRun``: the case run from the CLI the first time any test of the
     session asks for it (conftest.py ``shipped_run``), then the same run; a failed run is
     kept too, not run again."""
-
-    def get(path) -> CaseRun:
-        r = shipped_run(path)
-        return CaseRun(Path(path), r.out, r.rc, r.stdout, r.stderr, r.wall, r.error)
-
-    return get
+    return shipped_run
 
 
 def _named(name: str) -> Path:

@@ -154,9 +154,7 @@ def _resume(case, out, sets, cwd) -> subprocess.CompletedProcess:
 def tuff_ref(shipped_run):
     """tuff_micro_compression run once, uninterrupted, from the CLI in this process (the
     run test_cases.py checks; conftest.py)."""
-    r = shipped_run(TUFF)
-    assert r.error is None and r.rc == 0, (r.error, r.stderr)
-    return r.out
+    return shipped_run(TUFF).require_ok().out
 
 
 # --------------------------------------------------------------------------- real kills

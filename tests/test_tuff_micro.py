@@ -9,7 +9,6 @@ tensile yield: the bond breaks (brittle) below sigma_t, all of it, and carries n
 Shear under a constant normal force (mixed control): slope G, brittle peak, then Coulomb.
 """
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -36,10 +35,8 @@ def _run(tmp_path_factory, name, sets=()):
 
 def _shipped(shipped_run, name):
     """The shipped case's own run (the same run test_cases.py checks; conftest.py)."""
-    r = shipped_run(CASES / f"{name}.toml")
-    assert r.error is None and r.rc == 0, (r.error, r.stderr)
-    summary = json.loads((r.out / "summary.json").read_text())
-    return summary, read_history(r.out / "history.csv"), read_history(r.out / "newton.csv")
+    r = shipped_run(CASES / f"{name}.toml").require_ok()
+    return r.summary, r.history, r.newton
 
 
 @pytest.fixture(scope="module")
