@@ -246,31 +246,33 @@ class ContactInterface:
         if bonded.any():
             self.bond_s0[ib] = np.einsum("ij,ij->i", rel, self.bond_t[ib])
         self.g0 = np.where(bonded, g, 0.0)
+        # the bond frames' gradients d g / d [x_s, x_1, x_2] and d s / d [...], constant
+        # (linear frames): per slave node, gathered at each evaluation (zero where unbonded)
+        coef = np.stack([np.ones_like(self.bond_xi0), -(1 - self.bond_xi0), -self.bond_xi0],
+                        axis=1)
+        self._bond_dg = (coef[:, :, None] * self.bond_n[:, None, :]).reshape(-1, 6)
+        self._bond_ds = (coef[:, :, None] * self.bond_t[:, None, :]).reshape(-1, 6)
         self.state = self.law.initial_state(len(self.slaves), bonded)
         log.info("contact %s: %d of %d slave nodes bonded", self.name, int(bonded.sum()),
                  len(bonded))
         return bonded
 
-    def _bond_kinematics(self, m, p_sl, r, d):
-        """The linear bond-frame kinematics of the pairs ``m`` (bonds, intact or broken),
-        for those pairs only: ``g = (x_s - x_m(xi_0)) . n_b`` and
-        ``s = (x_s - x_m(xi_0)) . t_b - s_0``, with ``x_m(xi_0) = x_1 + xi_0 d``: linear in
-        the pair's DOFs (Hessians zero; no projection needed)."""
-        sl = p_sl[m]
-        xi0 = self.bond_xi0[sl]
-        nb, tb = self.bond_n[sl], self.bond_t[sl]
-        rm, dm = r[m], d[m]
-        rel = rm - xi0[:, None] * dm
-        coef = np.stack([np.ones_like(xi0), -(1 - xi0), -xi0], axis=1)  # (k, 3)
-        n = len(sl)
-        qq = np.einsum("ij,ij->i", dm, dm)
+    def _bond_kinematics(self, p_sl, r, d):
+        """The linear bond-frame kinematics of the pairs of slaves ``p_sl`` (bonds, intact
+        or broken): ``g = (x_s - x_m(xi_0)) . n_b`` and ``s = (x_s - x_m(xi_0)) . t_b - s_0``,
+        with ``x_m(xi_0) = x_1 + xi_0 d``: linear in the pair's DOFs (gradients constant,
+        Hessians zero; no projection needed). Every array is new (the caller may write
+        the rows of other pairs into them)."""
+        xi0 = self.bond_xi0[p_sl]
+        nb, tb = self.bond_n[p_sl], self.bond_t[p_sl]
+        rel = r - xi0[:, None] * d
+        qq = np.einsum("ij,ij->i", d, d)
         z = np.zeros((0, 6, 6))  # Hessians: none (linear frames; Kinematics.fixed)
         return nts.Kinematics(
-            np.einsum("ij,ij->i", rel, nb), np.einsum("ij,ij->i", rm, dm) / qq,
-            np.einsum("ij,ij->i", rel, tb) - self.bond_s0[sl], nb, tb, np.sqrt(qq),
-            (coef[:, :, None] * nb[:, None, :]).reshape(-1, 6),
-            (coef[:, :, None] * tb[:, None, :]).reshape(-1, 6), z, z,
-            fixed=np.ones(n, dtype=bool))
+            np.einsum("ij,ij->i", rel, nb), np.einsum("ij,ij->i", r, d) / qq,
+            np.einsum("ij,ij->i", rel, tb) - self.bond_s0[p_sl], nb, tb, np.sqrt(qq),
+            self._bond_dg[p_sl], self._bond_ds[p_sl], z, z,
+            fixed=np.ones(len(p_sl), dtype=bool))
 
     # ------------------------------------------------------------------ geometry
     def _current(self, U, idx):
@@ -553,15 +555,16 @@ class ContactInterface:
         d = (self.X[n2] - self.X[n1]) + (U[self.dofs[n2]] - U[self.dofs[n1]])
         fixed_frame = tied[p_sl]
         if fixed_frame.all():  # only intact or broken bonds: no projection kinematics
-            kin = self._bond_kinematics(fixed_frame, p_sl, r, d)
+            kin = self._bond_kinematics(p_sl, r, d)
         elif not fixed_frame.any():
             kin = nts.kinematics(r, np.zeros_like(r), d, xi_ref, second=tangent)
         else:  # projection kinematics for the free pairs only, bond frames for the others
-            nf = ~fixed_frame
+            nf = np.flatnonzero(~fixed_frame)
             kf = nts.kinematics(r[nf], np.zeros_like(r[nf]), d[nf], xi_ref[nf],
                                 second=tangent)
-            kb = self._bond_kinematics(fixed_frame, p_sl, r, d)
-            kin = _merge_kinematics(kf, kb, fixed_frame)
+            # every pair in bond form (the free pairs' rows are overwritten: the free pairs
+            # are the few, the bonds the many)
+            kin = _with_free_rows(self._bond_kinematics(p_sl, r, d), kf, nf, fixed_frame)
         law = self.law
         old = {k: v[p_sl] for k, v in self.state.items()}
         if self.freeze_breakage and "broken" in old and self.broke_in_step[p_sl].any():
@@ -679,22 +682,14 @@ class ContactInterface:
         }
 
 
-def _merge_kinematics(kf, kb, fixed):
-    """One Kinematics of all pairs from that of the free pairs (kf) and of the bonds (kb),
-    in the pairs' order (``fixed``: which pairs are bonds)."""
-    n = len(fixed)
-    nf = ~fixed
-
-    def put(a, b):
-        out = np.empty((n,) + a.shape[1:], dtype=a.dtype)
-        out[nf] = a
-        out[fixed] = b
-        return out
-
+def _with_free_rows(kb, kf, free, fixed):
+    """The Kinematics ``kb`` of all pairs in bond form with the rows ``free`` (indices)
+    replaced by the projection kinematics ``kf`` of those pairs (``fixed``: which pairs
+    are bonds). ``kb``'s arrays are written to."""
+    for name in ("g", "xi", "s", "normal", "tangent", "length", "dg", "ds"):
+        getattr(kb, name)[free] = getattr(kf, name)
     # the Hessians are the free pairs' only, in their order (Kinematics.fixed)
-    return nts.Kinematics(put(kf.g, kb.g), put(kf.xi, kb.xi), put(kf.s, kb.s),
-                          put(kf.normal, kb.normal), put(kf.tangent, kb.tangent),
-                          put(kf.length, kb.length), put(kf.dg, kb.dg), put(kf.ds, kb.ds),
+    return nts.Kinematics(kb.g, kb.xi, kb.s, kb.normal, kb.tangent, kb.length, kb.dg, kb.ds,
                           kf.d2g, kf.d2s, fixed=fixed.copy())
 
 
