@@ -1097,8 +1097,8 @@ def test_parameter_validation():
 # ---------------------------------------------------------------------------------------------
 # apex = "slip": past the apex of the Coulomb envelope a bond in tension slips, it does not break
 # ---------------------------------------------------------------------------------------------
-RES_S = 5.0e4
-LAW_SLIP = dataclasses.replace(LAW, apex="slip", shear_residual=RES_S)
+RES_APEX = 5.0e4  # (not RES_S: that is LAW_RES's shear residual)
+LAW_SLIP = dataclasses.replace(LAW, apex="slip", shear_residual=RES_APEX)
 LAW_SLIP0 = dataclasses.replace(LAW, apex="slip")  # no residual: slips at tau = 0
 
 
@@ -1124,7 +1124,7 @@ def test_apex_slip_tangent_matches_finite_differences(normal, law, stick, data):
     assume(ETA * (C + sn) + Hs(a_s) < -1e4)  # past the apex, not at it
     et_p = data.draw(fl(-2e-3, 2e-3), label="eps_t_p")
     if stick:
-        et = et_p + data.draw(fl(-0.9, 0.9)) * RES_S / G0
+        et = et_p + data.draw(fl(-0.9, 0.9)) * RES_APEX / G0
     else:
         et = et_p + sign(data) * data.draw(fl(1.1, 50.0)) * max(law.shear_residual, 1e3) / G0
     state = make_state(law, 1.0, eps_t_p=et_p, alpha_s=a_s, **f)
