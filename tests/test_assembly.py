@@ -119,11 +119,11 @@ def assert_same_platen_forces(full: dict, cond: dict, dof_ratio: float) -> None:
     np.testing.assert_allclose(f_cond, f_full, rtol=0, atol=1e-9 * scale)
 
 
-def test_condensed_equals_full_for_linear_bodies(lattice):
-    full, cond = lattice("full", E_GRAIN[0]), lattice("condensed", E_GRAIN[0])
-    assert_same_platen_forces(full, cond, 0.5)
-
-    # every contact point: same points (current positions) and the same force on each
+def assert_same_fields(full: dict, cond: dict) -> np.ndarray:
+    """Two runs of run_specimen (full, condensed), their last VTK files: every contact
+    point at the same place with the same force (to 1e-9 of the largest), and the whole
+    displacement field the same, the condensed model's interior recovered (to 1e-9).
+    Returns the full model's displacements (n_nodes, 2)."""
     ca, cb = _vtu(full["out"], "contacts"), _vtu(cond["out"], "contacts")
     assert len(ca.points) == len(cb.points) > 0
     np.testing.assert_allclose(cb.points, ca.points, rtol=0, atol=1e-12 * 5e-4)
@@ -131,8 +131,6 @@ def test_condensed_equals_full_for_linear_bodies(lattice):
     fmax = np.abs(fa).max()
     assert fmax > 0
     np.testing.assert_allclose(fb, fa, rtol=0, atol=1e-9 * fmax)
-
-    # the whole displacement field, the condensed model's interior recovered
     ba, bb = _vtu(full["out"], "bodies"), _vtu(cond["out"], "bodies")
     assert ba.points.shape == bb.points.shape
     np.testing.assert_array_equal(bb.points, ba.points)
@@ -140,12 +138,20 @@ def test_condensed_equals_full_for_linear_bodies(lattice):
     ub = bb.point_data["displacement"][:, :2]
     umax = np.abs(ua).max()
     assert umax > 0
+    assert np.abs(ua - ub).max() <= 1e-9 * umax, np.abs(ua - ub).max() / umax
+    return ua
+
+
+def test_condensed_equals_full_for_linear_bodies(lattice):
+    full, cond = lattice("full", E_GRAIN[0]), lattice("condensed", E_GRAIN[0])
+    assert_same_platen_forces(full, cond, 0.5)
     # not a rigid motion of each disk: the grains deform (E = 3.6e11 Pa grains are
     # about as compliant as the glued bonds), so the interior recovery is exercised
-    assert np.abs(ua - ub).max() <= 1e-9 * umax, np.abs(ua - ub).max() / umax
+    ua = assert_same_fields(full, cond)
+    umax = np.abs(ua).max()
     n_disks = 6
     u3 = ua.reshape(n_disks, -1, 2)
-    x3 = ba.points.reshape(n_disks, -1, 3)[:, :, :2]
+    x3 = _vtu(full["out"], "bodies").points.reshape(n_disks, -1, 3)[:, :, :2]
     for k in range(n_disks):  # least-squares rigid fit leaves a clear residual
         X = x3[k] - x3[k].mean(axis=0)
         A = np.zeros((2 * len(X), 3))

@@ -22,7 +22,7 @@ import pytest
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from test_assembly import (  # the tied lattice's run, VTK reader and mesh cache (autouse)
-    _vtu,
+    assert_same_fields,
     assert_same_platen_forces,
     mesh_cache,  # noqa: F401
     run_specimen,
@@ -171,24 +171,13 @@ def random_runs(tmp_path_factory):
 def test_condensed_equals_full_for_several_classes(random_runs):
     full, cond = random_runs("full"), random_runs("condensed")
     assert_same_platen_forces(full, cond, 0.6)
-    ca, cb = _vtu(full["out"], "contacts"), _vtu(cond["out"], "contacts")
-    assert len(ca.points) == len(cb.points) > 0
-    np.testing.assert_allclose(cb.points, ca.points, rtol=0, atol=1e-12 * 5e-4)
-    fa, fb = ca.point_data["force"], cb.point_data["force"]
-    np.testing.assert_allclose(fb, fa, rtol=0, atol=1e-9 * np.abs(fa).max())
-    ba, bb = _vtu(full["out"], "bodies"), _vtu(cond["out"], "bodies")
-    np.testing.assert_array_equal(bb.points, ba.points)
-    ua = ba.point_data["displacement"][:, :2]
-    ub = bb.point_data["displacement"][:, :2]
-    umax = np.abs(ua).max()
-    assert umax > 0
-    assert np.abs(ua - ub).max() <= 1e-9 * umax, np.abs(ua - ub).max() / umax
+    ua = assert_same_fields(full, cond)
     # the output has every FE node of every copy, each with its class's mesh
     built = build(load_case(LATTICE, *_random_sets("full")[:2]))
     g = built.scene.bodies[0]
     assert g.n_classes == 2 and set(g.classes) == {0, 1}
     n_out = sum(g.templates[k].body.n_nodes for k in g.classes)
-    assert len(ba.points) == n_out == g.n_output_nodes
+    assert len(ua) == n_out == g.n_output_nodes
 
 
 def test_resolved_case_file_loads_again(random_runs):
