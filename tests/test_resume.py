@@ -7,8 +7,8 @@ uninterrupted run, byte for byte (``history.csv``, ``newton.csv``, every ``.vtu`
 ``.pvd`` files, the plots, the final ``checkpoint.npz``), ``summary.json`` equal apart from
 its timing keys and ``resumed_from_step``; only ``run.log`` (timestamps) differs.
 
-* real processes killed by real signals (SIGKILL, then SIGINT while resuming) mid-way through
-  ``tuff_micro_compression`` (VTK on), and SIGKILL in the snap-back of
+* real processes killed by real signals (SIGKILL twice in a row, then SIGINT while
+  resuming) mid-way through ``tuff_micro_compression`` (VTK on), and SIGKILL in the snap-back of
   ``hard/snapback_tension`` (indirect path following); after each kill every file left
   is readable;
 * in-process interruptions (Ctrl-C raised from the progress callback) at chosen steps of
@@ -159,11 +159,12 @@ def tuff_ref(shipped_run):
 
 # --------------------------------------------------------------------------- real kills
 
-def test_sigkill_then_sigint_while_resuming_then_resume_gives_the_uninterrupted_results(
+def test_sigkill_twice_then_sigint_while_resuming_then_resume_gives_the_uninterrupted_results(
         tuff_ref, tmp_path):
-    """SIGKILL mid-way, then Ctrl-C (SIGINT) while resuming, then resumed to the end: the
-    same files as the uninterrupted run. (One test for both signals: each kill needs its own
-    real process, and each run of this case costs ~20 s.)"""
+    """SIGKILL mid-way, SIGKILL again while resuming, then Ctrl-C (SIGINT) while resuming,
+    then resumed to the end: the same files as the uninterrupted run. (One run through all
+    three interruptions: each needs its own real process, and each uninterrupted run of
+    this case costs ~20 s.)"""
     out = tmp_path / "out"
     cmd = _cli_cmd(TUFF, out, [])
     p = _interrupt(cmd, tmp_path, out, lambda h: len(h["step"]) >= 5, signal.SIGKILL)
@@ -172,23 +173,30 @@ def test_sigkill_then_sigint_while_resuming_then_resume_gives_the_uninterrupted_
     assert _summary(out)["status"] == "running"
     first = resume_point(load_case(TUFF), out)
     assert not first.ended and 4 <= first.step < 40
-    # interrupted again while resuming, by Ctrl-C this time
+    # killed again while resuming
     p = _interrupt(_cli_cmd(TUFF, out, [], "--resume"), tmp_path, out,
-                   lambda h: len(h["step"]) >= first.step + 6, signal.SIGINT)
+                   lambda h: len(h["step"]) >= first.step + 6, signal.SIGKILL)
+    assert p.returncode == -signal.SIGKILL
+    assert_readable(out)
+    second = resume_point(load_case(TUFF), out)
+    assert first.step < second.step < 40
+    # interrupted a third time while resuming, by Ctrl-C
+    p = _interrupt(_cli_cmd(TUFF, out, [], "--resume"), tmp_path, out,
+                   lambda h: len(h["step"]) >= second.step + 6, signal.SIGINT)
     assert p.returncode == 130, p.stderr
     assert "Traceback" not in p.stderr
     assert "--resume" in p.stderr  # says how to continue
     assert_readable(out)
     s = _summary(out)
     assert s["status"] == "interrupted" and "--resume" in s["message"]
-    second = resume_point(load_case(TUFF), out)
-    assert first.step + 5 <= second.step < 40 and s["steps"] >= second.step
+    third = resume_point(load_case(TUFF), out)
+    assert second.step + 5 <= third.step < 40 and s["steps"] >= third.step
     p = _resume(TUFF, out, [], tmp_path)
-    assert f"resumed from step {second.step}" in p.stdout
+    assert f"resumed from step {third.step}" in p.stdout
     assert_same_results(tuff_ref, out)
-    assert _summary(out)["resumed_from_step"] == second.step
+    assert _summary(out)["resumed_from_step"] == third.step
     log = (out / "run.log").read_text()
-    assert log.count("resuming from the checkpoint") == 2
+    assert log.count("resuming from the checkpoint") == 3
 
 
 def test_sigkill_in_the_snap_back_then_resume(tmp_path):
