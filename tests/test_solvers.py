@@ -59,6 +59,38 @@ def test_solves_to_round_off(method, make):
     assert np.allclose(x, np.linalg.solve(K.toarray(), b), rtol=1e-10, atol=1e-12)
 
 
+def _rigid_lattice_tangent(nx=4, ny=8):
+    """The free-DOF tangent of the macro specimen on nx x ny rigid disks (u_x, u_y, theta
+    per disk: rotation diagonals ~k R^2 against ~k for the translations)."""
+    from fem_contact.interfaces.bench_specimen import specimen_system
+
+    return specimen_system(nx, ny, "rigid")[0]
+
+
+@pytest.mark.parametrize("method", ["auto", "superlu"])
+def test_mixed_units_factorise_on_the_diagonal(method):
+    """Rotations and translations in one tangent: the equilibrated factorisation keeps
+    every pivot on the diagonal, so its fill is that of the ordering alone (unscaled,
+    threshold pivoting leaves the diagonal: 3194 against 2316 entries on 4 x 8 disks, 4x
+    the fill and 6x the time on the 1250-disk specimen)."""
+    import scipy.sparse.linalg as spla
+
+    K = _rigid_lattice_tangent()
+    d = np.abs(K.diagonal())
+    assert d.max() / d.min() > 1e6  # the premise: unknowns on different scales
+    b = np.random.default_rng(3).normal(size=K.shape[0])
+    s = DirectSolver(method)
+    x = s.solve(K, b)
+    assert _rel_residual(K, x, b) < 1e-9
+    if method == "auto":
+        p = s.ordering
+        Kp = K[p][:, p].tocsc()
+        unpivoted = spla.splu(Kp, permc_spec="NATURAL", diag_pivot_thresh=0.0)
+        unscaled = spla.splu(Kp, permc_spec="NATURAL", diag_pivot_thresh=0.01)
+        assert s.fill == unpivoted.L.nnz + unpivoted.U.nnz
+        assert unscaled.L.nnz + unscaled.U.nnz > 1.2 * s.fill
+
+
 def test_free_rigid_mode_is_singular(method):
     K = _free_bar()
     b = np.random.default_rng(3).normal(size=K.shape[0])

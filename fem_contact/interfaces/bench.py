@@ -270,6 +270,13 @@ def solver_systems(quick=False):
         for nd in sizes:
             out.append((f"{nd} {what} disks ({block}x{block} blocks)",
                         *disk_assembly_system(nd, block=block)))
+    # the real tangent of the macro specimen (rigid disks: rotations and translations in
+    # one matrix, the case the equilibration of "auto" is for)
+    from fem_contact.interfaces.bench_specimen import specimen_system
+
+    nx, ny = (10, 20) if quick else (25, 50)
+    out.append((f"macro specimen, {nx * ny} rigid disks (tangent)",
+                *specimen_system(nx, ny, "rigid")))
     return out
 
 

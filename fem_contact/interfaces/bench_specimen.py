@@ -52,10 +52,10 @@ def _fixed_dofs(built):
     return np.unique(np.concatenate([p.dofs for p in built.prescribed]))
 
 
-def iteration_time(case, repeat=3):
-    """(n_dofs, nnz, t_tangent, t_solve) medians [s] of one Newton iteration at an elastic
-    state of a specimen case: the tangent and residual, then factorisation and solve (the
-    ordering is computed before timing, as a run reuses it)."""
+def elastic_state(case):
+    """The scene of a specimen case at an elastic state (one linear step of 5 % of its
+    prescribed motion from rest): ``(scene, free, U, solver)``, the solver holding the
+    ordering it computed."""
     from fem_contact.kernels.newton import DirectSolver
     from fem_contact.orchestration.build import build
 
@@ -70,8 +70,27 @@ def iteration_time(case, repeat=3):
     sc.begin_step(np.zeros(sc.n_dofs))
     R, K, _ = sc.residual(U)
     solver = DirectSolver(case.solver.linear_solver)
-    Kff = K[free][:, free]
-    U[free] += solver.solve(Kff, -R[free])  # a linear step: an elastic state
+    U[free] += solver.solve(K[free][:, free], -R[free])  # a linear step: an elastic state
+    return sc, free, U, solver
+
+
+def specimen_system(nx=25, ny=50, model="rigid"):
+    """The Newton system of the macro specimen (nx x ny disks, compression) at an elastic
+    state: ``(K, b)``, the free-DOF tangent (CSC) and the residual after a 1 % change of
+    the state (a right-hand side of the size Newton sees)."""
+    from fem_contact.interfaces.config import load_case
+
+    case = load_case(MACRO, specimen_overrides(nx, ny) + [f'bodies.specimen.model="{model}"'])
+    sc, free, U, _ = elastic_state(case)
+    R, K, _ = sc.residual(1.01 * U)
+    return K[free][:, free].tocsc(), R[free]
+
+
+def iteration_time(case, repeat=3):
+    """(n_dofs, nnz, t_tangent, t_solve) medians [s] of one Newton iteration at an elastic
+    state of a specimen case: the tangent and residual, then factorisation and solve (the
+    ordering is computed before timing, as a run reuses it)."""
+    sc, free, U, solver = elastic_state(case)
     t_tan, t_sol = [], []
     for i in range(repeat):
         t0 = time.perf_counter()

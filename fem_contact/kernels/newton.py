@@ -79,7 +79,31 @@ def _nested_dissection(K):
     return np.asarray(perm, dtype=np.int64)
 
 
-PIVOT_RATIO_MIN = 1e-12
+# SuperLU's threshold for keeping a diagonal pivot ("auto"): an off-diagonal pivot is
+# taken only where the diagonal is below this fraction of its column's largest entry
+DIAG_PIVOT_THRESH = 0.01
+
+
+def _equilibrated(A):
+    """``(D A D, s)`` with ``D = diag(s)``, ``s = 1 / sqrt(|diag A|)`` (1 where the diagonal
+    is 0): the symmetric diagonal scaling that puts every unknown on one scale before the
+    factorisation (CSC in, CSC out). Unknowns of different units are the reason: a rigid
+    disk's rotation has a diagonal ~k R^2 against ~k for its translations (1e-7 apart for
+    R = 0.5 mm), and its coupling entries ~k R are larger than its own diagonal, so that
+    threshold pivoting leaves the diagonal and the fill grows (measured on the 1250-disk
+    rigid specimen: 988,639 entries in L + U and 140 ms per factorisation unscaled, 266,998
+    and 23 ms scaled, no off-diagonal pivot). Solve ``A x = b`` as
+    ``x = s * solve(D A D, s * b)``."""
+    d = np.abs(A.diagonal())
+    s = np.ones_like(d)
+    pos = d > 0
+    s[pos] = 1.0 / np.sqrt(d[pos])
+    A = A.copy()
+    A.data *= s[A.indices] * np.repeat(s, np.diff(A.indptr))
+    return A, s
+
+
+PIVOT_RATIO_MIN = 1e-10
 # the methods without SuperLU's pivot check: a solution whose relative residual
 # |K x - b| / |b| exceeds this is taken as the solve of a singular tangent
 RESIDUAL_MAX = 1e-8
@@ -96,8 +120,11 @@ def _check_pivots(lu):
     """SuperLU factorises an exactly singular matrix without complaint once round-off has
     touched it (a free rigid-body mode gives a pivot of eps |K|), and the solve returns a
     huge, meaningless correction. A pivot below PIVOT_RATIO_MIN of the largest is taken as
-    singular: measured, a floating disk gives 1e-20, the stiffest legitimate contrast in
-    the hard cases (1e-8 stabilising springs against a 1e13 Pa/m penalty) 1e-12."""
+    singular. Measured on the equilibrated matrices of "auto" (every hard case and variant,
+    `fem-contact bench hard`): the floating disk without stabilisation gives 7e-14, the
+    smallest legitimate ratio is 9e-7 (the same disk with 1e-8 stabilising springs against
+    a 1e13 Pa/m penalty), the 1e21 Pa/m penalty 5e-6. (Unscaled, as "superlu" factorises,
+    they were 1e-20 and 1e-12.)"""
     d = np.abs(lu.U.diagonal())
     if d.size and d.min() < PIVOT_RATIO_MIN * d.max():
         raise SingularTangentError(
@@ -248,6 +275,7 @@ class DirectSolver:
         self._factor = None  # b -> x with its factors
         self.n_factorisations = 0
         self.n_reuses = 0
+        self.fill = 0  # entries of L + U of the last SuperLU factorisation
 
     @property
     def ordering(self) -> np.ndarray | None:
@@ -280,6 +308,20 @@ class DirectSolver:
         if getattr(self, "_pardiso", None) is not None:
             self.release()
 
+    def _superlu(self, A, **options):
+        """SuperLU on the equilibrated ``A`` (:func:`_equilibrated`), its pivots checked: a
+        function b -> x. Records the factors' size in ``self.fill`` (entries of L + U)."""
+        As, s = _equilibrated(A)
+        lu = spla.splu(As, **options)
+        _check_pivots(lu)
+        self.fill = int(lu.L.nnz + lu.U.nnz)
+
+        def solve(b):
+            w = s if b.ndim == 1 else s[:, None]
+            return w * lu.solve(w * b)
+
+        return solve
+
     def _factorise(self, K):
         """A function b -> x with the factors of K (CSC, not changed afterwards), after the
         method's singularity check of the factorisation."""
@@ -288,22 +330,18 @@ class DirectSolver:
                 self._perm = _nested_dissection(K)
             p = self._perm
             if p is None:
-                lu = spla.splu(K)
-                _check_pivots(lu)
-                return lu.solve
-            lu = spla.splu(K[p][:, p].tocsc(), permc_spec="NATURAL", diag_pivot_thresh=0.01)
-            _check_pivots(lu)
+                return self._superlu(K)
+            solve = self._superlu(K[p][:, p].tocsc(), permc_spec="NATURAL",
+                                  diag_pivot_thresh=DIAG_PIVOT_THRESH)
 
             def solve_permuted(b):
                 x = np.empty_like(b)
-                x[p] = lu.solve(b[p])
+                x[p] = solve(b[p])
                 return x
 
             return solve_permuted
         if self.method == "superlu":
-            lu = spla.splu(K)
-            _check_pivots(lu)
-            return lu.solve
+            return self._superlu(K)
         if self.method == "umfpack":
             lu = self._umfpack.splu(K)
 
