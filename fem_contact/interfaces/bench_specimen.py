@@ -54,10 +54,10 @@ def _fixed_dofs(built):
 
 def elastic_state(case):
     """The scene of a specimen case at an elastic state (one linear step of 5 % of its
-    prescribed motion from rest): ``(scene, free, U, solver)``, the solver holding the
-    ordering it computed."""
-    from fem_contact.kernels.newton import DirectSolver
+    prescribed motion from rest): ``(scene, free, U, solver)``, the run's linear solver
+    (``solver.linear_solver``) holding the ordering it computed."""
     from fem_contact.orchestration.build import build
+    from fem_contact.orchestration.stepping import make_solver
 
     built = build(case)
     sc = built.scene
@@ -69,20 +69,22 @@ def elastic_state(case):
         U[p.dofs] = p.ref * amp
     sc.begin_step(np.zeros(sc.n_dofs))
     R, K, _ = sc.residual(U)
-    solver = DirectSolver(case.solver.linear_solver)
+    solver = make_solver(case.solver.linear_solver, sc, free)
     U[free] += solver.solve(K[free][:, free], -R[free])  # a linear step: an elastic state
     return sc, free, U, solver
 
 
 def specimen_system(nx=25, ny=50, model="rigid"):
     """The Newton system of the macro specimen (nx x ny disks, compression) at an elastic
-    state: ``(K, b)``, the free-DOF tangent (CSC) and the residual after a 1 % change of
-    the state (a right-hand side of the size Newton sees)."""
+    state: ``(K, b)``, the free-DOF tangent (CSC) and the out-of-balance force of a 1 %
+    further increment of the prescribed motion (the right-hand side of a load step)."""
     from fem_contact.interfaces.config import load_case
 
     case = load_case(MACRO, specimen_overrides(nx, ny) + [f'bodies.specimen.model="{model}"'])
     sc, free, U, _ = elastic_state(case)
-    R, K, _ = sc.residual(1.01 * U)
+    U1 = 1.01 * U
+    U1[free] = U[free]
+    R, K, _ = sc.residual(U1)
     return K[free][:, free].tocsc(), R[free]
 
 

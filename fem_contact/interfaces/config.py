@@ -602,7 +602,10 @@ class Solver(_Model):
     max_cutbacks: _I(ge=0) = 10
     growth: _F(gt=1) = 1.5
     easy_iterations: _I(ge=1) = 4
-    linear_solver: Literal["auto", "superlu", "umfpack", "pardiso"] = "auto"
+    # "auto": the two-level solver where condensed disks make most of the unknowns, else
+    # "direct" (SuperLU on a nested-dissection ordering); docs/linear_solvers.md
+    linear_solver: Literal["auto", "direct", "superlu", "umfpack", "pardiso",
+                           "two_level"] = "auto"
     path: PathControl | None = None
     # the first iterate of a load-controlled step (see docs/solver.md)
     predictor: Literal["auto", "tangent", "secant", "none"] = "auto"

@@ -633,6 +633,18 @@ def _time_solves(solver, acc):
     solver.solve = solve
 
 
+def _log_solver(solver) -> None:
+    """run.log: what the linear solver did (counters of this process' part of the run)."""
+    extra = ""
+    if getattr(solver, "method", "") == "two_level":
+        its = solver.iterations
+        extra = (f", two-level iterations per solve (last {len(its)}): median "
+                 f"{np.median(its) if its else 0:g}, max {max(its, default=0)}; "
+                 f"{solver.n_fallbacks} direct fallback(s)")
+    log.info("linear solver %s: %d factorisations, %d reuses%s", solver.method,
+             solver.n_factorisations, solver.n_reuses, extra, extra={FILE_ONLY: True})
+
+
 def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, checkpoint=True):
     built = build(case)  # CaseError (exit 2) before any output is made
     t_build = time.perf_counter() - t_start
@@ -675,7 +687,11 @@ def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, check
         _time_solves(stepper.solver, solve_time)
         res = stepper.run(resume=ck["stepper"] if ck is not None else None)
         obs.flush_newton()  # the last attempt's rows (a run that failed)
-        summary.update(status=res.status, message=res.message, steps=res.steps,
+        _log_solver(stepper.solver)
+        # the linear solver used (what "auto" chose): "direct", "two_level", ...
+        summary.update(linear_solver={"auto": "direct"}.get(stepper.solver.method,
+                                                           stepper.solver.method),
+                       status=res.status, message=res.message, steps=res.steps,
                        newton_iterations=res.iterations, cutbacks=res.cutbacks,
                        end_time=res.time, jump_refinements=res.refinements,
                        freeze_retries=res.freeze_retries,

@@ -112,6 +112,29 @@ class DiskTemplate:
                      time.perf_counter() - t0)
         return self._condensed
 
+    def rigid_modes(self) -> np.ndarray:
+        """(2 n_b, 3): the rigid motions (u_x, u_y, theta about the centre, small rotation)
+        of the retained boundary nodes, in the condensed stiffness' DOF order."""
+        X = self.body.X[self.ring[self.retained_ring]]
+        Rm = np.zeros((2 * len(X), 3))
+        Rm[0::2, 0] = 1.0
+        Rm[1::2, 1] = 1.0
+        Rm[0::2, 2], Rm[1::2, 2] = -X[:, 1], X[:, 0]
+        return Rm
+
+    def smoother_inverse(self) -> np.ndarray:
+        """The inverse of ``S + beta Q Q^T`` (dense, once per template): the condensed
+        stiffness with its rigid modes (``Q``: their orthonormal basis) pinned by a
+        stiffness ``beta`` = the mean diagonal of ``S``. The two-level solver's smoother
+        (kernels/two_level.py): the coarse level takes the rigid modes, so any beta > 0
+        does (measured: beta / mean diag = 1 and 0.1 converge alike)."""
+        if getattr(self, "_smoother", None) is None:
+            S = np.asarray(self.condensation()[0])
+            Q, _ = np.linalg.qr(self.rigid_modes())
+            beta = float(np.mean(np.diag(S)))
+            self._smoother = np.linalg.inv(S + beta * (Q @ Q.T))
+        return self._smoother
+
 
 class DiskGroup:
     """All copies of one or more templates at ``centres`` (N, 2), as one scene body (see
@@ -286,6 +309,32 @@ class DiskGroup:
         coef[0::2, 0], coef[0::2, 1] = 1.0, -Xl[:, 1]
         coef[1::2, 0], coef[1::2, 1] = 1.0, Xl[:, 0]
         return cols, coef
+
+    def coarse_modes(self):
+        """For the two-level solver (condensed copies only): ``(P, blocks)`` with ``P``
+        (n_dofs, 3 N) the rigid motions of every copy's DOFs (its columns: u_x, u_y, theta
+        of copy c at 3 c .. 3 c + 2) and ``blocks`` ``[(dofs (copies, d), B_inv (d, d)),
+        ...]`` one entry per class: the group-local DOFs of its copies in template order
+        and the template's :meth:`DiskTemplate.smoother_inverse`."""
+        if self.model != "condensed":
+            raise ValueError(f"coarse modes are for condensed disks, not {self.model!r}")
+        n_t = self.n_nodes
+        Xl = self.X_local
+        j = self.node_copy
+        ar = np.arange(n_t)
+        rows = np.concatenate([2 * ar, 2 * ar, 2 * ar + 1, 2 * ar + 1])
+        cols = np.concatenate([3 * j, 3 * j + 2, 3 * j + 1, 3 * j + 2])
+        vals = np.concatenate([np.ones(n_t), -Xl[:, 1], np.ones(n_t), Xl[:, 0]])
+        P = sp.csr_matrix((vals, (rows, cols)), shape=(self.n_dofs, 3 * self.n_copies))
+        blocks = []
+        for k, tk in enumerate(self.templates):
+            ck = np.nonzero(self.classes == k)[0]
+            if not len(ck):
+                continue
+            d = 2 * int(self.n_local_class[k])
+            blocks.append((2 * self.copy_offset[ck][:, None] + np.arange(d)[None, :],
+                           tk.smoother_inverse()))
+        return P, blocks
 
     # ------------------------------------------------------------------ output
     def _class_displacements(self, u, k):

@@ -269,6 +269,57 @@ class Scene:
         j = [p.name for p in self.platens].index(name)
         return self.platen_offset + 2 * j + np.arange(2)
 
+    def coarse_space(self, free):
+        """The two-level solver's :class:`CoarseSpace` on the unknowns ``free`` (indices
+        into the scene's DOFs), or None when no body is a group of condensed disks. A
+        condensed copy all of whose unknowns are free is smoothed and brings its three
+        rigid modes; every other free unknown (platens, rigid disks, other bodies, copies
+        with a prescribed DOF) is a coarse unknown of its own."""
+        from fem_contact.kernels.two_level import CoarseSpace
+
+        free = np.asarray(free, dtype=np.int64)
+        pos = -np.ones(self.n_dofs, dtype=np.int64)
+        pos[free] = np.arange(len(free))
+        smoothed = np.zeros(self.n_dofs, dtype=bool)
+        cols, blocks = [], []
+        for i, b in enumerate(self.bodies):
+            if getattr(b, "model", None) != "condensed" or not hasattr(b, "coarse_modes"):
+                continue
+            Pg, bl = b.coarse_modes()
+            off = self.body_offset[i]
+            copy_ok = np.ones(b.n_copies, dtype=bool)
+            # a copy with a prescribed DOF is not smoothed
+            dof_copy = np.repeat(b.node_copy, 2)
+            fixed_copy = np.unique(dof_copy[pos[off + np.arange(b.n_dofs)] < 0])
+            copy_ok[fixed_copy] = False
+            for dofs, Binv in bl:
+                ok = copy_ok[dof_copy[dofs[:, 0]]]
+                if np.any(ok):
+                    blocks.append((pos[off + dofs[ok]], Binv))
+                    smoothed[off + dofs[ok].ravel()] = True
+            keep = np.repeat(copy_ok, 3)
+            Pc = sp.csr_matrix(Pg)[:, np.nonzero(keep)[0]]
+            cols.append((off, Pc))
+        if not cols:
+            return None
+        m_rigid = sum(Pc.shape[1] for _, Pc in cols)
+        rest = free[~smoothed[free]]
+        rows_, cols_, vals_ = [], [], []
+        c0 = 0
+        for off, Pc in cols:
+            C = Pc.tocoo()
+            rows_.append(pos[off + C.row])
+            cols_.append(c0 + C.col)
+            vals_.append(C.data)
+            c0 += Pc.shape[1]
+        rows_.append(pos[rest])
+        cols_.append(m_rigid + np.arange(len(rest)))
+        vals_.append(np.ones(len(rest)))
+        r, c, v = map(np.concatenate, (rows_, cols_, vals_))
+        ok = r >= 0
+        P = sp.csr_matrix((v[ok], (r[ok], c[ok])), shape=(len(free), m_rigid + len(rest)))
+        return CoarseSpace(P, blocks)
+
     # ------------------------------------------------------------------ contact
     def add_contact(self, name, law: ContactLaw, slave, master, *, algorithm="modified",
                     weight=1.0, search_distance=None) -> ContactInterface:

@@ -196,6 +196,10 @@ def build(case) -> Built:
         contacts[cname] = passes
 
     sv, ld = case.solver, case.loading
+    if sv.linear_solver == "two_level" and not any(
+            getattr(b, "model", None) == "condensed" for b in scene.bodies):
+        raise CaseError("'two_level' needs condensed disks (an assembly with model = "
+                        "'condensed'); use 'auto'", key="solver.linear_solver")
     if sv.linear_solver in ("pardiso", "umfpack"):
         from fem_contact.kernels.newton import DirectSolver, LinearSolverUnavailable
 

@@ -44,6 +44,7 @@ import numpy as np
 
 from fem_contact.errors import SingularTangentError
 from fem_contact.kernels.newton import DirectSolver, NewtonOptions, newton, newton_path
+from fem_contact.kernels.two_level import TwoLevelSolver
 
 log = logging.getLogger(__name__)
 
@@ -147,6 +148,28 @@ class _Sphere:
         return ((-B + sq) / (2 * A), (-B - sq) / (2 * A))
 
 
+def make_solver(method: str, scene, free):
+    """The linear solver of a run: :class:`TwoLevelSolver` for ``"two_level"``, and for
+    ``"auto"`` when the smoothed unknowns of condensed disks are at least half of the free
+    ones (measured faster at every size of the macro specimen: 98 disks 3 x, 1250 disks
+    7 x; docs/linear_solvers.md); else :class:`DirectSolver` (``"auto"``: SuperLU on a
+    nested-dissection ordering; ``"direct"`` names it whatever the bodies)."""
+    if method == "direct":
+        return DirectSolver("auto")
+    if method in ("auto", "two_level"):
+        space = scene.coarse_space(free) if hasattr(scene, "coarse_space") else None
+        smoothed = 0 if space is None else sum(idx.size for idx, _ in space.blocks)
+        if method == "two_level" and space is None:
+            raise ValueError("solver.linear_solver = 'two_level' needs condensed disks "
+                             "(an assembly with model = 'condensed')")
+        if space is not None and (method == "two_level" or 2 * smoothed >= len(free)):
+            log.info("linear solver: two-level (%d coarse unknowns, %d smoothed of %d)",
+                     space.P.shape[1], smoothed, len(free))
+            return TwoLevelSolver(space)
+        method = "auto"
+    return DirectSolver(method)
+
+
 @dataclass
 class _Converged:
     """Stands for the Newton result of a step accepted after a failed refinement."""
@@ -179,7 +202,7 @@ class Stepper:
             fixed[p.dofs] = True
         self.fixed = np.nonzero(fixed)[0]
         self.free = np.nonzero(~fixed)[0]
-        self.solver = DirectSolver(newton_opts.linear_solver)
+        self.solver = make_solver(newton_opts.linear_solver, scene, self.free)
         self._kmax = None
         self._softening = any(getattr(i.law, "can_soften", False) for i in scene.interfaces)
 

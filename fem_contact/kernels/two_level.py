@@ -1,0 +1,209 @@
+"""A two-level solver for assemblies of stiff deformable bodies: rigid-body modes as the
+coarse space, each body's own stiffness as the smoother.
+
+The Newton system of condensed disks is ``K = blockdiag(S_i) + K_c``: the disks'
+condensed stiffnesses, constant, and the contacts between them. The grains are much
+stiffer than their contacts, so the error of any approximation splits into a part that
+moves each disk rigidly, which only the contacts resist (the *coarse* problem: the rigid
+model's tangent ``P^T K P``, 3 unknowns per disk), and a deformation of each disk, which
+its own ``S_i`` resists almost alone (the *smoother*: ``S_i`` with its rigid modes pinned,
+inverted once per template). One iteration is the symmetric two-level cycle
+
+    y  = P Ac^-1 P^T r              (coarse)
+    y += B^-1 (r - K y)             (smoother, block by block)
+    y += P Ac^-1 P^T (r - K y)      (coarse again)
+
+applied to the residual of ``K x = b`` (preconditioned Richardson). Measured on the
+1250-disk macro specimen (65000 unknowns): the residual falls by ~1e-3 per iteration, to
+round-off (relative 3e-12, as the direct solve) in 5 iterations.
+
+The coarse matrix is factorised with :class:`DirectSolver` ("auto": its ordering is kept,
+and its factorisation reused for a bit-identical ``K``). A singular coarse matrix (a free
+rigid mode) raises :class:`SingularTangentError` as the direct solve would. If the
+iteration does not reach ``ACCEPT`` (e.g. a contact so stiff or so soft that the
+splitting no longer holds) the system is solved directly instead and ``n_fallbacks``
+counts it.
+
+This module sees matrices and index arrays only; :meth:`Scene.coarse_space` builds them.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from fem_contact.errors import SingularTangentError
+from fem_contact.kernels.newton import _SINGULAR_HINT, DirectSolver
+
+log = logging.getLogger(__name__)
+
+# Stop, per right-hand side, when the normwise backward error
+#     eta = |K x - b| / (| |K| |x| | + |b|)
+# is at most ETA_STOP (round-off: the direct solve of the macro specimen gives 1.3e-16 for
+# its residual and for a unit load alike, while their relative residuals |K x - b| / |b|
+# are 3.6e-12 and 4.4e-8: the latter depends on the load, eta does not), or when an
+# iteration no longer halves the largest eta; accept if eta is at most ETA_ACCEPT, else
+# solve directly.
+ETA_STOP = 1e-15
+ETA_ACCEPT = 1e-13
+MAX_ITERATIONS = 30
+
+
+# a coarse diagonal at most this fraction of the sum of its terms' magnitudes is singular.
+# Measured on 4 x 8 condensed disks: every disk floating (the disks' stiffness alone)
+# gives at most 8e-17 (round-off of the rigid modes in S); each disk held only by springs
+# of 1e-8 K_ii on two nodes at least 4e-10; the macro case's tangent at least 5e-6.
+COARSE_RATIO_MIN = 1e-13
+
+
+def _diag_of_product(A, B, C):
+    """diag(A B C) without forming the product (A (m, n), B (n, n), C (n, m) sparse)."""
+    BC = (B @ C).tocsc()
+    AT = A.T.tocsc()
+    return np.asarray(AT.multiply(BC).sum(axis=0)).ravel()
+
+
+@dataclass
+class CoarseSpace:
+    """What the two-level solver needs to know of the scene, on the free unknowns.
+
+    ``P`` (n, m): the coarse basis (sparse): the rigid modes of each smoothed body (3
+    columns: u_x, u_y, theta) and a unit column for every unknown outside the smoothed
+    bodies (platens, rigid disks, anything else: solved exactly on the coarse level);
+    ``blocks``: ``[(idx, B_inv), ...]``, one entry per template: ``idx`` (copies, d) the
+    free unknowns of each copy in the template's order, ``B_inv`` (d, d) the inverse of
+    the template's smoother (its stiffness with its rigid modes pinned)."""
+
+    P: sp.csr_matrix
+    blocks: list
+
+    @property
+    def n(self) -> int:
+        return self.P.shape[0]
+
+
+class TwoLevelSolver:
+    """Solves ``K x = b`` by the two-level iteration of the module doc; the interface of
+    :class:`DirectSolver` (``solve``, ``ordering``, ``forget``, ``release``, counters)."""
+
+    method = "two_level"
+
+    def __init__(self, space: CoarseSpace):
+        self.space = space
+        self.P = space.P.tocsr()
+        self.PT = self.P.T.tocsr()
+        self._coarse = DirectSolver("auto")
+        self._direct = None  # for the fallback, made on first use
+        self._K = None  # the last matrix whose coarse matrix was formed
+        self._Ac = None
+        self.n_factorisations = 0
+        self.n_reuses = 0
+        self.n_fallbacks = 0
+        self.iterations = []  # per solve: iterations of the two-level cycle (recent ones)
+        self.fill = 0
+
+    # -- DirectSolver's interface
+    @property
+    def ordering(self):
+        """The coarse matrix' ordering (kept for the run; settable, as a resumed run does)."""
+        return self._coarse.ordering
+
+    @ordering.setter
+    def ordering(self, perm) -> None:
+        self._coarse.ordering = perm
+        self.forget()
+
+    def forget(self) -> None:
+        self._coarse.forget()
+        self._K = None
+        self._Ac = None
+        if self._direct is not None:
+            self._direct.forget()
+
+    def release(self) -> None:
+        self.forget()
+
+    # -- the iteration
+    def _smooth(self, r):
+        out = np.zeros_like(r)
+        for idx, Binv in self.space.blocks:
+            # (copies, d[, k]) <- B_inv (d, d) applied copy by copy
+            out[idx] = r[idx] @ Binv.T if r.ndim == 1 else np.matmul(Binv, r[idx])
+        return out
+
+    def _coarse_solve(self, Ac, r):
+        return self.P @ self._coarse.solve(Ac, self.PT @ r)
+
+    def _prepare(self, K):
+        """The coarse matrix of K, formed again only for a new K."""
+        from fem_contact.kernels.newton import _same_matrix
+
+        if self._K is not None and _same_matrix(K, self._K):
+            self.n_reuses += 1
+            return self._Ac
+        self.n_factorisations += 1
+        Ac = (self.PT @ (K @ self.P)).tocsc()
+        self._absK = abs(K)
+        # a coarse unknown whose stiffness is what cancellation leaves of its terms is a free
+        # rigid mode (the equilibration of the coarse factorisation would hide it: it
+        # scales every diagonal to 1)
+        ref = _diag_of_product(abs(self.PT), self._absK, abs(self.P))
+        d = np.abs(Ac.diagonal())
+        bad = d <= COARSE_RATIO_MIN * ref
+        if np.any(bad):
+            j = int(np.argmax(bad))
+            raise SingularTangentError(
+                f"singular tangent (two-level: coarse unknown {j} of {len(d)} has stiffness "
+                f"{d[j]:.2e}, {d[j] / ref[j] if ref[j] else 0.0:.1e} of its terms: a free "
+                "rigid-body mode): " + _SINGULAR_HINT)
+        self._K, self._Ac = K.copy(), Ac
+        return Ac
+
+    def _eta(self, r, x, b):
+        """Normwise backward error of each column of x."""
+        cols = lambda a: np.linalg.norm(a.reshape(a.shape[0], -1), axis=0)  # noqa: E731
+        den = cols(self._absK @ np.abs(x)) + cols(b)
+        den[den == 0.0] = 1.0
+        return cols(r) / den
+
+    def solve(self, K, b):
+        b = np.asarray(b, dtype=float)
+        if b.size == 0:
+            return b.copy()
+        K = sp.csr_matrix(K, dtype=float)
+        if K.shape[0] != self.space.n:
+            raise ValueError(f"two-level solver: a system of {K.shape[0]} unknowns for a "
+                             f"coarse space of {self.space.n}")
+        Ac = self._prepare(K)
+        x = np.zeros_like(b)
+        r = b.copy()
+        eta = np.ones(1)
+        it = 0
+        for it in range(1, MAX_ITERATIONS + 1):
+            y = self._coarse_solve(Ac, r)
+            y += self._smooth(r - K @ y)
+            y += self._coarse_solve(Ac, r - K @ y)
+            x += y
+            r = b - K @ x
+            prev = eta.max()
+            eta = self._eta(r, x, b)
+            if not np.all(np.isfinite(eta)):
+                break
+            if eta.max() <= ETA_STOP or eta.max() > 0.5 * prev:
+                break
+        self.iterations = (self.iterations + [it])[-50:]
+        if np.all(np.isfinite(eta)) and eta.max() <= ETA_ACCEPT and np.all(np.isfinite(x)):
+            self.fill = self._coarse.fill
+            return x
+        self.n_fallbacks += 1
+        log.info("two-level solver: backward error %.2e after %d iterations; solving "
+                 "directly", float(np.max(eta)), it)
+        if self._direct is None:
+            self._direct = DirectSolver("auto")
+        x = self._direct.solve(K.tocsc(), b)
+        if not np.all(np.isfinite(x)):  # pragma: no cover - DirectSolver checks already
+            raise SingularTangentError("singular tangent (non-finite solution)")
+        return x

@@ -1,0 +1,116 @@
+"""The two-level linear solver of condensed disk assemblies (kernels/two_level.py): the
+same solution as the direct solve, to round-off, in a handful of iterations; its fallback;
+a free rigid mode is a singular tangent; which runs use it."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from fem_contact.errors import SingularTangentError
+from fem_contact.interfaces.bench_specimen import (
+    MACRO,
+    elastic_state,
+    specimen_overrides,
+)
+from fem_contact.interfaces.config import load_case
+from fem_contact.kernels import two_level
+from fem_contact.kernels.newton import DirectSolver
+from fem_contact.kernels.two_level import TwoLevelSolver
+from fem_contact.orchestration.stepping import make_solver
+
+
+def _system(model="condensed", nx=4, ny=8, extra=()):
+    case = load_case(MACRO, specimen_overrides(nx, ny) + [f'bodies.specimen.model="{model}"',
+                                                          *extra])
+    sc, free, U, _ = elastic_state(case)
+    U1 = 1.01 * U  # a further 1 % of the prescribed motion: the load step's first system
+    U1[free] = U[free]
+    R, K, _ = sc.residual(U1)
+    assert np.linalg.norm(R[free]) > 1e-3 * np.linalg.norm(R)
+    return sc, free, K[free][:, free].tocsr(), -R[free]
+
+
+@pytest.fixture(scope="module")
+def condensed():
+    return _system()
+
+
+def _eta(K, x, b):
+    return np.linalg.norm(K @ x - b) / (np.linalg.norm(abs(K) @ np.abs(x)) + np.linalg.norm(b))
+
+
+def test_same_solution_as_the_direct_solve(condensed):
+    sc, free, K, b = condensed
+    space = sc.coarse_space(free)
+    # three rigid modes per disk, no other coarse unknown (the platens are prescribed)
+    assert space.P.shape == (len(free), 3 * 32)
+    assert sum(idx.size for idx, _ in space.blocks) == len(free)
+    s = TwoLevelSolver(space)
+    B = np.column_stack([b, np.ones_like(b)])  # two right-hand sides (the bordered Newton)
+    X = s.solve(K, B)
+    x = s.solve(K, b)
+    xd = DirectSolver("auto").solve(K.tocsc(), B)
+    assert s.n_fallbacks == 0
+    assert max(s.iterations) <= 8  # measured: 5 (the residual falls ~1e-3 per iteration)
+    for j in range(2):
+        assert _eta(K, X[:, j], B[:, j]) < 1e-15
+        assert np.abs(X[:, j] - xd[:, j]).max() <= 1e-7 * np.abs(xd[:, j]).max()
+    np.testing.assert_allclose(x, X[:, 0], rtol=0, atol=1e-9 * np.abs(x).max())
+    assert s.n_factorisations == 1 and s.n_reuses == 1  # the coarse matrix of the same K
+
+
+def test_the_smoother_is_needed(condensed, monkeypatch):
+    """Without the disks' own stiffness (coarse level alone) the iteration does not reach
+    round-off, and the direct fallback gives the answer."""
+    sc, free, K, b = condensed
+    s = TwoLevelSolver(sc.coarse_space(free))
+    monkeypatch.setattr(s, "_smooth", lambda r: np.zeros_like(r))
+    x = s.solve(K, b)
+    assert s.n_fallbacks == 1
+    assert _eta(K, x, b) < 1e-15
+
+
+def test_a_free_rigid_mode_is_singular(condensed):
+    """The disks' stiffness alone (no contacts, no platens): every disk floats; the coarse
+    matrix is singular and says so, as the direct solve would."""
+    sc, free, _, b = condensed
+    Kb = sc.K_bodies[free][:, free].tocsr()
+    with pytest.raises(SingularTangentError):
+        TwoLevelSolver(sc.coarse_space(free)).solve(Kb, b)
+
+
+def test_soft_grains_still_give_the_direct_answer():
+    """Grains 1000 x softer than the macro case's (their compliance ~ their contacts'):
+    the splitting is weaker, more iterations; the answer is the direct one either way."""
+    sc, free, K, b = _system(extra=["materials.grain.E=3.6e11"])
+    s = TwoLevelSolver(sc.coarse_space(free))
+    x = s.solve(K, b)
+    assert _eta(K, x, b) < 1e-13
+    xd = DirectSolver("auto").solve(K.tocsc(), b)
+    assert np.abs(x - xd).max() <= 1e-6 * np.abs(xd).max()
+
+
+def test_auto_chooses_by_the_bodies(condensed):
+    sc, free, _, _ = condensed
+    assert make_solver("auto", sc, free).method == "two_level"
+    assert make_solver("direct", sc, free).method == "auto"  # DirectSolver's SuperLU + ND
+    rsc, rfree, _, _ = _system("rigid")
+    assert make_solver("auto", rsc, rfree).method == "auto"
+    assert rsc.coarse_space(rfree) is None
+    with pytest.raises(ValueError, match="condensed"):
+        make_solver("two_level", rsc, rfree)
+
+
+def test_two_level_on_a_case_without_condensed_disks_names_the_key():
+    from fem_contact.errors import CaseError
+    from fem_contact.orchestration.build import build
+
+    case = load_case(MACRO, specimen_overrides(2, 2) + ['solver.linear_solver="two_level"'])
+    with pytest.raises(CaseError) as exc:
+        build(case)
+    assert exc.value.key == "solver.linear_solver"
+
+
+def test_constants_are_ordered():
+    assert 0 < two_level.ETA_STOP < two_level.ETA_ACCEPT < 1e-10
+    assert isinstance(sp.csr_matrix, type)
