@@ -52,18 +52,12 @@ ETA_ACCEPT = 1e-13
 MAX_ITERATIONS = 30
 
 
-# a coarse diagonal at most this fraction of the sum of its terms' magnitudes is singular.
+# a coarse diagonal (P^T K P)_jj at most this fraction of sum_i P_ij^2 |K_ii| is singular.
 # Measured on 4 x 8 condensed disks: every disk floating (the disks' stiffness alone)
-# gives at most 8e-17 (round-off of the rigid modes in S); each disk held only by springs
-# of 1e-8 K_ii on two nodes at least 4e-10; the macro case's tangent at least 5e-6.
+# gives at most 1.6e-16 (round-off of the rigid modes in S); each disk held only by
+# springs of 1e-8 K_ii on two nodes at least 8e-10; the macro case's tangent at least
+# 1.1e-5.
 COARSE_RATIO_MIN = 1e-13
-
-
-def _diag_of_product(A, B, C):
-    """diag(A B C) without forming the product (A (m, n), B (n, n), C (n, m) sparse)."""
-    BC = (B @ C).tocsc()
-    AT = A.T.tocsc()
-    return np.asarray(AT.multiply(BC).sum(axis=0)).ravel()
 
 
 @dataclass
@@ -95,6 +89,7 @@ class TwoLevelSolver:
         self.space = space
         self.P = space.P.tocsr()
         self.PT = self.P.T.tocsr()
+        self._P2T = self.P.multiply(self.P).T.tocsr()
         self._coarse = DirectSolver("auto")
         self._direct = None  # for the fallback, made on first use
         self._K = None  # the last matrix whose coarse matrix was formed
@@ -134,40 +129,34 @@ class TwoLevelSolver:
             out[idx] = r[idx] @ Binv.T if r.ndim == 1 else np.matmul(Binv, r[idx])
         return out
 
-    def _coarse_solve(self, Ac, r):
-        return self.P @ self._coarse.solve(Ac, self.PT @ r)
-
     def _prepare(self, K):
-        """The coarse matrix of K, formed again only for a new K."""
+        """``(Ac, KP)``: the coarse matrix of K and ``K P``, formed again only for a new K."""
         from fem_contact.kernels.newton import _same_matrix
 
         if self._K is not None and _same_matrix(K, self._K):
             self.n_reuses += 1
-            return self._Ac
+            return self._Ac, self._KP
         self.n_factorisations += 1
-        Ac = (self.PT @ (K @ self.P)).tocsc()
-        self._absK = abs(K)
-        # a coarse unknown whose stiffness is what cancellation leaves of its terms is a free
-        # rigid mode (the equilibration of the coarse factorisation would hide it: it
-        # scales every diagonal to 1)
-        ref = _diag_of_product(abs(self.PT), self._absK, abs(self.P))
+        KP = (K @ self.P).tocsr()
+        Ac = (self.PT @ KP).tocsc()
+        # a coarse unknown whose stiffness is what cancellation leaves of its terms is a
+        # free rigid mode (the equilibration of the coarse factorisation would hide it: it
+        # scales every diagonal to 1); the terms' scale: sum_i P_ij^2 |K_ii|
+        ref = self._P2T @ np.abs(K.diagonal())
         d = np.abs(Ac.diagonal())
         bad = d <= COARSE_RATIO_MIN * ref
         if np.any(bad):
             j = int(np.argmax(bad))
             raise SingularTangentError(
                 f"singular tangent (two-level: coarse unknown {j} of {len(d)} has stiffness "
-                f"{d[j]:.2e}, {d[j] / ref[j] if ref[j] else 0.0:.1e} of its terms: a free "
+                f"{d[j]:.2e}, {d[j] / ref[j] if ref[j] else 0.0:.1e} of its scale: a free "
                 "rigid-body mode): " + _SINGULAR_HINT)
-        self._K, self._Ac = K.copy(), Ac
-        return Ac
+        self._K, self._Ac, self._KP = K.copy(), Ac, KP
+        return Ac, KP
 
-    def _eta(self, r, x, b):
-        """Normwise backward error of each column of x."""
-        cols = lambda a: np.linalg.norm(a.reshape(a.shape[0], -1), axis=0)  # noqa: E731
-        den = cols(self._absK @ np.abs(x)) + cols(b)
-        den[den == 0.0] = 1.0
-        return cols(r) / den
+    @staticmethod
+    def _norms(a):
+        return np.linalg.norm(a.reshape(a.shape[0], -1), axis=0)
 
     def solve(self, K, b):
         b = np.asarray(b, dtype=float)
@@ -177,23 +166,35 @@ class TwoLevelSolver:
         if K.shape[0] != self.space.n:
             raise ValueError(f"two-level solver: a system of {K.shape[0]} unknowns for a "
                              f"coarse space of {self.space.n}")
-        Ac = self._prepare(K)
+        Ac, KP = self._prepare(K)
+        nb = self._norms(b)
         x = np.zeros_like(b)
-        r = b.copy()
+        r = b.copy()  # b - K x, updated as x is (K P z is KP z: no pass over K)
         eta = np.ones(1)
+        den = None
         it = 0
         for it in range(1, MAX_ITERATIONS + 1):
-            y = self._coarse_solve(Ac, r)
-            y += self._smooth(r - K @ y)
-            y += self._coarse_solve(Ac, r - K @ y)
+            z = self._coarse.solve(Ac, self.PT @ r)
+            y = self.P @ z
+            r = r - KP @ z
+            s = self._smooth(r)
+            y += s
+            r -= K @ s
+            z = self._coarse.solve(Ac, self.PT @ r)
+            y += self.P @ z
+            r -= KP @ z
             x += y
-            r = b - K @ x
+            if den is None:  # |K| |x| hardly changes after the first iteration (1e-3)
+                den = self._norms(abs(K) @ np.abs(x)) + nb
+                den[den == 0.0] = 1.0
             prev = eta.max()
-            eta = self._eta(r, x, b)
-            if not np.all(np.isfinite(eta)):
+            eta = self._norms(r) / den
+            if not np.all(np.isfinite(eta)) or eta.max() <= ETA_STOP or eta.max() > 0.5 * prev:
                 break
-            if eta.max() <= ETA_STOP or eta.max() > 0.5 * prev:
-                break
+        if np.all(np.isfinite(x)):  # the backward error of the result, from scratch
+            den = self._norms(abs(K) @ np.abs(x)) + nb
+            den[den == 0.0] = 1.0
+            eta = self._norms(b - K @ x) / den
         self.iterations = (self.iterations + [it])[-50:]
         if np.all(np.isfinite(eta)) and eta.max() <= ETA_ACCEPT and np.all(np.isfinite(x)):
             self.fill = self._coarse.fill
