@@ -706,19 +706,23 @@ def _order_chains(segments):
     nxt = start_of[segments[:, 1]]
     has_prev = np.zeros(M, dtype=bool)
     has_prev[nxt[nxt >= 0]] = True
-    heads = list(np.nonzero(~has_prev)[0])
+    heads = np.nonzero(~has_prev)[0].tolist()
     order, chain_id, closed = [], np.empty(M, dtype=np.int64), []
     seen = np.zeros(M, dtype=bool)
     c = 0
+    h = 0  # next head
+    first = 0  # every segment before it is seen (closed chains: the next unseen one)
     while True:
-        if heads:
-            k = heads.pop(0)
+        if h < len(heads):
+            k = heads[h]
+            h += 1
             is_closed = False
         else:
-            rest = np.nonzero(~seen)[0]
-            if len(rest) == 0:
+            while first < M and seen[first]:
+                first += 1
+            if first == M:
                 break
-            k = rest[0]
+            k = first
             is_closed = True
         while k >= 0 and not seen[k]:
             seen[k] = True
