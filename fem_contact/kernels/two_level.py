@@ -13,16 +13,19 @@ inverted once per template). One iteration is the symmetric two-level cycle
     y += B^-1 (r - K y)             (smoother, block by block)
     y += P Ac^-1 P^T (r - K y)      (coarse again)
 
-applied to the residual of ``K x = b`` (preconditioned Richardson). Measured on the
-1250-disk macro specimen (65000 unknowns): the residual falls by ~1e-3 per iteration, to
-round-off (relative 3e-12, as the direct solve) in 5 iterations.
+as the preconditioner of GMRES (right-preconditioned, so that the true residual is
+minimised). Measured on the 1250-disk macro specimen (65000 unknowns): at an elastic
+state the residual falls by ~1e-3 per iteration, to round-off in 4 iterations; past the
+peak of the tension case a few bond nodes have softening tangents that rival their
+disk's stiffness, where the cycle alone (Richardson) grows the error by 1.5 per
+iteration, and GMRES takes 9-10 iterations.
 
 The coarse matrix is factorised with :class:`DirectSolver` ("auto": its ordering is kept,
 and its factorisation reused for a bit-identical ``K``). A singular coarse matrix (a free
 rigid mode) raises :class:`SingularTangentError` as the direct solve would. If the
-iteration does not reach ``ACCEPT`` (e.g. a contact so stiff or so soft that the
-splitting no longer holds) the system is solved directly instead and ``n_fallbacks``
-counts it.
+iteration does not reach ``ETA_ACCEPT`` in ``MAX_ITERATIONS`` (grains as compliant as
+their contacts, where the splitting no longer holds) the system is solved directly
+instead and ``n_fallbacks`` counts it.
 
 This module sees matrices and index arrays only; :meth:`Scene.coarse_space` builds them.
 """
@@ -44,9 +47,8 @@ log = logging.getLogger(__name__)
 #     eta = |K x - b| / (| |K| |x| | + |b|)
 # is at most ETA_STOP (round-off: the direct solve of the macro specimen gives 1.3e-16 for
 # its residual and for a unit load alike, while their relative residuals |K x - b| / |b|
-# are 3.6e-12 and 4.4e-8: the latter depends on the load, eta does not), or when an
-# iteration no longer halves the largest eta; accept if eta is at most ETA_ACCEPT, else
-# solve directly.
+# are 3.6e-12 and 4.4e-8: the latter depends on the load, eta does not), or after
+# MAX_ITERATIONS; accept if eta is at most ETA_ACCEPT, else solve directly.
 ETA_STOP = 1e-15
 ETA_ACCEPT = 1e-13
 MAX_ITERATIONS = 30
@@ -158,6 +160,66 @@ class TwoLevelSolver:
     def _norms(a):
         return np.linalg.norm(a.reshape(a.shape[0], -1), axis=0)
 
+    def _cycle(self, K, Ac, KP, v):
+        """The two-level cycle applied to v: ``(z, K z)`` with ``z ~ K^-1 v`` (one pass over
+        K: the smoother's; the coarse corrections' ``K P c`` are ``KP c``)."""
+        c1 = self._coarse.solve(Ac, self.PT @ v)
+        w = v - KP @ c1
+        s = self._smooth(w)
+        Ks = K @ s
+        c2 = self._coarse.solve(Ac, self.PT @ (w - Ks))
+        c = c1 + c2
+        return self.P @ c + s, KP @ c + Ks
+
+    def _gmres(self, K, Ac, KP, b, budget):
+        """Right-preconditioned GMRES on ``K x = b`` (one column) with the two-level cycle
+        as the preconditioner, from x = 0; it minimises the true residual, so a few modes
+        that the cycle alone would amplify (a bond node whose softening tangent rivals its
+        disk's stiffness: measured, the plain iteration then grows by 1.5 per step) cost a
+        few more iterations instead of the direct fallback. Stops at a backward error of
+        ETA_STOP (its scale taken after the first iteration) or after ``budget``
+        iterations. Returns (x, iterations)."""
+        n = b.shape[0]
+        beta = float(np.linalg.norm(b))
+        if beta == 0.0:
+            return np.zeros(n), 0
+        m = budget
+        V = np.empty((m + 1, n))
+        Z = np.empty((m, n))
+        H = np.zeros((m + 1, m))
+        cs, sn = np.zeros(m), np.zeros(m)
+        g = np.zeros(m + 1)
+        g[0] = beta
+        V[0] = b / beta
+        den = None
+        j = 0
+        for j in range(m):
+            Z[j], w = self._cycle(K, Ac, KP, V[j])
+            for _ in range(2):  # modified Gram-Schmidt, twice (the basis stays orthogonal)
+                for i in range(j + 1):
+                    h = float(V[i] @ w)
+                    H[i, j] += h
+                    w -= h * V[i]
+            H[j + 1, j] = float(np.linalg.norm(w))
+            if H[j + 1, j] > 0.0:
+                V[j + 1] = w / H[j + 1, j]
+            for i in range(j):  # the Givens rotations so far
+                H[i, j], H[i + 1, j] = (cs[i] * H[i, j] + sn[i] * H[i + 1, j],
+                                        -sn[i] * H[i, j] + cs[i] * H[i + 1, j])
+            rho = float(np.hypot(H[j, j], H[j + 1, j]))
+            cs[j], sn[j] = (H[j, j] / rho, H[j + 1, j] / rho) if rho > 0 else (1.0, 0.0)
+            H[j, j], H[j + 1, j] = rho, 0.0
+            g[j + 1] = -sn[j] * g[j]
+            g[j] = cs[j] * g[j]
+            if den is None:  # |K| |x| after the first iteration (hardly changes later)
+                x1 = Z[0] * (g[0] / H[0, 0]) if H[0, 0] else np.zeros(n)
+                den = float(np.linalg.norm(abs(K) @ np.abs(x1))) + beta
+            if abs(g[j + 1]) <= ETA_STOP * den:  # |g[j + 1]| = |b - K x_j|
+                break
+        k = j + 1
+        y = np.linalg.solve(np.triu(H[:k, :k]), g[:k]) if k else np.zeros(0)
+        return Z[:k].T @ y, k
+
     def solve(self, K, b):
         b = np.asarray(b, dtype=float)
         if b.size == 0:
@@ -167,31 +229,16 @@ class TwoLevelSolver:
             raise ValueError(f"two-level solver: a system of {K.shape[0]} unknowns for a "
                              f"coarse space of {self.space.n}")
         Ac, KP = self._prepare(K)
-        nb = self._norms(b)
-        x = np.zeros_like(b)
-        r = b.copy()  # b - K x, updated as x is (K P z is KP z: no pass over K)
-        eta = np.ones(1)
-        den = None
+        B = b.reshape(b.shape[0], -1)
+        X = np.empty_like(B)
         it = 0
-        for it in range(1, MAX_ITERATIONS + 1):
-            z = self._coarse.solve(Ac, self.PT @ r)
-            y = self.P @ z
-            r = r - KP @ z
-            s = self._smooth(r)
-            y += s
-            r -= K @ s
-            z = self._coarse.solve(Ac, self.PT @ r)
-            y += self.P @ z
-            r -= KP @ z
-            x += y
-            if den is None:  # |K| |x| hardly changes after the first iteration (1e-3)
-                den = self._norms(abs(K) @ np.abs(x)) + nb
-                den[den == 0.0] = 1.0
-            prev = eta.max()
-            eta = self._norms(r) / den
-            if not np.all(np.isfinite(eta)) or eta.max() <= ETA_STOP or eta.max() > 0.5 * prev:
-                break
+        for c in range(B.shape[1]):
+            X[:, c], k = self._gmres(K, Ac, KP, B[:, c], MAX_ITERATIONS)
+            it = max(it, k)
+        x = X.reshape(b.shape)
+        eta = np.full(B.shape[1], np.inf)
         if np.all(np.isfinite(x)):  # the backward error of the result, from scratch
+            nb = self._norms(b)
             den = self._norms(abs(K) @ np.abs(x)) + nb
             den[den == 0.0] = 1.0
             eta = self._norms(b - K @ x) / den
