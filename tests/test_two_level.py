@@ -70,6 +70,27 @@ def test_the_smoother_is_needed(condensed, monkeypatch):
     assert _eta(K, x, b) < 1e-15
 
 
+def test_gmres_converges_where_the_cycle_alone_diverges(condensed):
+    """A smoother that overshoots (scaled by 2.5) makes the cycle alone, as a Richardson
+    iteration, grow the residual (measured: x1.5 per iteration, as softening bond nodes
+    past the tension peak did on 1250 disks); GMRES minimises the true residual and still
+    solves the system in a few iterations, without the direct fallback."""
+    sc, free, K, b = condensed
+    s = TwoLevelSolver(sc.coarse_space(free))
+    smooth = s._smooth
+    s._smooth = lambda r: 2.5 * smooth(r)
+    Ac, KP = s._prepare(K)
+    x, r, res = np.zeros_like(b), b.copy(), []
+    for _ in range(6):
+        x += s._cycle(K, Ac, KP, r)[0]
+        r = b - K @ x
+        res.append(np.linalg.norm(r))
+    assert res[-1] > 2.0 * res[2] > 0  # diverges
+    x = s.solve(K, b)
+    assert s.n_fallbacks == 0 and max(s.iterations) <= 8  # measured: 5
+    assert _eta(K, x, b) < 1e-15
+
+
 def test_a_free_rigid_mode_is_singular(condensed):
     """The disks' stiffness alone (no contacts, no platens): every disk floats; the coarse
     matrix is singular and says so, as the direct solve would."""
