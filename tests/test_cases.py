@@ -91,12 +91,19 @@ def test_case_runs_and_writes_every_result_file(case_runs, path):
     if run.case.output.curve is not None:
         assert (run.out / "curve.png").is_file()
 
-    # history.csv: one row per converged step, in time order, ending at end_time
+    # history.csv: one row per converged step, in time order, ending at end_time (with
+    # path following the pseudo-time is the load factor, which falls on a snap-back; a
+    # specimen's stop criterion may end the run before end_time)
     h = run.history
     assert list(h["step"]) == list(range(1, s["steps"] + 1))
     t = h["time"]
-    assert np.all(np.diff(t) > 0)
-    assert t[-1] == pytest.approx(run.case.loading.end_time, rel=1e-12)
+    if run.case.solver.path is None:
+        assert np.all(np.diff(t) > 0)
+    stop = getattr(run.case.specimen, "stop_fraction", None) if run.case.specimen else None
+    if stop is None:
+        assert t[-1] == pytest.approx(run.case.loading.end_time, rel=1e-12)
+    else:
+        assert s["specimen"]["final_over_peak"] < stop, s["message"]
     assert s["end_time"] == pytest.approx(t[-1], rel=1e-12)
     for col, arr in h.items():
         assert np.all(np.isfinite(np.asarray(arr, dtype=float))), f"history.csv {col} not finite"
@@ -129,7 +136,10 @@ def test_case_vtk_series_open_with_pyvista(case_runs, path):
                            ("contacts", ("gap", "sigma_n", "tau", "force"))):
         reader = pv.get_reader(str(run.out / f"{series}.pvd"))
         assert reader.number_time_points == len(written) == s["steps"] // out_opts.vtk_every
-        np.testing.assert_allclose(reader.time_values, h["time"][written], rtol=1e-12)
+        # the load factor, or with path following the step number (docs/outputs.md)
+        times = (h["time"][written] if run.case.solver.path is None
+                 else np.asarray(h["step"], dtype=float)[written])
+        np.testing.assert_allclose(reader.time_values, times, rtol=1e-12)
         for tp in sorted({0, reader.number_time_points - 1}):
             reader.set_active_time_point(tp)
             data = reader.read()

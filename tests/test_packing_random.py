@@ -349,3 +349,30 @@ def test_bad_input_names_the_key(sets, drop, key, words):
 def test_the_window_limit_itself_is_accepted():
     # r_min / (r_max + r_min) = 3 / 8: asin = 22.02 deg
     load_case(LATTICE, [*RANDOM, "bodies.specimen.window=22.0"], drop=LATTICE_KEYS)
+
+
+# ------------------------------------------------------------------ past the peak
+def test_random_specimen_is_traced_past_its_peak_to_half_of_it(shipped_run):
+    """cases/random_specimen_softening.toml (the example's packing, apex = "slip", the
+    macro cases' path following): from start to half the peak, on the post-peak branch.
+    Measured (2026-12-17): 120 steps, 419 iterations, peak 0.0781 MPa at a strain of
+    2.1e-6, stopped at 0.47 of it at a strain of 1.8e-6 (a snap-back); 181 bond nodes
+    yielding in compression at the most, none broken."""
+    from fem_contact.interfaces.output import read_history
+
+    run = shipped_run(Path(__file__).resolve().parents[1] / "cases"
+                      / "random_specimen_softening.toml").require_ok()
+    s = run.summary
+    assert s["status"] == "completed"
+    sp_ = s["specimen"]
+    assert sp_["final_over_peak"] < 0.5
+    h = read_history(run.out / "history.csv")
+    sig = np.asarray(h["specimen.stress"])
+    eps = np.asarray(h["specimen.strain"])
+    i = int(np.argmax(sig))
+    assert 10 < i < len(sig) - 10  # a peak with a traced branch after it
+    assert sig[i] == pytest.approx(sp_["peak_stress"])
+    assert 0.05e6 < sig[i] < 0.2e6  # below the square lattice's 0.2 MPa (inclined bonds)
+    assert eps[-1] < eps[i]  # snap-back: the strain falls on the post-peak branch
+    assert np.asarray(h["specimen.contacts.yield_n"]).max() > 50
+    assert s["path_following_from_step"] == 1
