@@ -57,7 +57,8 @@ log = logging.getLogger(__name__)
 FILE_ONLY = "fem_contact_file_only"
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 #: summary.json keys that change from run to run (and between a run and its resumption)
-TIMING_KEYS = ("wall_time", "time_build", "time_output", "time_split", "peak_memory_mib")
+TIMING_KEYS = ("wall_time", "time_build", "time_output", "time_split", "peak_memory_mib",
+               "evaluations")
 RESUME_KEYS = ("resumed_from_step",)
 CHECKPOINT_FORMAT = "fem_contact checkpoint"
 CHECKPOINT_VERSION = 1
@@ -619,12 +620,15 @@ def _check_fits(ck, sc) -> None:
                         "start again with --overwrite", key="--resume") from exc
 
 
-def _time_solves(solver, acc):
-    """Accumulate the wall time of ``solver.solve`` calls into ``acc[0]``."""
+def _time_solves(solver, acc, count=None):
+    """Accumulate the wall time of ``solver.solve`` calls into ``acc[0]`` (and their number
+    into ``count[0]``)."""
     inner = solver.solve
 
     def solve(K, b):
         t0 = time.perf_counter()
+        if count is not None:
+            count[0] += 1
         try:
             return inner(K, b)
         finally:
@@ -650,6 +654,7 @@ def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, check
     t_build = time.perf_counter() - t_start
     sc = built.scene
     solve_time = [0.0]
+    solve_count = [0]
     ck = point.checkpoint if point is not None else None
     identity = {"case_sha256": _sha256(_case_body(case)), "model_sha256": sc.fingerprint()}
     if ck is not None and ck.get("model_sha256") != identity["model_sha256"]:
@@ -684,7 +689,7 @@ def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, check
         writer.write_summary(summary)
         summary.update(status="failed", message="")
         stepper = Stepper(sc, built.prescribed, built.newton, built.steps, obs, built.loads)
-        _time_solves(stepper.solver, solve_time)
+        _time_solves(stepper.solver, solve_time, solve_count)
         res = stepper.run(resume=ck["stepper"] if ck is not None else None)
         obs.flush_newton()  # the last attempt's rows (a run that failed)
         _log_solver(stepper.solver)
@@ -734,6 +739,9 @@ def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, check
                                  "linear_solve": solve_time[0],
                                  "output": obs.timing["output"]}
         summary["peak_memory_mib"] = _peak_memory_mib()
+        # what the time was spent on: residual evaluations (all / with the tangent) and
+        # linear solves (this process' part of the run)
+        summary["evaluations"] = {**sc.counts, "linear_solves": solve_count[0]}
         if obs.checkpoints:
             log.info("checkpoints: %d written, %.2f ms each", obs.checkpoints,
                      1e3 * obs.timing["checkpoint"] / obs.checkpoints,

@@ -503,6 +503,8 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
                     best = (rn_try, alpha, u_try, R_try, None, info_try)
                 if rn_try <= (1.0 - opts.ls_beta * alpha) * rn:
                     break
+                if _ls_hopeless(opts, alpha, best[0], rn):
+                    break
             rn_new, alpha, u_new, R_new, K_new, info_new = best
             if K_new is None or last != alpha:
                 R_new, K_new, info_new = fun(u_new, True)
@@ -513,6 +515,17 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
     return NewtonResult(u, False, opts.max_iterations, "no convergence in "
                         f"{opts.max_iterations} iterations (|R| = {np.linalg.norm(R):.3e})",
                         rows, info)
+
+
+def _ls_hopeless(opts: NewtonOptions, alpha: float, best: float, start: float) -> bool:
+    """With ``opts.ls_stall`` on: the line search has halved the step down to
+    ``ls_stall_alpha`` without any trial below the starting merit. It stops there and takes
+    the best trial, as it would after ``ls_max`` failed halvings: halving on could only find
+    a step the stall rule counts as short anyway (measured on the 1250-disk compression:
+    223 of 1337 iterations ended at 1/256, each after 8 trials and a new tangent, a third
+    of all residual evaluations; on 10 x 20 disks the rule saves 25 % of the evaluations
+    and costs 18 % more iterations, the same peak)."""
+    return opts.ls_stall > 0 and alpha <= opts.ls_stall_alpha and not best < start
 
 
 def _ls_short(opts: NewtonOptions, rows: list[dict], info: dict, count: int) -> int:
@@ -668,6 +681,8 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
                     best = (m_try, alpha, u_try, t_try, R_try, None, None, info_try,
                             g_try, gu_try, gt_try)
                 if m_try <= (1.0 - opts.ls_beta * alpha) * m0:
+                    break
+                if _ls_hopeless(opts, alpha, best[0], m0):
                     break
             (m_new, alpha, u_new, t_new, R_new, K_new, q_new, info_new,
              g_new, gu_new, gt_new) = best

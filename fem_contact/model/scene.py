@@ -139,6 +139,7 @@ class Scene:
         # wall time [s] spent in contact evaluation (search, kinematics, law, element
         # vectors) and in assembly (scatter, sparse matrix, node map) by residual()
         self.timing = {"contact": 0.0, "assembly": 0.0}
+        self.counts = {"residuals": 0, "tangents": 0}  # residual() calls, with a tangent
         self._pattern = None  # TangentPattern of the last tangent's contact entries
         self.pattern_builds = 0  # how often one was built (a new set of contact pairs)
 
@@ -361,6 +362,8 @@ class Scene:
         """Internal force R(U) (n_dofs,) and tangent (CSR) or None; info dict."""
         t_start = time.perf_counter()
         t_contact = 0.0
+        self.counts["residuals"] += 1
+        self.counts["tangents"] += bool(tangent)
         R = self.K_bodies @ U
         Uc = self.contact_U(U)
         nc = len(Uc)
