@@ -81,16 +81,16 @@ def _counted(fun):
 
 
 def test_a_hopeless_line_search_stops_at_ls_stall_alpha():
-    """With ls_stall on, a line search with no trial below the starting residual stops at
+    """With ls_giveup (and ls_stall) on, a line search with no trial below the start stops at
     ls_stall_alpha (1/16: 4 trials) instead of halving on to 1/256 (8 trials); the step it
     takes and the stall decision are the same, with fewer residual evaluations."""
     f_on, on = _counted(_kinked())
-    res_on = newton(f_on, np.zeros(1), NewtonOptions(ls_stall=2))
+    res_on = newton(f_on, np.zeros(1), NewtonOptions(ls_stall=2, ls_giveup=True))
     f_off, off = _counted(_kinked())
-    res_off = newton(f_off, np.zeros(1), NewtonOptions(ls_stall=2, ls_stall_alpha=1 / 256))
+    res_off = newton(f_off, np.zeros(1), NewtonOptions(ls_stall=2))
     assert res_on.iterations == res_off.iterations == 2
     assert [r["alpha"] for r in res_on.rows[:-1]] == [1 / 16, 1 / 16]
-    assert [r["alpha"] for r in res_off.rows[:-1]] == [1 / 256, 1 / 256]
+    assert [r["alpha"] for r in res_off.rows[:-1]] == [1 / 256, 1 / 256]  # off by default
     # first evaluation, then per iteration: the full step, the trials, a new tangent
     assert len(on) == 1 + 2 * (1 + 4 + 1)
     assert len(off) == 1 + 2 * (1 + 8 + 1)
@@ -106,5 +106,5 @@ def test_the_rule_leaves_a_line_search_that_finds_a_decrease():
         K = sp.csr_matrix(np.array([[-1.0 / 3.2]])) if tangent else None  # du = 3.2
         return R, K, {"changes": 0}
 
-    res = newton(fun, np.zeros(1), NewtonOptions(ls_stall=2, max_iterations=1))
+    res = newton(fun, np.zeros(1), NewtonOptions(ls_stall=2, ls_giveup=True, max_iterations=1))
     assert res.rows[0]["alpha"] == 1 / 8

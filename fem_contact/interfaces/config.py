@@ -599,6 +599,8 @@ class Solver(_Model):
     # give up an attempt (cut back) after this many iterations in a row whose line search
     # took at most 1/16 of the Newton step with no contact state change (0: off)
     ls_stall: _I(ge=0) = 0
+    # with ls_stall: a line search with no trial below the start by 1/16 stops there
+    ls_giveup: StrictBool = False
     max_cutbacks: _I(ge=0) = 10
     growth: _F(gt=1) = 1.5
     easy_iterations: _I(ge=1) = 4

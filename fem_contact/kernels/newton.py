@@ -53,6 +53,11 @@ class NewtonOptions:
     # helps, measured on the macro lattice); 0: off
     ls_stall: int = 0
     ls_stall_alpha: float = 1.0 / 16.0
+    # with ls_stall on: stop a line search that has found no trial below the start by
+    # ls_stall_alpha (see _ls_hopeless); off by default: measured, it saves a quarter of
+    # the residual evaluations of the macro compression but makes the macro tension case
+    # stall at its peak
+    ls_giveup: bool = False
     linear_solver: str = "auto"
 
 
@@ -518,14 +523,16 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
 
 
 def _ls_hopeless(opts: NewtonOptions, alpha: float, best: float, start: float) -> bool:
-    """With ``opts.ls_stall`` on: the line search has halved the step down to
+    """With ``opts.ls_giveup`` and ``opts.ls_stall`` on: the line search has halved the step down to
     ``ls_stall_alpha`` without any trial below the starting merit. It stops there and takes
     the best trial, as it would after ``ls_max`` failed halvings: halving on could only find
     a step the stall rule counts as short anyway (measured on the 1250-disk compression:
     223 of 1337 iterations ended at 1/256, each after 8 trials and a new tangent, a third
     of all residual evaluations; on 10 x 20 disks the rule saves 25 % of the evaluations
-    and costs 18 % more iterations, the same peak)."""
-    return opts.ls_stall > 0 and alpha <= opts.ls_stall_alpha and not best < start
+    and costs 18 % more iterations, the same peak). The 1250-disk tension case stalls at its
+    peak with it (10 cut-backs in a row), and completes without: opt-in."""
+    return (opts.ls_giveup and opts.ls_stall > 0 and alpha <= opts.ls_stall_alpha
+            and not best < start)
 
 
 def _ls_short(opts: NewtonOptions, rows: list[dict], info: dict, count: int) -> int:
