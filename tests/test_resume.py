@@ -38,7 +38,7 @@ import pytest
 from fem_contact.interfaces.cli import main
 from fem_contact.interfaces.config import load_case
 from fem_contact.interfaces.output import ResultWriter, read_checkpoint, read_history
-from fem_contact.interfaces.runner import resume_point, run_case
+from fem_contact.interfaces.runner import RESUME_KEYS, TIMING_KEYS, resume_point, run_case
 
 REPO = Path(__file__).resolve().parents[1]
 TUFF = REPO / "cases" / "tuff_micro_compression.toml"
@@ -48,8 +48,9 @@ SNAP_SETS = ["output.vtk=true", "output.vtk_every=3"]
 # a soft block bonded by the softening law: it snaps back (see test_path_following.py)
 SOFT = ["materials.grain.E=3e9", "loading.amplitudes.programme=[[0.0,0.0],[1.0,-60.0]]",
         "output.vtk=false", "output.plots=false"]
-IGNORED_KEYS = {"wall_time", "time_build", "time_output", "time_split", "peak_memory_mib",
-                "resumed_from_step"}
+# the summary keys that change between a run and its resumption (the runner's own list:
+# timings, cost counters of the invocation, where it resumed)
+IGNORED_KEYS = set(TIMING_KEYS) | set(RESUME_KEYS)
 
 
 # --------------------------------------------------------------------------- helpers
