@@ -4,7 +4,6 @@ a free rigid mode is a singular tangent; which runs use it."""
 
 import numpy as np
 import pytest
-import scipy.sparse as sp
 
 from fem_contact.errors import SingularTangentError
 from fem_contact.interfaces.bench_specimen import (
@@ -134,4 +133,3 @@ def test_two_level_on_a_case_without_condensed_disks_names_the_key():
 
 def test_constants_are_ordered():
     assert 0 < two_level.ETA_STOP < two_level.ETA_ACCEPT < 1e-10
-    assert isinstance(sp.csr_matrix, type)

@@ -154,6 +154,7 @@ class TwoLevelSolver:
                 f"{d[j]:.2e}, {d[j] / ref[j] if ref[j] else 0.0:.1e} of its scale: a free "
                 "rigid-body mode): " + _SINGULAR_HINT)
         self._K, self._Ac, self._KP = K.copy(), Ac, KP
+        self._absK = abs(K)  # the backward error's scale
         return Ac, KP
 
     @staticmethod
@@ -213,7 +214,7 @@ class TwoLevelSolver:
             g[j] = cs[j] * g[j]
             if den is None:  # |K| |x| after the first iteration (hardly changes later)
                 x1 = Z[0] * (g[0] / H[0, 0]) if H[0, 0] else np.zeros(n)
-                den = float(np.linalg.norm(abs(K) @ np.abs(x1))) + beta
+                den = float(np.linalg.norm(self._absK @ np.abs(x1))) + beta
             if abs(g[j + 1]) <= ETA_STOP * den:  # |g[j + 1]| = |b - K x_j|
                 break
         k = j + 1
@@ -239,7 +240,7 @@ class TwoLevelSolver:
         eta = np.full(B.shape[1], np.inf)
         if np.all(np.isfinite(x)):  # the backward error of the result, from scratch
             nb = self._norms(b)
-            den = self._norms(abs(K) @ np.abs(x)) + nb
+            den = self._norms(self._absK @ np.abs(x)) + nb
             den[den == 0.0] = 1.0
             eta = self._norms(b - K @ x) / den
         self.iterations = (self.iterations + [it])[-50:]

@@ -299,6 +299,12 @@ class DiskGroup:
         (2 n_nodes, 2): ``u_x = u_c - theta (Y - Y_c)``, ``u_y = v_c + theta (X - X_c)``."""
         if self.model != "rigid":
             return None
+        return self._rigid_map()
+
+    def _rigid_map(self):
+        """(cols, coef) (2 n_nodes, 2): each table DOF as a rigid motion of its copy's
+        (u_c, v_c, theta) at 3 c .. 3 c + 2 (the rigid model's unknowns; the condensed
+        model's coarse space)."""
         n_t = self.n_nodes
         Xl = self.X_local  # relative to the centre
         j = self.node_copy
@@ -318,14 +324,10 @@ class DiskGroup:
         and the template's :meth:`DiskTemplate.smoother_inverse`."""
         if self.model != "condensed":
             raise ValueError(f"coarse modes are for condensed disks, not {self.model!r}")
-        n_t = self.n_nodes
-        Xl = self.X_local
-        j = self.node_copy
-        ar = np.arange(n_t)
-        rows = np.concatenate([2 * ar, 2 * ar, 2 * ar + 1, 2 * ar + 1])
-        cols = np.concatenate([3 * j, 3 * j + 2, 3 * j + 1, 3 * j + 2])
-        vals = np.concatenate([np.ones(n_t), -Xl[:, 1], np.ones(n_t), Xl[:, 0]])
-        P = sp.csr_matrix((vals, (rows, cols)), shape=(self.n_dofs, 3 * self.n_copies))
+        cols, coef = self._rigid_map()
+        rows = np.repeat(np.arange(self.n_dofs), cols.shape[1])
+        P = sp.csr_matrix((coef.ravel(), (rows, cols.ravel())),
+                          shape=(self.n_dofs, 3 * self.n_copies))
         blocks = []
         for k, tk in enumerate(self.templates):
             ck = np.nonzero(self.classes == k)[0]

@@ -282,43 +282,36 @@ class Scene:
         pos = -np.ones(self.n_dofs, dtype=np.int64)
         pos[free] = np.arange(len(free))
         smoothed = np.zeros(self.n_dofs, dtype=bool)
-        cols, blocks = [], []
+        rows, cols, vals, blocks = [], [], [], []
+        m = 0  # coarse unknowns so far
         for i, b in enumerate(self.bodies):
-            if getattr(b, "model", None) != "condensed" or not hasattr(b, "coarse_modes"):
+            if getattr(b, "model", None) != "condensed":
                 continue
             Pg, bl = b.coarse_modes()
             off = self.body_offset[i]
-            copy_ok = np.ones(b.n_copies, dtype=bool)
-            # a copy with a prescribed DOF is not smoothed
+            # a copy with a prescribed DOF is not smoothed (its free DOFs: coarse unknowns)
             dof_copy = np.repeat(b.node_copy, 2)
-            fixed_copy = np.unique(dof_copy[pos[off + np.arange(b.n_dofs)] < 0])
-            copy_ok[fixed_copy] = False
+            copy_ok = np.ones(b.n_copies, dtype=bool)
+            copy_ok[dof_copy[pos[off + np.arange(b.n_dofs)] < 0]] = False
             for dofs, Binv in bl:
                 ok = copy_ok[dof_copy[dofs[:, 0]]]
                 if np.any(ok):
                     blocks.append((pos[off + dofs[ok]], Binv))
                     smoothed[off + dofs[ok].ravel()] = True
-            keep = np.repeat(copy_ok, 3)
-            Pc = sp.csr_matrix(Pg)[:, np.nonzero(keep)[0]]
-            cols.append((off, Pc))
-        if not cols:
+            # the smoothed copies' rigid modes (their rows: all free)
+            C = sp.csr_matrix(Pg)[:, np.nonzero(np.repeat(copy_ok, 3))[0]].tocoo()
+            rows.append(pos[off + C.row])
+            cols.append(m + C.col)
+            vals.append(C.data)
+            m += C.shape[1]
+        if not blocks:
             return None
-        m_rigid = sum(Pc.shape[1] for _, Pc in cols)
         rest = free[~smoothed[free]]
-        rows_, cols_, vals_ = [], [], []
-        c0 = 0
-        for off, Pc in cols:
-            C = Pc.tocoo()
-            rows_.append(pos[off + C.row])
-            cols_.append(c0 + C.col)
-            vals_.append(C.data)
-            c0 += Pc.shape[1]
-        rows_.append(pos[rest])
-        cols_.append(m_rigid + np.arange(len(rest)))
-        vals_.append(np.ones(len(rest)))
-        r, c, v = map(np.concatenate, (rows_, cols_, vals_))
-        ok = r >= 0
-        P = sp.csr_matrix((v[ok], (r[ok], c[ok])), shape=(len(free), m_rigid + len(rest)))
+        rows.append(pos[rest])
+        cols.append(m + np.arange(len(rest)))
+        vals.append(np.ones(len(rest)))
+        P = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                          shape=(len(free), m + len(rest)))
         return CoarseSpace(P, blocks)
 
     # ------------------------------------------------------------------ contact

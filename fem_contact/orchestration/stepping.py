@@ -157,7 +157,7 @@ def make_solver(method: str, scene, free):
     if method == "direct":
         return DirectSolver("auto")
     if method in ("auto", "two_level"):
-        space = scene.coarse_space(free) if hasattr(scene, "coarse_space") else None
+        space = scene.coarse_space(free)
         smoothed = 0 if space is None else sum(idx.size for idx, _ in space.blocks)
         if method == "two_level" and space is None:
             raise ValueError("solver.linear_solver = 'two_level' needs condensed disks "
