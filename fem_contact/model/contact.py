@@ -62,6 +62,39 @@ class ContactEvaluation:
     failed: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
 
+#: the most segments per contact group for which every segment of a slave node's group is a
+#: candidate of its search (no tree; an assembly's groups hold a handful)
+GROUP_CANDIDATES_MAX = 16
+
+
+@dataclass(frozen=True)
+class _TiedPairs:
+    """The bonded slave nodes of an interface and their constant pair data."""
+
+    idx: np.ndarray  # (B,) slave indices of the bonded nodes (intact or broken)
+    seg: np.ndarray  # (B,) their bond segments
+    pdofs: np.ndarray  # (B, 6) pair DOFs [slave, segment start, segment end]
+    dg: np.ndarray  # (B, 6) d g / d pdofs in the bond frame (constant)
+    ds: np.ndarray  # (B, 6) d s / d pdofs
+    free: np.ndarray  # slave indices of the unbonded nodes (they search)
+
+
+def _group_table(slave_group, seg_group):
+    """(n_groups, k) segments of each contact group, -1 padded, or None when a group has
+    more than GROUP_CANDIDATES_MAX segments."""
+    if len(seg_group) == 0:
+        return None
+    n_groups = int(max(slave_group.max(initial=0), seg_group.max())) + 1
+    counts = np.bincount(seg_group, minlength=n_groups)
+    if counts.max() > GROUP_CANDIDATES_MAX:
+        return None
+    order = np.argsort(seg_group, kind="stable")
+    start = np.cumsum(counts) - counts
+    table = -np.ones((n_groups, int(counts.max())), dtype=np.int64)
+    table[seg_group[order], np.arange(len(order)) - start[seg_group[order]]] = order
+    return table
+
+
 class ContactInterface:
     """One pass of node-to-segment contact (see the module docstring).
 
@@ -134,6 +167,9 @@ class ContactInterface:
         if self.grouped:
             ext = float(np.ptp(X, axis=0).max()) if len(X) else 1.0
             self._group_sep = 100.0 * (ext + self.search_distance)
+        # candidate segments per contact group (n_groups, k), -1 padded, where the groups
+        # are small (an assembly's pairs of grains, a platen); else None: a KD-tree search
+        self._group_segments = _group_table(self.slave_group, self.seg_group)
         self.bond_id = None  # (S,) bond of each slave node (assemblies), else found by search
         self.bond_frame = None  # (S, 2) given bond normals (assemblies), else from the mesh
         # master chains: order, arc coordinates (reference), closed loops
@@ -147,6 +183,13 @@ class ContactInterface:
         S = len(self.slaves)
         self.g0 = np.zeros(S)
         self.bonded = np.zeros(S, dtype=bool)
+        # bond frames (set_bonds): master point xi_0, normal, tangent, slip offset, gradients
+        self.bond_xi0 = np.zeros(S)
+        self.bond_n = np.zeros((S, 2))
+        self.bond_t = np.zeros((S, 2))
+        self.bond_s0 = np.zeros(S)
+        self._bond_dg = np.zeros((S, 6))
+        self._bond_ds = np.zeros((S, 6))
         self.state = law.initial_state(S, self.bonded)
         self.seg_c = -np.ones(S, dtype=np.int64)  # committed contact segment
         self.xi_c = np.zeros(S)  # committed projection on it
@@ -159,6 +202,7 @@ class ContactInterface:
         self._trial_seg = None
         self._trial_xi = None
         self._k_pattern = None  # (pair DOFs, K_rows, K_cols) of the last tangent
+        self._tied = None  # _TiedPairs of the bonds (made by evaluate; set_bonds resets it)
         self.last: ContactEvaluation | None = None
         self._last_flags = np.zeros(S, dtype=np.uint8)  # per slave, previous evaluation
         self.changes = 0  # slave nodes whose state flags changed since the last evaluation
@@ -175,7 +219,7 @@ class ContactInterface:
         """
         U0 = np.zeros(int(self.dofs.max()) + 1)
         Xseg = self._seg_coords(U0)
-        seg, xi, _, _ = self._closest(self.X[self.slaves], Xseg, clip=True)
+        seg, xi, _, _ = self._closest(self.X[self.slaves], U0, clip=True)
         _, g = nts.project(self.X[self.slaves], Xseg[seg, 0], Xseg[seg, 1])
         return seg, xi, g, Xseg
 
@@ -253,26 +297,10 @@ class ContactInterface:
         self._bond_dg = (coef[:, :, None] * self.bond_n[:, None, :]).reshape(-1, 6)
         self._bond_ds = (coef[:, :, None] * self.bond_t[:, None, :]).reshape(-1, 6)
         self.state = self.law.initial_state(len(self.slaves), bonded)
+        self._tied = None
         log.info("contact %s: %d of %d slave nodes bonded", self.name, int(bonded.sum()),
                  len(bonded))
         return bonded
-
-    def _bond_kinematics(self, p_sl, r, d):
-        """The linear bond-frame kinematics of the pairs of slaves ``p_sl`` (bonds, intact
-        or broken): ``g = (x_s - x_m(xi_0)) . n_b`` and ``s = (x_s - x_m(xi_0)) . t_b - s_0``,
-        with ``x_m(xi_0) = x_1 + xi_0 d``: linear in the pair's DOFs (gradients constant,
-        Hessians zero; no projection needed). Every array is new (the caller may write
-        the rows of other pairs into them)."""
-        xi0 = self.bond_xi0[p_sl]
-        nb, tb = self.bond_n[p_sl], self.bond_t[p_sl]
-        rel = r - xi0[:, None] * d
-        qq = np.einsum("ij,ij->i", d, d)
-        z = np.zeros((0, 6, 6))  # Hessians: none (linear frames; Kinematics.fixed)
-        return nts.Kinematics(
-            np.einsum("ij,ij->i", rel, nb), np.einsum("ij,ij->i", r, d) / qq,
-            np.einsum("ij,ij->i", rel, tb) - self.bond_s0[p_sl], nb, tb, np.sqrt(qq),
-            self._bond_dg[p_sl], self._bond_ds[p_sl], z, z,
-            fixed=np.ones(len(p_sl), dtype=bool))
 
     # ------------------------------------------------------------------ geometry
     def _current(self, U, idx):
@@ -281,42 +309,55 @@ class ContactInterface:
     def _seg_coords(self, U):
         return self._current(U, self.segments.reshape(-1)).reshape(-1, 2, 2)
 
-    def _closest(self, xs, seg_x, *, clip: bool = False, group=None):
-        """Closest master segment of each point xs (n, 2): (seg, xi, g, found).
+    def _closest(self, xs, U, *, clip: bool = False, group=None):
+        """Closest master segment of each point xs (n, 2) at displacement U:
+        (seg, xi, g, found).
 
-        ``clip=False``: among the k nearest segments, those whose projection lies on the
+        ``clip=False``: among the candidate segments, those whose projection lies on the
         segment (within xi_tol), smallest |g|. ``clip=True``: smallest distance to the
-        segment (projection clipped), always found. ``group`` (n,): the points' contact
-        groups (default: the slave nodes'); only segments of the same group are candidates
-        (the KD-tree has the group as a third coordinate, far apart).
+        segment (projection clipped), always found among the candidates. ``group`` (n,):
+        the points' contact groups (default: the slave nodes'); only segments of the same
+        group are candidates. Candidates: every segment of the point's group when no group
+        has more than ``GROUP_CANDIDATES_MAX`` (an assembly: a few per pair of grains; no
+        tree), else the ``k`` nearest segment midpoints (a KD-tree over the current
+        midpoints, the group as a third coordinate, far apart).
         """
-        mid = 0.5 * (seg_x[:, 0] + seg_x[:, 1])
-        if self.grouped:
-            if group is None:
-                group = self.slave_group
-            sep = self._group_sep
-            tree = cKDTree(np.column_stack([mid, sep * self.seg_group]))
-            _, cand = tree.query(np.column_stack([xs, sep * group]), k=self.k)
+        if group is None:
+            group = self.slave_group
+        n = len(xs)
+        if self._group_segments is not None:
+            cand = self._group_segments[group]  # (n, k), -1 padded
+            present = cand >= 0
+            cand = np.where(present, cand, 0)
+            k = cand.shape[1]
+            c = cand.reshape(-1)
+            ends = self._current(U, self.segments[c].reshape(-1)).reshape(-1, 2, 2)
+            x1, x2 = ends[:, 0], ends[:, 1]
         else:
-            _, cand = cKDTree(mid).query(xs, k=self.k)
-        cand = np.asarray(cand).reshape(len(xs), self.k)
-        n, k = cand.shape
-        c = cand.reshape(-1)
-        xi, g = nts.project(np.repeat(xs, k, axis=0), seg_x[c, 0], seg_x[c, 1])
+            seg_x = self._seg_coords(U)
+            mid = 0.5 * (seg_x[:, 0] + seg_x[:, 1])
+            if self.grouped:
+                sep = self._group_sep
+                tree = cKDTree(np.column_stack([mid, sep * self.seg_group]))
+                _, cand = tree.query(np.column_stack([xs, sep * group]), k=self.k)
+            else:
+                _, cand = cKDTree(mid).query(xs, k=self.k)
+            cand = np.asarray(cand).reshape(n, self.k)
+            k = self.k
+            present = (self.seg_group[cand] == group[:, None]) if self.grouped else True
+            c = cand.reshape(-1)
+            x1, x2 = seg_x[c, 0], seg_x[c, 1]
+        xi, g = nts.project(np.repeat(xs, k, axis=0), x1, x2)
         xi = xi.reshape(n, k)
         g = g.reshape(n, k)
         if clip:
             xc = np.clip(xi, 0.0, 1.0)
-            pts = seg_x[cand, 0] + xc[..., None] * (seg_x[cand, 1] - seg_x[cand, 0])
+            pts = (x1 + xc.reshape(-1, 1) * (x2 - x1)).reshape(n, k, 2)
             score = np.linalg.norm(pts - xs[:, None, :], axis=2)
             xi = xc
-            if self.grouped:
-                score = np.where(self.seg_group[cand] == group[:, None], score, np.inf)
         else:
-            valid = (xi >= -self.xi_tol) & (xi <= 1.0 + self.xi_tol)
-            if self.grouped:
-                valid &= self.seg_group[cand] == group[:, None]
-            score = np.where(valid, np.abs(g), np.inf)
+            score = np.where((xi >= -self.xi_tol) & (xi <= 1.0 + self.xi_tol), np.abs(g), np.inf)
+        score = np.where(present, score, np.inf)
         j = np.argmin(score, axis=1)
         rows = np.arange(n)
         return cand[rows, j], xi[rows, j], g[rows, j], np.isfinite(score[rows, j])
@@ -343,15 +384,17 @@ class ContactInterface:
         Gives nodes without contact history their reference point, and (``modified``)
         splits the slave areas onto the master segments for this step.
         """
-        seg_x = self._seg_coords(U)
-        xs = self._current(U, self.slaves)
-        seg, xi, g, found = self._closest(xs, seg_x)
         self.broke_in_step = np.zeros(len(self.slaves), dtype=bool)
-        new = (self.seg_c < 0) & found
-        self.seg_c[new] = seg[new]
-        self.xi_c[new] = xi[new]
+        # one-pass: only the nodes without history search; the area split needs them all
+        idx = (np.arange(len(self.slaves)) if self.algorithm == "modified"
+               else np.flatnonzero(self.seg_c < 0))
+        seg, xi, g, found = self._closest(self._current(U, self.slaves[idx]), U,
+                                          group=self.slave_group[idx])
+        new = (self.seg_c[idx] < 0) & found
+        self.seg_c[idx[new]] = seg[new]
+        self.xi_c[idx[new]] = xi[new]
         if self.algorithm == "modified":
-            self._pieces = self._split_areas(U, seg_x, seg, xi, found)
+            self._pieces = self._split_areas(U, self._seg_coords(U), seg, xi, found)
 
     def commit(self):
         """Accept the trial history of the last evaluation (after global convergence)."""
@@ -425,7 +468,7 @@ class ContactInterface:
         # arc coordinate along the master chains at the step start (current lengths)
         arc_start = self._arc_starts(L)
         ends = np.concatenate([xp, xn])
-        es, exi, _, _ = self._closest(ends, seg_x, clip=True,
+        es, exi, _, _ = self._closest(ends, U, clip=True,
                                       group=np.concatenate([self.slave_group] * 2))
         a_end = arc_start[es] + exi * L[es]
         a, b = a_end[:S], a_end[S:]
@@ -500,39 +543,57 @@ class ContactInterface:
         return arc
 
     # ------------------------------------------------------------------ evaluation
-    def evaluate(self, U, *, tangent: bool = True) -> ContactEvaluation:
-        """Residual and tangent contributions at global displacement U (trial history kept)."""
-        seg_x = self._seg_coords(U)
-        xs_all = self._current(U, self.slaves)
-        # bonded nodes, intact or broken, stay on their bond segment and frame: a broken bond
-        # is a matching crack whose faces keep the bond's frame (small sliding; sliding
-        # beyond the bond's extent after a break is not modelled); only the others search
-        tied = self.bonded.copy()
-        S = len(self.slaves)
-        if not tied.any():
-            seg, xi, g, found = self._closest(xs_all, seg_x)
-        else:
-            seg = self.seg_bond.copy()
-            xi = np.zeros(S)
-            g = np.zeros(S)
-            found = np.ones(S, dtype=bool)
-            free = ~tied
-            if free.any():
-                sf, xif, gf, ff = self._closest(xs_all[free], seg_x,
-                                                group=self.slave_group[free])
-                seg[free], xi[free], g[free], found[free] = sf, xif, gf, ff
-            sb = seg[tied]
-            xi[tied], g[tied] = nts.project(xs_all[tied], seg_x[sb, 0], seg_x[sb, 1])
-        near = found & ((np.abs(g) < self.search_distance) | tied)
+    def _tied_pairs(self) -> _TiedPairs:
+        """The bonded slave nodes (intact or broken bonds) and their constant pair data,
+        made once per set of bonds (:meth:`set_bonds`)."""
+        tp = self._tied
+        if tp is None:
+            idx = np.flatnonzero(self.bonded)
+            seg = self.seg_bond[idx]
+            pdofs = np.concatenate([self.dofs[self.slaves[idx]], self.dofs[self.segments[seg, 0]],
+                                    self.dofs[self.segments[seg, 1]]], axis=1)
+            tp = self._tied = _TiedPairs(idx, seg, pdofs, self._bond_dg[idx],
+                                         self._bond_ds[idx], np.flatnonzero(~self.bonded))
+        return tp
 
+    def evaluate(self, U, *, tangent: bool = True) -> ContactEvaluation:
+        """Residual and tangent contributions at global displacement U (trial history kept).
+
+        Bonded nodes, intact or broken, stay on their bond segment and frame (a broken bond
+        is a matching crack whose faces keep the bond's frame: small sliding; sliding beyond
+        the bond's extent after a break is not modelled): their gap and slip are linear in
+        the pair's DOFs, ``g - g_0 = dg . u`` and ``s = ds . u`` with the constant gradients
+        of :meth:`set_bonds`, so they need neither a search nor a projection (measured on the
+        1250-disk specimen: 15042 of its 15750 slave nodes). Only the others search. The
+        pairs are the bonded nodes first, then the unbonded nodes found in contact.
+        """
+        tp = self._tied_pairs()
+        law = self.law
+        # the bonds: linear kinematics in their fixed frames
+        u6 = U[tp.pdofs]
+        gd = np.einsum("ij,ij->i", tp.dg, u6)  # g - g_0
+        sd = np.einsum("ij,ij->i", tp.ds, u6)  # slip in the bond frame from the stress-free state
+        # the unbonded nodes: search, projection kinematics
+        trial_seg = self.seg_c.copy()
+        trial_xi = self.xi_c.copy()
+        free = tp.free
+        f_sl = free[:0]
+        if len(free):
+            sf, xif, gf, ff = self._closest(self._current(U, self.slaves[free]), U,
+                                            group=self.slave_group[free])
+            trial_seg[free[ff]] = sf[ff]
+            trial_xi[free[ff]] = xif[ff]
+            near = ff & (np.abs(gf) < self.search_distance)
+            f_sl, f_seg, f_xi = free[near], sf[near], xif[near]
         # trial history: every slave node starts "open"; pairs in contact overwrite it
         trial = {k: v.copy() for k, v in self.state.items()}
         trial["eps_t_p"] = trial["eps_t"].copy()
-        self._trial_seg = np.where(found, seg, self.seg_c)
-        self._trial_xi = np.where(found, xi, self.xi_c)
+        self._trial_seg = trial_seg
+        self._trial_xi = trial_xi
         self._trial_state = trial
 
-        p_sl = np.nonzero(near)[0]
+        nt = len(tp.idx)
+        p_sl = np.concatenate([tp.idx, f_sl])
         m = len(p_sl)
         if m == 0:
             ev = ContactEvaluation(np.zeros(0, np.int64), np.zeros(0), None, None, None,
@@ -542,39 +603,49 @@ class ContactInterface:
             self._last_flags = flags
             self.last = ev
             return ev
-        p_seg = seg[p_sl]
-        nodes_s = self.slaves[p_sl]
-        n1 = self.segments[p_seg, 0]
-        n2 = self.segments[p_seg, 1]
-        xi_ref = self._xi_ref_pairs(p_sl, p_seg)
-        xi_ref = np.where(np.isnan(xi_ref), xi[p_sl], xi_ref)
-        # r = x_s - x_1 and d = x_2 - x_1 as (reference difference) + (displacement
-        # difference): forming x = X + u first would cancel digits (a gap of 1e-9 m on
-        # coordinates of 1 m, times a penalty of 1e14 Pa/m, is a pressure error of 0.01 Pa)
-        r = (self.X[nodes_s] - self.X[n1]) + (U[self.dofs[nodes_s]] - U[self.dofs[n1]])
-        d = (self.X[n2] - self.X[n1]) + (U[self.dofs[n2]] - U[self.dofs[n1]])
-        fixed_frame = tied[p_sl]
-        if fixed_frame.all():  # only intact or broken bonds: no projection kinematics
-            kin = self._bond_kinematics(p_sl, r, d)
-        elif not fixed_frame.any():
-            kin = nts.kinematics(r, np.zeros_like(r), d, xi_ref, second=tangent)
-        else:  # projection kinematics for the free pairs only, bond frames for the others
-            nf = np.flatnonzero(~fixed_frame)
-            kf = nts.kinematics(r[nf], np.zeros_like(r[nf]), d[nf], xi_ref[nf],
-                                second=tangent)
-            # every pair in bond form (the free pairs' rows are overwritten: the free pairs
-            # are the few, the bonds the many)
-            kin = _with_free_rows(self._bond_kinematics(p_sl, r, d), kf, nf, fixed_frame)
-        law = self.law
+        if len(f_sl):
+            nodes_f = self.slaves[f_sl]
+            n1 = self.segments[f_seg, 0]
+            n2 = self.segments[f_seg, 1]
+            xi_ref = self._xi_ref_pairs(f_sl, f_seg)
+            xi_ref = np.where(np.isnan(xi_ref), f_xi, xi_ref)
+            # r = x_s - x_1 and d = x_2 - x_1 as (reference difference) + (displacement
+            # difference): forming x = X + u first would cancel digits (a gap of 1e-9 m on
+            # coordinates of 1 m, times a penalty of 1e14 Pa/m, is a pressure error of
+            # 0.01 Pa)
+            r = (self.X[nodes_f] - self.X[n1]) + (U[self.dofs[nodes_f]] - U[self.dofs[n1]])
+            d = (self.X[n2] - self.X[n1]) + (U[self.dofs[n2]] - U[self.dofs[n1]])
+            kf = nts.kinematics(r, np.zeros_like(r), d, xi_ref, second=tangent)
+            f_pdofs = np.concatenate([self.dofs[nodes_f], self.dofs[n1], self.dofs[n2]],
+                                     axis=1)
+        else:
+            f_seg = f_sl
+            z1, z2, z6 = np.zeros(0), np.zeros((0, 2)), np.zeros((0, 6))
+            z66 = np.zeros((0, 6, 6)) if tangent else None
+            kf = nts.Kinematics(z1, z1, z1, z2, z2, z1, z6, z6, z66, z66)
+            f_pdofs = np.zeros((0, 6), dtype=np.int64)
+        p_seg = np.concatenate([tp.seg, f_seg])
+        ib = tp.idx
+        fixed = np.zeros(m, dtype=bool)
+        fixed[:nt] = True
+        # the bonds' frames are fixed: no Hessians (Kinematics.fixed); their "length" is the
+        # reference one (only rotating frames use it)
+        kin = nts.Kinematics(
+            np.concatenate([self.g0[ib] + gd, kf.g]), np.concatenate([self.bond_xi0[ib], kf.xi]),
+            np.concatenate([sd, kf.s]), np.concatenate([self.bond_n[ib], kf.normal]),
+            np.concatenate([self.bond_t[ib], kf.tangent]),
+            np.concatenate([self.seg_len0[tp.seg], kf.length]),
+            np.concatenate([tp.dg, kf.dg]), np.concatenate([tp.ds, kf.ds]), kf.d2g, kf.d2s,
+            fixed=fixed)
         old = {k: v[p_sl] for k, v in self.state.items()}
         if self.freeze_breakage and "broken" in old and self.broke_in_step[p_sl].any():
             # remedy for active-set cycling: a bond that broke in an earlier iteration of
             # this attempt stays broken (breakage is irreversible within the step too)
             old["broken"] = np.where(self.broke_in_step[p_sl], 1.0, old["broken"])
-        eps_n = -(kin.g - self.g0[p_sl]) / law.l_n
-        eps_t = old["eps_t"] + kin.s / law.l_t
-        # intact bonds: kin.s is the total slip in the bond frame, not an increment
-        eps_t = np.where(fixed_frame, kin.s / law.l_t, eps_t)
+        # bonds: the strains from the stress-free state (no round-off of g_0 + gd - g_0);
+        # kf.s is the slip of this step (an increment), sd the bond's total slip
+        eps_n = np.concatenate([-gd, -(kf.g - self.g0[f_sl])]) / law.l_n
+        eps_t = np.concatenate([sd / law.l_t, old["eps_t"][nt:] + kf.s / law.l_t])
         out = law.update(eps_n, eps_t, old, area=self.weights[p_sl])
         for k, v in out.state.items():
             trial[k][p_sl] = v
@@ -584,7 +655,7 @@ class ContactInterface:
         flags[p_sl] = out.flags
         self.changes = int(np.count_nonzero(flags != self._last_flags))
         self._last_flags = flags
-        pdofs = np.concatenate([self.dofs[nodes_s], self.dofs[n1], self.dofs[n2]], axis=1)
+        pdofs = np.concatenate([tp.pdofs, f_pdofs]) if len(f_sl) else tp.pdofs
 
         if self.algorithm == "one_pass" or self._pieces is None:
             res, Ke = nts.element_vectors(kin, out.sigma_n, out.tau, out.D, self.weights[p_sl],
@@ -680,17 +751,6 @@ class ContactInterface:
             "flags": out.flags,
             "state": {k: v[sl] for k, v in self._trial_state.items()},
         }
-
-
-def _with_free_rows(kb, kf, free, fixed):
-    """The Kinematics ``kb`` of all pairs in bond form with the rows ``free`` (indices)
-    replaced by the projection kinematics ``kf`` of those pairs (``fixed``: which pairs
-    are bonds). ``kb``'s arrays are written to."""
-    for name in ("g", "xi", "s", "normal", "tangent", "length", "dg", "ds"):
-        getattr(kb, name)[free] = getattr(kf, name)
-    # the Hessians are the free pairs' only, in their order (Kinematics.fixed)
-    return nts.Kinematics(kb.g, kb.xi, kb.s, kb.normal, kb.tangent, kb.length, kb.dg, kb.ds,
-                          kf.d2g, kf.d2s, fixed=fixed.copy())
 
 
 def _order_chains(segments):
