@@ -457,6 +457,37 @@ def test_contact_search_stays_in_its_group(model):
     assert tempting > 0
 
 
+def test_group_candidates_search_as_the_tree():
+    """Where the contact groups are small, a slave node's candidates are all the segments
+    of its group (no KD-tree): the same pairs and forces as the tree's k nearest."""
+    sets = ['bodies.specimen.packing="hex"', "bodies.specimen.window=30.0",
+            "bodies.specimen.nx=3", "bodies.specimen.ny=3", 'bodies.specimen.model="rigid"',
+            'laws.slick={type = "frictionless", E_n = 1e14}',
+            'bodies.specimen.contact={law = "slick", algorithm = "one_pass"}']
+    case = load_case(LATTICE, sets, drop=["contacts"])
+    sc = build(case).scene
+    group = sc.bodies[sc.body_index("specimen")]
+    iface = next(i for i in sc.interfaces if i.name == "specimen.contacts")
+    assert iface._group_segments is not None
+    R = case.bodies["specimen"].radius
+    rng = np.random.default_rng(3)
+    q = np.zeros((group.n_copies, 3))
+    q[:, :2] = 0.05 * R * rng.standard_normal((group.n_copies, 2))
+    q[:, 2] = 0.05 * rng.standard_normal(group.n_copies)
+    U = _rigid_motion(sc, group, q)
+    Uc = sc.contact_U(U)
+    out = []
+    for table in (iface._group_segments, None):
+        iface._group_segments = table
+        iface.begin_step(Uc)
+        ev = iface.evaluate(Uc)
+        out.append((ev.pair_slave, ev.pair_seg, np.bincount(ev.rows, ev.res, len(Uc))))
+    assert len(out[0][0]) > 0.4 * len(iface.slaves)
+    np.testing.assert_array_equal(out[0][0], out[1][0])
+    np.testing.assert_array_equal(out[0][1], out[1][1])
+    np.testing.assert_allclose(out[0][2], out[1][2], rtol=0, atol=1e-12 * np.abs(out[1][2]).max())
+
+
 # ------------------------------------------------------------------ 5: rigid node map
 def test_rigid_node_map():
     built = build(load_case(LATTICE, ['bodies.specimen.model="rigid"']))

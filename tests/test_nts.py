@@ -243,3 +243,33 @@ def test_bonded_interface_tangent_fd(algorithm):
         assert np.allclose(K, J, rtol=1e-4, atol=1e-5 * np.abs(K).max()), scale
         if scale > 1e-8:
             assert np.any(flags & 4)  # some bond yielded in the normal direction
+
+
+@pytest.mark.parametrize("algorithm", ["one_pass", "modified"])
+def test_partly_bonded_interface_tangent_fd(algorithm):
+    """Bonded nodes (fixed frames, no search) and unbonded ones (searched, projected) in
+    one evaluation: the assembled tangent of both kinds of pairs together = FD."""
+    from fem_contact.kernels.elastoplastic import ElastoPlastic
+
+    law = ElastoPlastic.from_paper("micro")
+    sc = _two_surfaces(algorithm, law, curved=False)
+    iface = sc.interfaces[0]
+    bonded = np.arange(len(iface.slaves)) % 2 == 0
+    iface.set_bonds(bonded)
+    g_ref = iface.initial_gaps()
+    sc.begin_step(np.zeros(sc.n_dofs))
+    rng = np.random.default_rng(8)
+    U = 1e-9 * rng.normal(size=sc.n_dofs)
+    U[0:sc.bodies[0].n_dofs:2] += 2e-9  # the slave slides a little
+    # the unbonded nodes lifted to just touch the (flat, normal +y) master
+    U[sc.dofs[iface.slaves[~bonded], 1]] += -g_ref[~bonded] - 3e-8
+    R, K, _ = sc.residual(U)
+    ev = iface.last
+    in_pairs = np.zeros(len(iface.slaves), dtype=bool)
+    in_pairs[ev.pair_slave] = True
+    assert in_pairs[bonded].all() and in_pairs[~bonded].any()
+    free_pairs = ~bonded[ev.pair_slave]
+    assert np.all(ev.law.sigma_n[free_pairs] > 0)  # the unbonded pairs carry load
+    J = _fd_global(sc, U, 1e-11)
+    K = K.toarray()
+    assert np.allclose(K, J, rtol=1e-4, atol=1e-5 * np.abs(K).max())
