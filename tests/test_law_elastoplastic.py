@@ -725,6 +725,36 @@ def test_batch_equals_pointwise(data):
         np.testing.assert_array_equal(state[k], np.concatenate([c.state[k] for c in cases]))
 
 
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_elastic_shortcut_is_the_full_return_mapping(data):
+    """Intact bonds whose trial state is elastic get their answer without the return
+    mappings (ElastoPlastic._elastic_bonds): bit for bit what the full kernel returns, for
+    every point of a batch that mixes every branch (the shortcut must pick no point whose
+    branch is another), with either apex reading."""
+    names = data.draw(st.lists(st.sampled_from(
+        [n for n in BRANCH_SCENARIOS if not n.startswith("fn")]), min_size=4, max_size=16))
+    # the shortcut's own points, and points it must leave to the return mappings
+    names += ["comp_elastic", "tens_elastic", "bond_stick", "comp_soft", "bond_slip"]
+    cases = [scenario(n, data) for n in names]
+    en = np.array([c.en for c in cases])
+    et = np.array([c.et for c in cases])
+    state = {k: np.concatenate([c.state[k] for c in cases]) for k in LAW.state_fields}
+    for law in (cases[0].law, dataclasses.replace(cases[0].law, apex="slip")):
+        assume(not law.depends_on_force)
+        easy = law._elastic_bonds(en, et, state)
+        assume(easy.any())
+        assert not easy.all()
+        fast, fi = law.evaluate(en, et, state)
+        full, ki = law._kernel(en, et, state, state, None)
+        for a, b in ((fast.sigma_n, full.sigma_n), (fast.tau, full.tau), (fast.D, full.D),
+                     (fast.flags, full.flags), (fast.failed, full.failed),
+                     (fi.normal, ki.normal), (fi.tangential, ki.tangential)):
+            np.testing.assert_array_equal(a, b)
+        for k in full.state:
+            np.testing.assert_array_equal(fast.state[k], full.state[k], err_msg=k)
+
+
 # ---------------------------------------------------------------------------------------------
 # 1D stress paths against closed forms
 # ---------------------------------------------------------------------------------------------

@@ -671,6 +671,74 @@ class ElastoPlastic(ContactLaw):
             if v.shape != (n,):
                 old[k] = np.broadcast_to(v, (n,))
         A = self._area(area, n)
+        easy = self._elastic_bonds(eps_n, eps_t, old)
+        if easy is None or not easy.any():
+            return self._kernel(eps_n, eps_t, old, state_old, A)
+        return self._merge_elastic(eps_n, eps_t, old, state_old, A, easy)
+
+    def _elastic_bonds(self, eps_n, eps_t, old):
+        """Which points are intact bonds whose trial state is elastic in both directions
+        and far from a break (the bulk of a bonded assembly): their answer is the elastic
+        one, ``sigma_n = E_n (eps_n - eps_n_p)``, ``tau = G (eps_t - eps_t_p)``, ``D =
+        diag(E_n, G)``, the history unchanged, exactly as :meth:`_kernel` gives it (the same
+        operations). None when ``G`` depends on the normal force (no such shortcut)."""
+        if self.depends_on_force:
+            return None
+        scale = self._stress_scale
+        tol = _YIELD_RTOL * scale
+        intact = (old["bonded"] > 0.5) & (old["broken"] < 0.5)
+        sig_tr = self.E_n * (eps_n - old["eps_n_p"])
+        comp = sig_tr > 0
+        cb, tb = self.compression, self.tension
+        S_c = np.maximum(cb.sigma_y + cb.H.value(old["alpha_c"]), cb.residual)
+        S_t = np.maximum(tb.sigma_y + tb.H.value(old["alpha_tn"]), tb.residual)
+        S_n = np.where(comp, S_c, S_t)
+        with np.errstate(invalid="ignore"):
+            normal_ok = np.isfinite(S_n) & (np.abs(sig_tr) <= S_n + tol)
+            # shear: stick, with a capacity left (eta (c + sigma_n) + H_t > 0: no break)
+            R_s = self.eta * (self.c + sig_tr) + self.shear_H.value(old["alpha_s"])
+            S_s = np.maximum(R_s, self.shear_residual)
+            q_t = float(self.G) * np.abs(eps_t - old["eps_t_p"])
+            shear_ok = np.isfinite(S_s) & (R_s > 0) & (q_t <= S_s + tol)
+        return intact & normal_ok & shear_ok & np.isfinite(eps_n) & np.isfinite(eps_t)
+
+    def _merge_elastic(self, eps_n, eps_t, old, state_old, A, easy):
+        """:meth:`_kernel` on the points not ``easy``, the elastic answer on the others."""
+        n = eps_n.shape[0]
+        hard = np.flatnonzero(~easy)
+        E, G = self.E_n, float(self.G)
+        sig_tr = E * (eps_n - old["eps_n_p"])
+        e_tr = eps_t - old["eps_t_p"]
+        # tau as the kernel forms it (sign times G |e|): the same bits
+        sigma_n = sig_tr
+        tau = np.where(e_tr < 0, -1.0, 1.0) * (G * np.abs(e_tr))
+        D = np.zeros((n, 2, 2))
+        D[:, 0, 0] = E
+        D[:, 1, 1] = G
+        state = {k: np.array(np.broadcast_to(np.asarray(v, dtype=float), (n,)))
+                 for k, v in state_old.items()}
+        state["eps_t"] = eps_t.copy()
+        flags = np.full(n, FLAG_CLOSED | FLAG_BONDED, dtype=np.uint8)
+        failed = np.zeros(n, dtype=bool)
+        nb = np.where(sig_tr > 0, _NB.COMP_ELASTIC, _NB.TENS_ELASTIC).astype(np.int8)
+        tb = np.full(n, _TB.STICK, dtype=np.int8)
+        G_fl = np.zeros(n, dtype=bool)
+        Gv = np.full(n, G)
+        if hard.size:
+            sub = {k: v[hard] for k, v in old.items()}
+            rh, ih = self._kernel(eps_n[hard], eps_t[hard], sub, sub,
+                                  None if A is None else A[hard])
+            sigma_n[hard], tau[hard], D[hard] = rh.sigma_n, rh.tau, rh.D
+            for k, v in rh.state.items():
+                state[k][hard] = v
+            flags[hard], failed[hard] = rh.flags, rh.failed
+            nb[hard], tb[hard], G_fl[hard], Gv[hard] = ih.normal, ih.tangential, ih.G_floored, ih.G
+        return LawResult(sigma_n, tau, D, state, flags, failed), LawInfo(nb, tb, G_fl, Gv)
+
+    def _kernel(self, eps_n, eps_t, old, state_old, A):
+        """The return mappings of every point (see :meth:`evaluate`); ``old`` the history
+        fields as (n,) arrays, ``A`` the areas or None."""
+        n = eps_n.shape[0]
         E = self.E_n
         scale = self._stress_scale
         tol = _YIELD_RTOL * scale
