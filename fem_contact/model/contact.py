@@ -760,6 +760,11 @@ def _order_chains(segments):
     per segment, and ``closed`` (n_chains,) bool. Setup only (a walk over the segments).
     """
     M = len(segments)
+    # compact node numbers: the keys of grouped segments (node + group x table size) are
+    # sparse, a table over their range would be n_groups times the node table (measured:
+    # 1.2 GB and 1.4 s for the 1250 condensed disks)
+    _, segments = np.unique(segments, return_inverse=True)
+    segments = segments.reshape(M, 2)
     nmax = int(segments.max()) + 1
     start_of = -np.ones(nmax, dtype=np.int64)
     start_of[segments[:, 0]] = np.arange(M)
