@@ -63,3 +63,26 @@ def test_pattern_is_built_again_when_the_pairs_change():
         assert abs(K - _direct(sc, U)).max() <= 1e-13 * abs(K).max()
     # built, reused, built again for the new pairs, reused
     assert builds == [1, 1, 2, 2]
+
+
+def test_free_and_fixed_blocks_are_gathered_on_the_pattern():
+    """The stepper's K_ff and K_fd (stepping._Blocks): found once per pattern, gathered for
+    each tangent; exactly the sliced blocks, for tangents of one pattern and of another."""
+    from fem_contact.orchestration.stepping import _Blocks
+
+    case = load_case(MACRO, specimen_overrides(3, 6) + ['bodies.specimen.model="condensed"'])
+    sc = build(case).scene
+    rng = np.random.default_rng(2)
+    fixed = np.sort(rng.choice(sc.n_dofs, 40, replace=False))
+    free = np.setdiff1d(np.arange(sc.n_dofs), fixed)
+    blocks = _Blocks(free, fixed)
+    mats = [sc.residual(3e-10 * rng.standard_normal(sc.n_dofs))[1] for _ in range(2)]
+    mats.append(sp.random(sc.n_dofs, sc.n_dofs, density=1e-3, format="csr", random_state=3))
+    maps = []
+    for K in mats:
+        Kff, Kfd = blocks.split(K)
+        maps.append(blocks._maps)
+        for got, want in ((Kff, K[free][:, free]), (Kfd, K[free][:, fixed])):
+            assert got.shape == want.shape and got.nnz == want.nnz
+            assert abs(got - want).max() == 0.0
+    assert maps[0] is maps[1] and maps[2] is not maps[1]  # one pattern, then another

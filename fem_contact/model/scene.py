@@ -78,10 +78,11 @@ class TangentPattern:
     round-off of a tangent depends on its entries only (resumed runs are bit-identical).
     """
 
-    def __init__(self, n, T, rows, cols):
+    def __init__(self, n, T, rows, cols, base=None):
         self.n = n
         self.rows = list(rows)
         self.cols = list(cols)
+        self.base = base
         r = np.concatenate(self.rows) if rows else np.zeros(0, dtype=np.int64)
         c = np.concatenate(self.cols) if cols else np.zeros(0, dtype=np.int64)
         nv = len(r)
@@ -100,18 +101,38 @@ class TangentPattern:
             ib = Tc.indptr[c[src]] + p % nbs
             a, b, coef = Tc.indices[ia], Tc.indices[ib], Tc.data[ia] * Tc.data[ib]
         keys = np.asarray(a, dtype=np.int64) * n + b
+        nb = 0
+        if base is not None:  # the constant part's entries join the pattern
+            Bc = sp.csr_matrix(base)
+            Bc.sum_duplicates()
+            nb = Bc.nnz
+            brow = np.repeat(np.arange(n, dtype=np.int64), np.diff(Bc.indptr))
+            keys = np.concatenate([brow * n + Bc.indices, keys])
         ukeys, pos = np.unique(keys, return_inverse=True)  # row-major sorted
+        pos = pos.ravel()
         self.indices = (ukeys % n).astype(np.int32)
         self.indptr = np.concatenate([[0], np.cumsum(np.bincount(ukeys // n, minlength=n))]
                                      ).astype(np.int32)
-        self.M = sp.csr_matrix((coef, (pos.ravel(), src)), shape=(len(ukeys), nv))
+        # M maps the contact values onto the pattern entries they reach (self.hit); a
+        # matrix over all entries would visit every row of the constant part per product
+        # (measured: 12.8 ms against 1.5 ms on the 1250 condensed disks)
+        self.hit, prow = np.unique(pos[nb:], return_inverse=True)
+        self.M = sp.csr_matrix((coef, (prow.ravel(), src)), shape=(len(self.hit), nv))
+        # the constant part's values on the pattern
+        self.base_data = (np.bincount(pos[:nb], weights=Bc.data, minlength=len(ukeys))
+                          if nb else np.zeros(len(ukeys)))
 
-    def matches(self, rows, cols) -> bool:
-        """Whether ``rows``/``cols`` (one array per interface) are this pattern's."""
-        return _same_arrays(self.rows, rows) and _same_arrays(self.cols, cols)
+    def matches(self, rows, cols, base=None) -> bool:
+        """Whether ``rows``/``cols`` (one array per interface) and the constant part
+        (the same object) are this pattern's."""
+        return (self.base is base and _same_arrays(self.rows, rows)
+                and _same_arrays(self.cols, cols))
 
     def matrix(self, vals):
-        data = self.M @ (np.concatenate(vals) if vals else np.zeros(0))
+        """The tangent ``base + T^T K_c T`` for the contact entries' values ``vals``."""
+        data = self.base_data.copy()
+        # (the hit entries are distinct: add.at is a faster scatter than fancy +=)
+        np.add.at(data, self.hit, self.M @ (np.concatenate(vals) if vals else np.zeros(0)))
         # the pattern's index arrays are shared by every matrix it makes (canonical: sorted,
         # no duplicates, so scipy does not sort them in place); only the data is new
         K = sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n),
@@ -141,6 +162,7 @@ class Scene:
         self.timing = {"contact": 0.0, "assembly": 0.0}
         self.counts = {"residuals": 0, "tangents": 0}  # residual() calls, with a tangent
         self._pattern = None  # TangentPattern of the last tangent's contact entries
+        self._K_base = None  # the tangent's constant part (_tangent_base)
         self.pattern_builds = 0  # how often one was built (a new set of contact pairs)
 
     def stabilise(self, names, factor: float):
@@ -155,6 +177,7 @@ class Scene:
         were measured to change the peak of a stiff-grain shear test by 4 %: the sum of
         many small springs is not small.) ``begin_step`` moves the anchors.
         """
+        self._K_base = None
         if not names or factor <= 0:
             self.stabilisation = None
             return
@@ -209,6 +232,7 @@ class Scene:
         blocks = [b.K for b in self.bodies] + [sp.csr_matrix((2 * len(self.platens),) * 2)]
         self.K_bodies = sp.block_diag(blocks, format="csr")
         self._pattern = None  # built again for the new scene
+        self._K_base = None
         self._finalised = True
 
     def _build_map(self):
@@ -384,15 +408,11 @@ class Scene:
             R += self.TT @ Rc
         K = None
         if tangent:
-            if rows:
-                K = self.K_bodies + self._contact_tangent(nc, rows, cols, vals)
-            else:
-                K = self.K_bodies.copy()
+            base = self._tangent_base()
+            K = self._contact_tangent(nc, rows, cols, vals, base) if rows else base.copy()
         if self.stabilisation is not None:
             k, idx, U_n = self.stabilisation
             R[idx] += k * (U[idx] - U_n[idx])
-            if tangent:
-                K = K + sp.csr_matrix((k, (idx, idx)), shape=K.shape)
         self.timing["contact"] += t_contact
         self.timing["assembly"] += time.perf_counter() - t_start - t_contact
         changes = sum(i.changes for i in self.interfaces)
@@ -404,14 +424,26 @@ class Scene:
             info["failed_reason"] = "local return mapping failed at " + "; ".join(reasons)
         return R, K, info
 
-    def _contact_tangent(self, nc, rows, cols, vals):
-        """``T^T K_c T`` of the contact entries, always through a TangentPattern (built
-        for new pairs, reused while they hold): the tangent's round-off then depends on
-        the current entries only, not on what was evaluated before, so that a resumed run
-        is bit for bit the uninterrupted one."""
+    def _tangent_base(self):
+        """The tangent's constant part: the bodies' stiffness and the stabilising springs
+        (one object while they hold: the tangent pattern is built on it)."""
+        if self._K_base is None:
+            K = self.K_bodies
+            if self.stabilisation is not None:
+                k, idx, _ = self.stabilisation
+                K = (K + sp.csr_matrix((k, (idx, idx)), shape=K.shape)).tocsr()
+            self._K_base = K
+        return self._K_base
+
+    def _contact_tangent(self, nc, rows, cols, vals, base):
+        """``base + T^T K_c T`` of the contact entries, always through a TangentPattern
+        (built for new pairs, reused while they hold): the tangent's round-off then depends
+        on the current entries only, not on what was evaluated before, so that a resumed
+        run is bit for bit the uninterrupted one. The constant part is in the pattern (a
+        sum of two sparse matrices per tangent was 15 ms of the 1250 condensed disks')."""
         pat = self._pattern
-        if pat is None or not pat.matches(rows, cols):
-            pat = self._pattern = TangentPattern(self.n_dofs, self.T, rows, cols)
+        if pat is None or not pat.matches(rows, cols, base):
+            pat = self._pattern = TangentPattern(self.n_dofs, self.T, rows, cols, base)
             self.pattern_builds += 1
         return pat.matrix(vals)
 

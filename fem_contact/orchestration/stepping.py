@@ -41,6 +41,7 @@ import time as _time
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 
 from fem_contact.errors import SingularTangentError
 from fem_contact.kernels.newton import DirectSolver, NewtonOptions, newton, newton_path
@@ -179,6 +180,52 @@ class _Converged:
     rows: list = field(default_factory=list)
 
 
+def _same_memory(a, b) -> bool:
+    """Whether arrays a and b are views of the same memory (scipy keeps a view of the
+    index arrays it is given, not the arrays themselves). ``a`` is kept alive by the
+    caller, so no other array can have its address."""
+    return (a.shape == b.shape and a.dtype == b.dtype
+            and a.__array_interface__["data"][0] == b.__array_interface__["data"][0])
+
+
+class _Blocks:
+    """``K[free][:, free]`` and ``K[free][:, fixed]`` of a CSR tangent. The scene's
+    tangents share their index arrays while the contact pairs hold (Scene.TangentPattern),
+    so the positions of the blocks' entries in ``K.data`` are found once per pattern and
+    each tangent's blocks are a gather of its values: two sparse fancy-index passes per
+    tangent were ~40 ms of the 1250 condensed disks' (65000 DOFs, 3.4 M entries)."""
+
+    def __init__(self, free, fixed):
+        self.free, self.fixed = free, fixed
+        self._key = None  # (indptr, indices) of the pattern the maps are for
+        self._maps = None
+
+    def split(self, K):
+        """(K_ff, K_fd) of the CSR matrix K (canonical: sorted, no duplicates)."""
+        key = self._key
+        if key is None or not (_same_memory(key[0], K.indptr)
+                               and _same_memory(key[1], K.indices)):
+            # the blocks of a matrix whose values are the entries' positions (+1: no
+            # explicit zero can be lost)
+            P = sp.csr_matrix((np.arange(1, K.nnz + 1, dtype=float), K.indices, K.indptr),
+                              shape=K.shape)
+            rows = P[self.free]
+            blocks = [rows[:, self.free], rows[:, self.fixed]]
+            for B in blocks:
+                B.sum_duplicates()  # canonical (sorted; no duplicates: positions are unique)
+            self._maps = [(B.data.astype(np.int64) - 1, B.indices, B.indptr, B.shape)
+                          for B in blocks]
+            self._key = (K.indptr, K.indices)
+        out = []
+        for pos, idx, ptr, shape in self._maps:
+            # the index arrays are shared by every block made from the maps: canonical,
+            # so that scipy never sorts them in place
+            B = sp.csr_matrix((K.data[pos], idx, ptr), shape=shape, copy=False)
+            B.has_canonical_format = True
+            out.append(B)
+        return tuple(out)
+
+
 class Stepper:
     """Drive a scene through a loading programme.
 
@@ -203,6 +250,7 @@ class Stepper:
         self.fixed = np.nonzero(fixed)[0]
         self.free = np.nonzero(~fixed)[0]
         self.solver = make_solver(newton_opts.linear_solver, scene, self.free)
+        self._blocks = _Blocks(self.free, self.fixed)
         self._kmax = None
         self._softening = any(getattr(i.law, "can_soften", False) for i in scene.interfaces)
 
@@ -243,7 +291,7 @@ class Stepper:
             react = float(np.linalg.norm(R[fixed])) if len(fixed) else 0.0
             info["force_scale"] = max(react, f_scale)
             info["noise_floor"] = self._noise_floor(U)
-            Kff = K[free][:, free] if tangent else None
+            Kff = self._blocks.split(K)[0] if tangent else None
             return R[free] - Ff, Kff, info
 
         return fun
@@ -266,9 +314,8 @@ class Stepper:
             if not tangent:
                 return R[free] - F[free], None, None, info
             dUd, dF = self._rates(t, state["dir"])
-            Kfree = K[free]
-            q = Kfree[:, fixed] @ dUd - dF[free]
-            return R[free] - F[free], Kfree[:, free], q, info
+            Kff, Kfd = self._blocks.split(K)
+            return R[free] - F[free], Kff, Kfd @ dUd - dF[free], info
 
         return fun, state
 
@@ -290,8 +337,8 @@ class Stepper:
         free, fixed = self.free, self.fixed
         R, K, _ = self.scene.residual(U + self.DIRECTIONAL_EPS * self._last_inc, tangent=True)
         dUd, dF = self._rates(t, 1.0)
-        Kfree = K[free]
-        return Kfree[:, free], Kfree[:, fixed] @ dUd - dF[free]
+        Kff, Kfd = self._blocks.split(K)
+        return Kff, Kfd @ dUd - dF[free]
 
     def _tangent_increment(self, U, t, t_new):
         """Free-DOF increment of the linearised response at the converged state (U, t) to
@@ -305,16 +352,17 @@ class Stepper:
         """
         free, fixed = self.free, self.fixed
         _, K, _ = self.scene.residual(U, tangent=True)
+        Kff, Kfd = self._blocks.split(K)
         rhs = np.zeros(len(free))
         if len(fixed):
             dUd = self.prescribed_values(t_new) - U[fixed]
             if np.any(dUd):
-                rhs += K[free][:, fixed] @ dUd
+                rhs += Kfd @ dUd
         dF = self.external_forces(t_new) - self.external_forces(t)
         rhs -= dF[free]
         if not np.any(rhs):
             return np.zeros(len(free))
-        return self.solver.solve(K[free][:, free], -rhs)
+        return self.solver.solve(Kff, -rhs)
 
     def _noise_floor(self, U) -> float:
         """The residual that round-off alone leaves: a rigid motion u of a body of stiffness
