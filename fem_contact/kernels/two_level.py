@@ -239,10 +239,14 @@ class TwoLevelSolver:
         x = X.reshape(b.shape)
         eta = np.full(B.shape[1], np.inf)
         if np.all(np.isfinite(x)):  # the backward error of the result, from scratch
-            nb = self._norms(b)
-            den = self._norms(self._absK @ np.abs(x)) + nb
+            nb = self._norms(B)
+            # column by column: scipy's product of a sparse matrix with a block of two
+            # vectors costs 3.5 x one product (measured, 65000 unknowns), not 2 x
+            den = np.array([np.linalg.norm(self._absK @ np.abs(X[:, c]))
+                            for c in range(X.shape[1])]) + nb
             den[den == 0.0] = 1.0
-            eta = self._norms(b - K @ x) / den
+            eta = np.array([np.linalg.norm(B[:, c] - K @ X[:, c])
+                            for c in range(X.shape[1])]) / den
         self.iterations = (self.iterations + [it])[-50:]
         if np.all(np.isfinite(eta)) and eta.max() <= ETA_ACCEPT and np.all(np.isfinite(x)):
             self.fill = self._coarse.fill
