@@ -63,13 +63,15 @@ class Prescribed:
 
 
 class TangentPattern:
-    """The contact part of the tangent, ``T^T K_c T``, as a linear map of the contact
-    entries' values, for one sparsity pattern.
+    """The tangent ``base + T^T K_c T`` as a linear map of the contact entries' values, for
+    one sparsity pattern.
 
     ``K_c`` is the sum of the contact interfaces' entries ``(rows, cols, vals)`` (duplicates
     add) in the contact node table's DOFs; ``T`` maps the unknowns to them (rigid bodies;
-    None: the identity). Built once (:meth:`__init__`: the pattern in canonical CSR order and
-    a sparse matrix ``M`` with ``data = M vals``), it is reused while the interfaces return
+    None: the identity); ``base`` is the constant part (the bodies' stiffness and the
+    stabilising springs; None: none), whose entries join the pattern. Built once
+    (:meth:`__init__`: the pattern in canonical CSR order, the base's values on it and a
+    sparse matrix ``M`` with ``data[hit] += M vals``), it is reused while the interfaces return
     the same rows and columns (the same contact pairs on the same segments: every iteration
     of a bonded assembly), so that an iteration costs one sparse mat-vec instead of a
     COO -> CSR conversion (a sort) and, with ``T``, two sparse matrix products. The result

@@ -201,7 +201,10 @@ class _Blocks:
         self._maps = None
 
     def split(self, K):
-        """(K_ff, K_fd) of the CSR matrix K (canonical: sorted, no duplicates)."""
+        """(K_ff, K_fd) of the CSR matrix K."""
+        if not K.has_canonical_format:  # (not the scene's: its tangents are canonical)
+            K = K.copy()
+            K.sum_duplicates()
         key = self._key
         if key is None or not (_same_memory(key[0], K.indptr)
                                and _same_memory(key[1], K.indices)):
