@@ -91,6 +91,29 @@ def test_mixed_units_factorise_on_the_diagonal(method):
         assert unscaled.L.nnz + unscaled.U.nnz > 1.2 * s.fill
 
 
+@pytest.mark.parametrize("method", ["auto", "superlu"])
+def test_stored_zeros_make_no_fill(method):
+    """The scene's tangents keep the pattern's zero entries (a bond frame's zero
+    components): the factorisation is that of the matrix without them (with them, SuperLU
+    counts them as structure: 2.7 s against 0.75 s per factorisation on 6 x 12 full P2
+    disks)."""
+    K = sp.csr_matrix(_rigid_lattice_tangent())
+    rng = np.random.default_rng(4)
+    n = K.shape[0]
+    # stored zeros: every entry of a dense band around the diagonal not in K
+    r, c = np.nonzero(np.abs(np.subtract.outer(np.arange(n), np.arange(n))) <= 12)
+    Z = sp.csr_matrix((np.full(len(r), 1e-300), (r, c)), shape=K.shape)
+    Kz = (K + Z).tocsr()
+    Kz.data[np.isin(np.arange(Kz.nnz), np.flatnonzero(Kz.data == 1e-300))] = 0.0
+    assert Kz.nnz > K.nnz and abs(Kz - K).max() == 0.0
+    b = rng.normal(size=n)
+    clean, zeros = DirectSolver(method), DirectSolver(method)
+    x = clean.solve(K, b)
+    xz = zeros.solve(Kz, b)
+    assert zeros.fill == clean.fill
+    np.testing.assert_allclose(xz, x, rtol=1e-12, atol=1e-12 * np.abs(x).max())
+
+
 def test_free_rigid_mode_is_singular(method):
     K = _free_bar()
     b = np.random.default_rng(3).normal(size=K.shape[0])

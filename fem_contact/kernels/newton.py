@@ -104,6 +104,10 @@ def _equilibrated(A):
     pos = d > 0
     s[pos] = 1.0 / np.sqrt(d[pos])
     A = A.copy()
+    # stored zeros are structure to SuperLU, and fill: the tangent pattern keeps the
+    # contact entries that are zero (a bond's frame has zero components; measured on
+    # 6 x 12 full P2 disks: 2.7 s per factorisation with them, 0.75 s without)
+    A.eliminate_zeros()
     A.data *= s[A.indices] * np.repeat(s, np.diff(A.indptr))
     return A, s
 
