@@ -528,9 +528,10 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
 
 def _ls_hopeless(opts: NewtonOptions, alpha: float, best: float, start: float) -> bool:
     """With ``opts.ls_giveup`` and ``opts.ls_stall`` on: the line search has halved the
-    step down to ``ls_stall_alpha`` without any trial below the starting merit. It stops there and takes
-    the best trial, as it would after ``ls_max`` failed halvings: halving on could only find
-    a step the stall rule counts as short anyway (measured on the 1250-disk compression:
+    step down to ``ls_stall_alpha`` without any trial below the starting merit. It stops
+    there and takes the best trial, as it would after ``ls_max`` failed halvings: halving
+    on could only find a step the stall rule counts as short anyway (measured on the
+    1250-disk compression:
     223 of 1337 iterations ended at 1/256, each after 8 trials and a new tangent, a third
     of all residual evaluations; on 10 x 20 disks the rule saves 25 % of the evaluations
     and costs 18 % more iterations, the same peak). The 1250-disk tension case stalls at its

@@ -337,7 +337,7 @@ class Stepper:
         if self._last_inc is None:
             _, K0, q0, _ = fun(uf_n, t, True)
             return K0, q0
-        free, fixed = self.free, self.fixed
+        free = self.free
         R, K, _ = self.scene.residual(U + self.DIRECTIONAL_EPS * self._last_inc, tangent=True)
         dUd, dF = self._rates(t, 1.0)
         Kff, Kfd = self._blocks.split(K)
