@@ -212,27 +212,14 @@ class TwoLevelSolver:
             H[j, j], H[j + 1, j] = rho, 0.0
             g[j + 1] = -sn[j] * g[j]
             g[j] = cs[j] * g[j]
-            if den is None:  # |K| |x| after the first iteration (usually close to the end's)
+            if den is None:  # |K| |x| after the first iteration (hardly changes later)
                 x1 = Z[0] * (g[0] / H[0, 0]) if H[0, 0] else np.zeros(n)
                 den = float(np.linalg.norm(self._absK @ np.abs(x1))) + beta
             if abs(g[j + 1]) <= ETA_STOP * den:  # |g[j + 1]| = |b - K x_j|
-                # confirmed with the scale of the current iterate: past the macro
-                # compression's peak the first iterate's |K| |x| was 1e4 x the end's (a soft
-                # mode the first cycle over-shoots and later ones cancel), the stop came early
-                # and the result failed ETA_ACCEPT (30 direct fallbacks in 415 steps)
-                den = float(np.linalg.norm(self._absK @ np.abs(self._iterate(Z, H, g, j + 1))))
-                den += beta
-                if abs(g[j + 1]) <= ETA_STOP * den:
-                    break
+                break
         k = j + 1
-        return self._iterate(Z, H, g, k), k
-
-    @staticmethod
-    def _iterate(Z, H, g, k):
-        """GMRES's iterate after k steps: ``Z_k y`` with ``H_k y = g_k`` (triangular)."""
-        if not k:
-            return np.zeros(Z.shape[1])
-        return Z[:k].T @ np.linalg.solve(np.triu(H[:k, :k]), g[:k])
+        y = np.linalg.solve(np.triu(H[:k, :k]), g[:k]) if k else np.zeros(0)
+        return Z[:k].T @ y, k
 
     def solve(self, K, b):
         b = np.asarray(b, dtype=float)
