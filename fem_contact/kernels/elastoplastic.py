@@ -671,12 +671,13 @@ class ElastoPlastic(ContactLaw):
             if v.shape != (n,):
                 old[k] = np.broadcast_to(v, (n,))
         A = self._area(area, n)
-        easy = self._elastic_bonds(eps_n, eps_t, old)
+        sig_tr = self.E_n * (eps_n - old["eps_n_p"])  # the trial normal stress
+        easy = self._elastic_bonds(eps_n, eps_t, old, sig_tr)
         if easy is None or not easy.any():
             return self._kernel(eps_n, eps_t, old, state_old, A)
-        return self._merge_elastic(eps_n, eps_t, old, state_old, A, easy)
+        return self._merge_elastic(eps_n, eps_t, old, state_old, A, easy, sig_tr)
 
-    def _elastic_bonds(self, eps_n, eps_t, old):
+    def _elastic_bonds(self, eps_n, eps_t, old, sig_tr=None):
         """Which points are intact bonds whose trial state is elastic in both directions
         and far from a break (the bulk of a bonded assembly): their answer is the elastic
         one, ``sigma_n = E_n (eps_n - eps_n_p)``, ``tau = G (eps_t - eps_t_p)``, ``D =
@@ -687,7 +688,8 @@ class ElastoPlastic(ContactLaw):
         scale = self._stress_scale
         tol = _YIELD_RTOL * scale
         intact = (old["bonded"] > 0.5) & (old["broken"] < 0.5)
-        sig_tr = self.E_n * (eps_n - old["eps_n_p"])
+        if sig_tr is None:
+            sig_tr = self.E_n * (eps_n - old["eps_n_p"])
         comp = sig_tr > 0
         cb, tb = self.compression, self.tension
         S_c = np.maximum(cb.sigma_y + cb.H.value(old["alpha_c"]), cb.residual)
@@ -702,15 +704,15 @@ class ElastoPlastic(ContactLaw):
             shear_ok = np.isfinite(S_s) & (R_s > 0) & (q_t <= S_s + tol)
         return intact & normal_ok & shear_ok & np.isfinite(eps_n) & np.isfinite(eps_t)
 
-    def _merge_elastic(self, eps_n, eps_t, old, state_old, A, easy):
-        """:meth:`_kernel` on the points not ``easy``, the elastic answer on the others."""
+    def _merge_elastic(self, eps_n, eps_t, old, state_old, A, easy, sig_tr):
+        """:meth:`_kernel` on the points not ``easy``, the elastic answer on the others
+        (``sig_tr`` the trial normal stress of every point, as the kernel forms it)."""
         n = eps_n.shape[0]
         hard = np.flatnonzero(~easy)
         E, G = self.E_n, float(self.G)
-        sig_tr = E * (eps_n - old["eps_n_p"])
         e_tr = eps_t - old["eps_t_p"]
         # tau as the kernel forms it (sign times G |e|): the same bits
-        sigma_n = sig_tr
+        sigma_n = sig_tr.copy()
         tau = np.where(e_tr < 0, -1.0, 1.0) * (G * np.abs(e_tr))
         D = np.zeros((n, 2, 2))
         D[:, 0, 0] = E
