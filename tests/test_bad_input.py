@@ -16,6 +16,7 @@ import json
 import os
 import subprocess
 import sys
+import xml.etree.ElementTree as ET
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -471,3 +472,46 @@ def test_docs_table_is_current(tmp_path_factory, capsys):
     assert DOC.read_text(encoding="utf-8") == text, (
         "docs/bad_input.md is out of date: run FEM_CONTACT_UPDATE_DOCS=1 "
         "python -m pytest -q tests/test_bad_input.py")
+
+
+def test_disk_full_in_the_background_snapshot_writer_then_resume(tmp_path, capsys,
+                                                                 monkeypatch):
+    """Snapshots and checkpoints are written by the run's output thread: the bodies'
+    snapshot of step 4 fails there with a full disk. The run still stops with exit 1 and the file's
+    name, the checkpoint left behind names only snapshots on disk, and ``--resume``, once
+    there is room again, completes the run with every snapshot listed."""
+    from fem_contact.interfaces import output
+    from fem_contact.interfaces.output import read_checkpoint
+
+    real = output.write_vtu
+
+    def full(fh, *args, **kwargs):
+        if "bodies_000004.vtu" in str(fh.name):  # the temporary file beside it
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(fh, *args, **kwargs)
+
+    monkeypatch.setattr(output, "write_vtu", full)
+    args = ["run", str(BLOCK), "--out", str(tmp_path / "out"), "--quiet",
+            "--set", "loading.steps=8"]
+    capsys.readouterr()
+    rc = main(args)
+    monkeypatch.undo()
+    _, err = capsys.readouterr()
+    o = tmp_path / "out"
+    assert rc == 1 and "Traceback" not in err
+    assert "disk full" in err and "bodies_000004.vtu" in err
+    s = json.loads((o / "summary.json").read_text())
+    assert s["status"] == "failed" and "bodies_000004.vtu" in s["message"]
+    ck = read_checkpoint(o / "checkpoint.npz")
+    assert ck["step"] >= 3 and not ck["final"]
+    listed = [f for _, _, f in ck["series"]["bodies"]]
+    assert listed == [f"vtk/bodies_{k:06d}.vtu" for k in range(1, len(listed) + 1)]
+    assert all((o / f).is_file() for f in listed)
+    assert "vtk/bodies_000004.vtu" not in listed
+    assert main([*args, "--resume"]) == 0
+    pvd = ET.parse(o / "bodies.pvd").getroot().findall("./Collection/DataSet")
+    steps = json.loads((o / "summary.json").read_text())["steps"]
+    assert steps > 4
+    assert [d.get("file") for d in pvd] == [f"vtk/bodies_{k:06d}.vtu"
+                                            for k in range(1, steps + 1)]
+    assert all((o / d.get("file")).is_file() for d in pvd)

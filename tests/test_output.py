@@ -387,6 +387,49 @@ def test_vtk_series_read_back_with_pyvista_and_meshio(writer):
     assert not _tmp_files(writer.out_dir)
 
 
+def test_vtu_reads_back_as_the_meshio_written_file(writer, tmp_path):
+    """Our writer (zlib level 1) against meshio's (level 6): the same mesh read back, every
+    cell type's node order (the wedge is permuted for VTK and back), arrays larger than
+    one compression block, integer, uint8 and NaN fields, cell data over several blocks."""
+    import meshio
+
+    rng = np.random.default_rng(3)
+    n = 6000  # 6000 x 3 float64 = 144 kB: five 32 kB blocks
+    pts = rng.standard_normal((n, 3))
+    cells = [
+        ("triangle", rng.integers(0, n, (50, 3))),
+        ("triangle6", rng.integers(0, n, (7, 6))),
+        ("vertex", np.arange(n)[:, None]),
+        ("line", rng.integers(0, n, (4, 2))),
+        ("wedge", rng.integers(0, n, (3, 6))),
+    ]
+    u = rng.standard_normal((n, 2))
+    u[5, 1] = np.nan
+    grid = VtkGrid(
+        pts, cells,
+        {"u": u, "flags": rng.integers(0, 8, n).astype(np.uint8), "id": np.arange(n)},
+        {"s": [rng.standard_normal(len(c)) for _, c in cells],
+         "k": [np.full(len(c), b, dtype=np.int32) for b, (_, c) in enumerate(cells)]},
+    )
+    writer.write_vtk("bodies", 0, 0.0, grid)
+    ours = meshio.read(writer.out_dir / "vtk" / "bodies_000000.vtu")
+    meshio.write(tmp_path / "ref.vtu", grid.to_meshio(), binary=True, compression="zlib")
+    ref = meshio.read(tmp_path / "ref.vtu")
+    np.testing.assert_array_equal(ours.points, ref.points)
+    assert [c.type for c in ours.cells] == [c.type for c in ref.cells] == [t for t, _ in cells]
+    for a, b, (_, c) in zip(ours.cells, ref.cells, cells, strict=True):
+        np.testing.assert_array_equal(a.data, b.data)
+        np.testing.assert_array_equal(a.data, c)
+    assert ours.point_data.keys() == ref.point_data.keys()
+    for k in ref.point_data:
+        assert ours.point_data[k].dtype == ref.point_data[k].dtype
+        np.testing.assert_array_equal(ours.point_data[k], ref.point_data[k])
+    assert ours.cell_data.keys() == ref.cell_data.keys()
+    for k in ref.cell_data:
+        for a, b in zip(ours.cell_data[k], ref.cell_data[k], strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
 def test_empty_contacts_grid_in_series(writer):
     import pyvista as pv
 
@@ -450,6 +493,64 @@ def test_vtk_write_failure_keeps_previous_series(writer, monkeypatch):
     assert not _tmp_files(writer.out_dir)
     writer.write_vtk("bodies", 1, 1.0, _bodies_grid(1))  # and the series goes on
     assert len(ET.parse(pvd).getroot().findall("./Collection/DataSet")) == 2
+
+
+def _write_series(w: ResultWriter) -> None:
+    for k in range(4):
+        w.write_vtk("bodies", k, 0.5 * k, _bodies_grid(k))
+        state = {"step": k, "U": np.arange(5.0) * k, "series": w.series_state()}
+        w.write_checkpoint(state)
+        state["U"][:] = -1.0  # the caller's state moves on: what was handed over is written
+
+
+def test_background_writes_the_same_files(tmp_path):
+    with ResultWriter(tmp_path / "now") as w:
+        _write_series(w)
+    with ResultWriter(tmp_path / "bg", background=True) as w:
+        _write_series(w)
+        w.flush()
+        assert w.background_time[0] == 8  # 4 snapshots, 4 checkpoints
+    names = sorted(p.relative_to(tmp_path / "now") for p in (tmp_path / "now").rglob("*"))
+    assert names == sorted(p.relative_to(tmp_path / "bg") for p in (tmp_path / "bg").rglob("*"))
+    for n in names:
+        if (tmp_path / "now" / n).is_file():
+            assert (tmp_path / "now" / n).read_bytes() == (tmp_path / "bg" / n).read_bytes(), n
+    ck = output.read_checkpoint(tmp_path / "bg" / "checkpoint.npz")
+    np.testing.assert_array_equal(ck["U"], np.arange(5.0) * 3)
+
+
+def test_background_failure_is_raised_later_and_stops_the_writes_after_it(tmp_path,
+                                                                          monkeypatch):
+    """A snapshot that fails in the background thread: the call returned; the next one
+    raises the OutputError naming the file; the checkpoint handed over after the failed
+    snapshot is not written (it would list it); the series is as before the failure, on
+    disk and in the writer, and goes on once the disk has room."""
+    w = ResultWriter(tmp_path / "out", background=True)
+    w.write_vtk("bodies", 0, 0.0, _bodies_grid(0))
+    w.write_checkpoint({"step": 0, "series": w.series_state()})
+    w.flush()
+    ck0 = w.checkpoint_path.read_bytes()
+    pvd0 = (w.out_dir / "bodies.pvd").read_bytes()
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(output, "write_vtu", full)
+    w.write_vtk("bodies", 1, 1.0, _bodies_grid(1))  # returns: written in the background
+    with pytest.raises(OutputError, match=r"disk full: .*bodies_000001\.vtu"):
+        # raises if the thread has failed by now; else it is queued behind the failure
+        w.write_checkpoint({"step": 1, "series": w.series_state()})
+        w.flush()
+    monkeypatch.undo()
+    w.flush()  # raised once
+    assert w.checkpoint_path.read_bytes() == ck0
+    assert (w.out_dir / "bodies.pvd").read_bytes() == pvd0
+    assert w.series_state() == {"bodies": [[0, 0.0, "vtk/bodies_000000.vtu"]]}
+    assert not (w.out_dir / "vtk" / "bodies_000001.vtu").exists()
+    assert not _tmp_files(w.out_dir)
+    w.write_vtk("bodies", 1, 1.0, _bodies_grid(1))
+    w.close()
+    assert len(ET.parse(w.out_dir / "bodies.pvd").getroot().findall("./Collection/DataSet")) == 2
 
 
 @pytest.mark.parametrize(

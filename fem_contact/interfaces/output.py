@@ -33,8 +33,8 @@ Guarantees that users and their scripts rely on:
   output folder at start-up raises :class:`~fem_contact.errors.CaseError` with
   ``key="--out"`` (:func:`check_out_dir` checks one without touching it).
 
-meshio (``.vtu``) and matplotlib (PNG, Agg canvas, no display and no pyplot state) are
-imported only when first used.
+meshio (:meth:`VtkGrid.to_meshio`) and matplotlib (PNG, Agg canvas, no display and no
+pyplot state) are imported only when first used.
 """
 
 from __future__ import annotations
@@ -48,8 +48,11 @@ import json
 import logging
 import math
 import os
+import queue
 import re
 import secrets
+import threading
+import time
 import zipfile
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from contextlib import contextmanager
@@ -61,6 +64,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from fem_contact.errors import CaseError, FemContactError
+from fem_contact.interfaces.vtu import write_vtu
 
 logger = logging.getLogger(__name__)
 
@@ -411,7 +415,7 @@ def _as_field(name: str, arr: Any, n: int, where: str) -> np.ndarray:
 
 @dataclass(frozen=True)
 class VtkGrid:
-    """One unstructured grid at one time step (converted to a meshio mesh on write).
+    """One unstructured grid at one time step.
 
     * ``points``: Shape (n, 2) or (n, 3); 2D points get z = 0.
     * ``cells``: ``[(meshio_type, connectivity (m, k))]``, types ``"vertex"``, ``"line"``,
@@ -558,8 +562,8 @@ def _pvd_text(entries: Sequence[tuple[float, str]]) -> str:
         '<VTKFile type="Collection" version="0.1" byte_order="LittleEndian">',
         "  <Collection>",
     ]
-    for time, file in entries:
-        lines.append(f'    <DataSet timestep="{time!r}" group="" part="0" file={quoteattr(file)}/>')
+    for t, file in entries:
+        lines.append(f'    <DataSet timestep="{t!r}" group="" part="0" file={quoteattr(file)}/>')
     lines += ["  </Collection>", "</VTKFile>", ""]
     return "\n".join(lines)
 
@@ -765,11 +769,10 @@ def _join_arrays(obj: Any, load: Callable[[str], np.ndarray]) -> Any:
     return obj
 
 
-def _write_checkpoint_zip(fh: IO[bytes], state: Mapping[str, Any]) -> None:
-    """``meta.json`` (the nested data, arrays replaced by references) and one ``.npy``
-    entry per array, uncompressed (``numpy.load`` reads it too), fixed timestamps."""
-    arrays: dict[str, np.ndarray] = {}
-    meta = _split_arrays(state, arrays, "")
+def _write_checkpoint_zip(fh: IO[bytes], meta: Any, arrays: Mapping[str, np.ndarray]) -> None:
+    """``meta.json`` (the nested data, arrays replaced by references: :func:`_split_arrays`)
+    and one ``.npy`` entry per array, uncompressed (``numpy.load`` reads it too), fixed
+    timestamps."""
     text = json.dumps(meta, separators=(",", ":"), allow_nan=True) + "\n"
     with zipfile.ZipFile(fh, "w", compression=zipfile.ZIP_STORED) as z:
         z.writestr(zipfile.ZipInfo(CHECKPOINT_META, date_time=_ZIP_DATE), text.encode())
@@ -855,6 +858,69 @@ def check_out_dir(out_dir: str | os.PathLike, *, overwrite: bool = False) -> Pat
     return out
 
 
+class _Background:
+    """One thread that writes the ``.vtu``/``.pvd`` files and the checkpoints in the order
+    they were handed over (a FIFO), while the run goes on: zlib releases the GIL, and the
+    solver uses one core of two. At most ``depth`` jobs wait (the snapshots' arrays are
+    held until written; a step writes up to three snapshots and a checkpoint: with 2 the
+    run waited for the thread at every snapshot step). A job that fails stops the ones
+    after it (a checkpoint is never written after a snapshot it names failed); the error
+    is raised in the run's thread by the next :meth:`submit` or :meth:`flush`."""
+
+    def __init__(self, depth: int = 8):
+        self._jobs: queue.Queue = queue.Queue(maxsize=depth)
+        self._error: tuple[BaseException, Any] | None = None
+        self.busy = 0.0  # seconds spent writing
+        self.done = 0  # jobs written
+        self._thread = threading.Thread(target=self._work, name="fem-contact-output",
+                                        daemon=True)
+        self._thread.start()
+
+    def _work(self) -> None:
+        while True:
+            job = self._jobs.get()
+            try:
+                if job is None:
+                    return
+                write, undo = job
+                if self._error is None:
+                    t0 = time.perf_counter()
+                    try:
+                        write()
+                    except BaseException as exc:  # raised in the run's thread
+                        self._error = (exc, undo)
+                    else:
+                        self.done += 1
+                    self.busy += time.perf_counter() - t0
+            finally:
+                self._jobs.task_done()
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            (exc, undo), self._error = self._error, None
+            if undo is not None:
+                undo()
+            raise exc
+
+    def submit(self, write: Callable[[], None], undo: Callable[[], None] | None = None) -> None:
+        """Queue ``write`` (``undo`` runs in the caller's thread if it fails)."""
+        self._raise()
+        self._jobs.put((write, undo))
+
+    def flush(self) -> None:
+        """Wait until every job is written; raise the first failure."""
+        self._jobs.join()
+        self._raise()
+
+    def close(self) -> None:
+        """Flush, then end the thread (also when the flush raises)."""
+        try:
+            self.flush()
+        finally:
+            self._jobs.put(None)
+            self._thread.join()
+
+
 class ResultWriter:
     """Owner of one output folder (DESIGN 3).
 
@@ -870,15 +936,46 @@ class ResultWriter:
     :func:`fem_contact.interfaces.runner.run_case`, not here) is the one exception: a log,
     appended a record at a time. Use the writer as a context manager or call :meth:`close`
     (kept for symmetry: the CSV files are complete on disk after every row).
+
+    ``background=True``: :meth:`write_vtk` and :meth:`write_checkpoint` hand their files to
+    one writing thread, in order (a checkpoint lands after the snapshots it lists), and
+    return; a failure is raised by the next of these calls, :meth:`flush` or :meth:`close`.
+    A run's 1250 condensed disks spent a fifth of their time compressing snapshots.
     """
 
     def __init__(self, out_dir: str | os.PathLike, *, overwrite: bool = False,
-                 resume: bool = False):
+                 resume: bool = False, background: bool = False):
         self.out_dir = Path(out_dir).absolute()
         self._prepare(overwrite, resume)
         self._history = _CsvLog(self.out_dir / HISTORY)
         self._newton = _CsvLog(self.out_dir / NEWTON)
         self._series: dict[str, dict[int, tuple[float, str]]] = {}
+        self._background = _Background() if background else None
+        self._background_done = (0, 0.0)  # the counts of threads closed before
+
+    def _write(self, write: Callable[[], None], undo: Callable[[], None] | None = None) -> None:
+        """Run ``write`` now, or hand it to the background thread (``background=True``)."""
+        if self._background is None:
+            try:
+                write()
+            except BaseException:
+                if undo is not None:
+                    undo()
+                raise
+        else:
+            self._background.submit(write, undo)
+
+    def flush(self) -> None:
+        """Wait for the background writes (``background=True``) and raise the first that
+        failed (:class:`OutputError`); the files written before it stay as they were."""
+        if self._background is not None:
+            self._background.flush()
+
+    @property
+    def background_time(self) -> tuple[int, float]:
+        """Files written by the background thread so far and the seconds it spent."""
+        b, (n, t) = self._background, self._background_done
+        return (n + b.done, t + b.busy) if b is not None else (n, t)
 
     # ---- folder
     def _prepare(self, overwrite: bool, resume: bool = False) -> None:
@@ -977,7 +1074,11 @@ class ResultWriter:
         timestamps, so the same state gives the same bytes). :func:`read_checkpoint`
         gives it back."""
         path = self.checkpoint_path
-        _atomic_write_bytes(path, lambda fh: _write_checkpoint_zip(fh, state))
+        arrays: dict[str, np.ndarray] = {}
+        meta = _split_arrays(state, arrays, "")  # TypeError here, in the caller's thread
+        arrays = {k: np.array(a, copy=True) for k, a in arrays.items()}  # the state moves on
+        self._write(lambda: _atomic_write_bytes(
+            path, lambda fh: _write_checkpoint_zip(fh, meta, arrays)))
         return path
 
     def series_state(self) -> dict[str, list[list[Any]]]:
@@ -1083,12 +1184,11 @@ class ResultWriter:
 
     # ---- VTK
     def write_vtk(self, series: str, step: int, time: float, grid: VtkGrid) -> Path:
-        """Write ``vtk/{series}_{step:06d}.vtu`` (meshio, zlib-compressed binary XML) and
+        """Write ``vtk/{series}_{step:06d}.vtu`` (zlib-compressed binary XML, the layout
+        meshio writes, at zlib level 1: :mod:`fem_contact.interfaces.vtu`) and
         rewrite ``{series}.pvd`` listing every step of the series so far, sorted by step,
         with its time. Writing a step again replaces it. Both files are replaced atomically;
         the ``.vtu`` first, so the ``.pvd`` never names a missing file."""
-        import meshio
-
         _check_name(series, "series name")
         if not isinstance(grid, VtkGrid):
             raise TypeError("write_vtk needs a VtkGrid")
@@ -1104,9 +1204,11 @@ class ResultWriter:
             raise OutputError(_write_failure(vtk_dir, exc), path=vtk_dir) from exc
         name = f"{series}_{step:06d}.vtu"
         vtu = vtk_dir / name
-        mesh = grid.to_meshio()
-        with _atomic_path(vtu) as tmp:
-            meshio.write(tmp, mesh, file_format="vtu", binary=True, compression="zlib")
+        # the arrays as written (padded copies, or the grid's own: a grid is not changed
+        # after it is made)
+        arrays = (_pad3(grid.points), list(grid.cells),
+                  {k: _pad3(v) for k, v in grid.point_data.items()},
+                  {k: [_pad3(a) for a in v] for k, v in grid.cell_data.items()})
 
         entries = dict(self._series.get(series, {}))
         entries[step] = (time, f"{VTK_DIR}/{name}")
@@ -1114,9 +1216,22 @@ class ResultWriter:
         times = [t for t, _ in ordered]
         if any(b <= a for a, b in zip(times, times[1:], strict=False)):
             logger.warning("series %s: times are not increasing with the step number", series)
-        text = _pvd_text(ordered)
-        _atomic_write_bytes(self.out_dir / f"{series}.pvd", lambda fh: fh.write(text.encode()))
+        text = _pvd_text(ordered).encode()
+        pvd = self.out_dir / f"{series}.pvd"
+        before = {k: dict(v) for k, v in self._series.items()}
+
+        def write() -> None:
+            with _atomic_path(vtu) as tmp, open(tmp, "wb") as fh:
+                write_vtu(fh, *arrays)
+            _atomic_write_bytes(pvd, lambda fh: fh.write(text))
+
+        def undo() -> None:  # the series as it was on disk before this step
+            self._series = before
+
+        # listed at once: a checkpoint taken after this call names the file, and is written
+        # after it (in the background, in order)
         self._series[series] = entries
+        self._write(write, undo)
         return vtu
 
     # ---- plots
@@ -1159,11 +1274,21 @@ class ResultWriter:
 
     # ---- lifetime
     def close(self) -> None:
-        """Fsync and close the CSV files (idempotent; a later append reopens the file)."""
+        """Write what the background thread holds and end it, then fsync and close the CSV
+        files (idempotent; a later append reopens the file, later writes are made at once)."""
+        bg, self._background = self._background, None
         try:
-            self._history.close()
+            if bg is not None:
+                try:
+                    bg.close()
+                finally:
+                    self._background_done = (self._background_done[0] + bg.done,
+                                             self._background_done[1] + bg.busy)
         finally:
-            self._newton.close()
+            try:
+                self._history.close()
+            finally:
+                self._newton.close()
 
     def __enter__(self) -> ResultWriter:
         return self

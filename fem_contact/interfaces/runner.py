@@ -663,7 +663,10 @@ def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, check
                         "again with --overwrite", key="--resume")
     if ck is not None:
         _check_fits(ck, sc)
-    writer = ResultWriter(out_dir, overwrite=overwrite, resume=ck is not None)
+    # snapshots and checkpoints are written by a thread of their own (the output of the
+    # 1250 condensed disks was a fifth of the run's time; docs/outputs.md)
+    writer = ResultWriter(out_dir, overwrite=overwrite, resume=ck is not None,
+                          background=True)
     if ck is not None:
         writer.resume_at(int(ck["step"]), ck["series"])
     capture.open(writer.log_path)
@@ -750,7 +753,21 @@ def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, check
             obs.flush_newton()  # the last attempt's rows (a run that failed)
         except FemContactError as exc:
             log.error("%s", exc, extra={FILE_ONLY: True})
-        writer.close()
+        try:
+            writer.close()  # the background writes land (or the first failure is raised)
+        except OutputError as exc:
+            log.error("%s", exc, extra={FILE_ONLY: True})
+            if summary["status"] != "failed":
+                summary.update(status="failed",
+                               message=f"{exc}; the {obs.steps} step(s) written before are "
+                               "kept")
+                code = 1
+            elif str(exc) not in summary["message"]:
+                summary["message"] += f"; {exc}"
+        files, busy = writer.background_time
+        if files:
+            log.info("output thread: %d files written, %.2f s", files, busy,
+                     extra={FILE_ONLY: True})
         try:
             _curve(case, writer)
         except Exception as exc:  # a plot must never lose results
