@@ -90,6 +90,32 @@ def test_gmres_converges_where_the_cycle_alone_diverges(condensed):
     assert _eta(K, x, b) < 1e-15
 
 
+def test_a_drifting_gmres_residual_is_restarted_not_solved_directly(condensed, monkeypatch):
+    """The cycle's ``K z`` carries an error of 1e-6 of its size (as the round-off of large
+    preconditioned vectors would past the compression peak): GMRES's own residual
+    reaches ETA_STOP while the true one stalls (measured: backward error 1e-10 after 4
+    iterations; 1e-13 at an error of 1e-9). Restarted from the true residual, the solve
+    reaches round-off without the direct fallback (measured: one restart, 8 iterations,
+    8e-17); without restarts it falls back."""
+    sc, free, K, b = condensed
+    rng = np.random.default_rng(0)
+    s = TwoLevelSolver(sc.coarse_space(free))
+    cycle = s._cycle
+
+    def drifting(K_, Ac, KP, v):
+        z, Kz = cycle(K_, Ac, KP, v)
+        return z, Kz * (1.0 + 1e-6 * rng.standard_normal(Kz.shape))
+
+    s._cycle = drifting
+    x = s.solve(K, b)
+    assert s.n_fallbacks == 0 and s.n_restarts >= 1
+    assert _eta(K, x, b) <= two_level.ETA_ACCEPT
+    monkeypatch.setattr(two_level, "MAX_RESTARTS", 0)
+    x = s.solve(K, b)
+    assert s.n_fallbacks == 1
+    assert _eta(K, x, b) < 1e-15  # the direct answer
+
+
 def test_a_free_rigid_mode_is_singular(condensed):
     """The disks' stiffness alone (no contacts, no platens): every disk floats; the coarse
     matrix is singular and says so, as the direct solve would."""

@@ -644,6 +644,7 @@ def _log_solver(solver) -> None:
         its = solver.iterations
         extra = (f", two-level iterations per solve (last {len(its)}): median "
                  f"{np.median(its) if its else 0:g}, max {max(its, default=0)}; "
+                 f"{solver.n_restarts} restart(s) from the true residual, "
                  f"{solver.n_fallbacks} direct fallback(s)")
     log.info("linear solver %s: %d factorisations, %d reuses%s", solver.method,
              solver.n_factorisations, solver.n_reuses, extra, extra={FILE_ONLY: True})

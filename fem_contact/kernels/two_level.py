@@ -23,9 +23,10 @@ iteration, and GMRES takes 9-10 iterations.
 The coarse matrix is factorised with :class:`DirectSolver` ("auto": its ordering is kept,
 and its factorisation reused for a bit-identical ``K``). A singular coarse matrix (a free
 rigid mode) raises :class:`SingularTangentError` as the direct solve would. If the
-iteration does not reach ``ETA_ACCEPT`` in ``MAX_ITERATIONS`` (grains as compliant as
-their contacts, where the splitting no longer holds) the system is solved directly
-instead and ``n_fallbacks`` counts it.
+iteration does not reach ``ETA_ACCEPT`` in ``MAX_ITERATIONS``, restarted from its true
+residual up to ``MAX_RESTARTS`` times (grains as compliant as their contacts, where the
+splitting no longer holds) the system is solved directly instead and ``n_fallbacks``
+counts it.
 
 This module sees matrices and index arrays only; :meth:`Scene.coarse_space` builds them.
 """
@@ -52,6 +53,15 @@ log = logging.getLogger(__name__)
 ETA_STOP = 1e-15
 ETA_ACCEPT = 1e-13
 MAX_ITERATIONS = 30
+# GMRES's own residual (the Arnoldi recurrence, with K z of the cycle formed as
+# K P c + K s) can say ETA_STOP while the true one, |b - K x|, is far larger: where the
+# preconditioned vectors z are much larger than x and cancel in it (a nearly singular
+# coarse matrix past the peak), the round-off of each K z, ~ eps |K| |z|, is carried with
+# the large coefficients. Measured on the 1250 condensed disks in compression: 30 direct
+# fallbacks in 415 steps, each after 6-7 iterations at a true backward error ~1.3e-9.
+# GMRES is then restarted from the true residual (iterative refinement with the two-level
+# solver), at most MAX_RESTARTS times, before the direct fallback.
+MAX_RESTARTS = 2
 
 
 # a coarse diagonal (P^T K P)_jj at most this fraction of sum_i P_ij^2 |K_ii| is singular.
@@ -99,6 +109,7 @@ class TwoLevelSolver:
         self.n_factorisations = 0
         self.n_reuses = 0
         self.n_fallbacks = 0
+        self.n_restarts = 0  # GMRES restarted from the true residual (MAX_RESTARTS)
         self.iterations = []  # per solve: iterations of the two-level cycle (recent ones)
         self.fill = 0
 
@@ -231,22 +242,32 @@ class TwoLevelSolver:
                              f"coarse space of {self.space.n}")
         Ac, KP = self._prepare(K)
         B = b.reshape(b.shape[0], -1)
-        X = np.empty_like(B)
+        X = np.zeros_like(B)
+        eta = np.full(B.shape[1], np.inf)
         it = 0
+        # column by column: scipy's product of a sparse matrix with a block of two vectors
+        # costs 3.5 x one product (measured, 65000 unknowns), not 2 x
         for c in range(B.shape[1]):
-            X[:, c], k = self._gmres(K, Ac, KP, B[:, c], MAX_ITERATIONS)
+            r, k = B[:, c], 0
+            nb = float(np.linalg.norm(r))
+            for restart in range(MAX_RESTARTS + 1):
+                dx, kr = self._gmres(K, Ac, KP, r, MAX_ITERATIONS)
+                k += kr
+                X[:, c] += dx
+                if not np.all(np.isfinite(X[:, c])):
+                    break
+                # the backward error of the result, from scratch
+                r = B[:, c] - K @ X[:, c]
+                den = float(np.linalg.norm(self._absK @ np.abs(X[:, c]))) + nb
+                eta[c] = float(np.linalg.norm(r)) / (den if den > 0.0 else 1.0)
+                if eta[c] <= ETA_ACCEPT:
+                    break
+                if restart < MAX_RESTARTS:
+                    self.n_restarts += 1
+                    log.debug("two-level solver: backward error %.2e after %d iterations; "
+                              "restarting from the true residual", eta[c], k)
             it = max(it, k)
         x = X.reshape(b.shape)
-        eta = np.full(B.shape[1], np.inf)
-        if np.all(np.isfinite(x)):  # the backward error of the result, from scratch
-            nb = self._norms(B)
-            # column by column: scipy's product of a sparse matrix with a block of two
-            # vectors costs 3.5 x one product (measured, 65000 unknowns), not 2 x
-            den = np.array([np.linalg.norm(self._absK @ np.abs(X[:, c]))
-                            for c in range(X.shape[1])]) + nb
-            den[den == 0.0] = 1.0
-            eta = np.array([np.linalg.norm(B[:, c] - K @ X[:, c])
-                            for c in range(X.shape[1])]) / den
         self.iterations = (self.iterations + [it])[-50:]
         if np.all(np.isfinite(eta)) and eta.max() <= ETA_ACCEPT and np.all(np.isfinite(x)):
             self.fill = self._coarse.fill
