@@ -4,6 +4,7 @@ a free rigid mode is a singular tangent; which runs use it."""
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from fem_contact.errors import SingularTangentError
 from fem_contact.interfaces.bench_specimen import (
@@ -78,10 +79,10 @@ def test_gmres_converges_where_the_cycle_alone_diverges(condensed):
     s = TwoLevelSolver(sc.coarse_space(free))
     smooth = s._smooth
     s._smooth = lambda r: 2.5 * smooth(r)
-    Ac, KP = s._prepare(K)
+    Kc, Ac, KP = s._prepare(K)
     x, r, res = np.zeros_like(b), b.copy(), []
     for _ in range(6):
-        x += s._cycle(K, Ac, KP, r)[0]
+        x += s._cycle(Kc, Ac, KP, r)[0]
         r = b - K @ x
         res.append(np.linalg.norm(r))
     assert res[-1] > 2.0 * res[2] > 0  # diverges
@@ -114,6 +115,41 @@ def test_a_drifting_gmres_residual_is_restarted_not_solved_directly(condensed, m
     x = s.solve(K, b)
     assert s.n_fallbacks == 1
     assert _eta(K, x, b) < 1e-15  # the direct answer
+
+
+def test_the_disks_stiffness_is_split_off(condensed):
+    """K = S + K_c: S, the smoothed copies' own stiffness (one dense block per template),
+    is the bodies' stiffness on those unknowns exactly; K_c keeps a few of K's entries, so
+    that K P = K_c P (S P = 0) and a product with K is a dense product per template and a
+    small sparse one; the answer is the unsplit solver's to round-off. A copy whose block
+    differs from its template's leaves K unsplit."""
+    sc, free, K, b = condensed
+    space = sc.coarse_space(free)
+    s = TwoLevelSolver(space)
+    assert s._S is not None
+    Kb = sc.K_bodies[free][:, free].tocsr()
+    assert (s._S - Kb).count_nonzero() == 0  # every free unknown is a smoothed copy's here
+    Kc, _, _ = s._prepare(K)
+    assert Kc.nnz < 0.2 * K.nnz
+    whole = TwoLevelSolver(two_level.CoarseSpace(space.P, space.blocks))  # not split
+    assert whole._S is None
+    B = np.column_stack([b, np.ones_like(b)])
+    X, Xw = s.solve(K, B), whole.solve(K, B)
+    assert s.n_fallbacks == whole.n_fallbacks == 0
+    for j in range(2):
+        assert _eta(K, X[:, j], B[:, j]) < 1e-15
+        # both at a backward error < 1e-15: the forward error is the conditioning's (the
+        # direct solve's test allows 1e-7; measured 1.1e-9 on the unit load)
+        assert np.abs(X[:, j] - Xw[:, j]).max() <= 1e-7 * np.abs(Xw[:, j]).max()
+    # one copy's stiffness changed: the copies are no longer one block
+    idx = space.stiffness[0][0]
+    g = free[idx[1, 0]]
+    orig = sc.K_bodies
+    try:
+        sc.K_bodies = (orig + sp.csr_matrix(([1.0], ([g], [g])), shape=orig.shape)).tocsr()
+        assert sc.coarse_space(free).stiffness == []
+    finally:
+        sc.K_bodies = orig
 
 
 def test_a_free_rigid_mode_is_singular(condensed):

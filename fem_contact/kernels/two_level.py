@@ -34,7 +34,7 @@ This module sees matrices and index arrays only; :meth:`Scene.coarse_space` buil
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
@@ -85,6 +85,10 @@ class CoarseSpace:
 
     P: sp.csr_matrix
     blocks: list
+    # ``[(idx, S), ...]``: the smoothed copies' own stiffness, one dense (d, d) ``S`` per
+    # template with the copies' unknowns ``idx`` (copies, d) (the blocks' order); empty: K
+    # is not split (see TwoLevelSolver)
+    stiffness: list = field(default_factory=list)
 
     @property
     def n(self) -> int:
@@ -102,6 +106,26 @@ class TwoLevelSolver:
         self.P = space.P.tocsr()
         self.PT = self.P.T.tocsr()
         self._P2T = self.P.multiply(self.P).T.tocsr()
+        # K = S + K_c: the smoothed copies' stiffness S (constant, one dense block per
+        # template: applied by one matrix product per template) and the rest K_c (contacts,
+        # springs, unsmoothed bodies: on the 1250 condensed disks 0.23 M of K's 3.6 M
+        # entries). S P = 0 (rigid modes), so K P = K_c P: measured 25.6 -> 2.6 ms, and a
+        # product with K 3.3 -> 0.26 + 0.45 ms; forming K_c = K - S costs 12.6 ms.
+        self._S = None
+        self._S_diag = None
+        if space.stiffness:
+            n = space.n
+            rows, cols, vals = [], [], []
+            for idx, S in space.stiffness:
+                d = idx.shape[1]
+                rows.append(np.repeat(idx, d, axis=1).ravel())
+                cols.append(np.tile(idx, (1, d)).ravel())
+                vals.append(np.broadcast_to(S.ravel(), (idx.shape[0], d * d)).ravel())
+            self._S = sp.csr_matrix((np.concatenate(vals),
+                                     (np.concatenate(rows), np.concatenate(cols))),
+                                    shape=(n, n))
+            self._S_diag = self._S.diagonal()
+            self._S_abs = [(idx, np.abs(S)) for idx, S in space.stiffness]
         self._coarse = DirectSolver("auto")
         self._direct = None  # for the fallback, made on first use
         self._K = None  # the last matrix whose coarse matrix was formed
@@ -142,20 +166,44 @@ class TwoLevelSolver:
             out[idx] = r[idx] @ Binv.T if r.ndim == 1 else np.matmul(Binv, r[idx])
         return out
 
+    def _blocks_apply(self, blocks, v):
+        out = np.zeros_like(v)
+        for idx, S in blocks:
+            out[idx] = v[idx] @ S.T
+        return out
+
+    def _mul(self, Kc, v):
+        """``K v = S v + K_c v`` (one vector)."""
+        if self._S is None:
+            return Kc @ v
+        return self._blocks_apply(self.space.stiffness, v) + Kc @ v
+
+    def _scale(self, x):
+        """``| |K| |x| |``, the backward error's scale, as ``|S| |x| + |K_c| |x|`` (at least
+        ``|K| |x|``, the same where S and K_c do not overlap or agree in sign)."""
+        y = self._absKc @ np.abs(x)
+        if self._S is not None:
+            y += self._blocks_apply(self._S_abs, np.abs(x))
+        return float(np.linalg.norm(y))
+
     def _prepare(self, K):
-        """``(Ac, KP)``: the coarse matrix of K and ``K P``, formed again only for a new K."""
+        """``(Kc, Ac, KP)``: K's part ``K_c = K - S`` (K itself when not split), the coarse
+        matrix of K and ``K P = K_c P``, formed again only for a new K."""
         from fem_contact.kernels.newton import _same_matrix
 
-        if self._K is not None and _same_matrix(K, self._K):
+        # K_c is made here (no copy needed to recognise the next K); S is constant
+        Kc = (K - self._S).tocsr() if self._S is not None else K
+        if self._K is not None and _same_matrix(Kc, self._K):
             self.n_reuses += 1
-            return self._Ac, self._KP
+            return self._K, self._Ac, self._KP
         self.n_factorisations += 1
-        KP = (K @ self.P).tocsr()
+        KP = (Kc @ self.P).tocsr()
         Ac = (self.PT @ KP).tocsc()
         # a coarse unknown whose stiffness is what cancellation leaves of its terms is a
         # free rigid mode (the equilibration of the coarse factorisation would hide it: it
         # scales every diagonal to 1); the terms' scale: sum_i P_ij^2 |K_ii|
-        ref = self._P2T @ np.abs(K.diagonal())
+        diag = Kc.diagonal() if self._S is None else Kc.diagonal() + self._S_diag
+        ref = self._P2T @ np.abs(diag)
         d = np.abs(Ac.diagonal())
         bad = d <= COARSE_RATIO_MIN * ref
         if np.any(bad):
@@ -164,26 +212,27 @@ class TwoLevelSolver:
                 f"singular tangent (two-level: coarse unknown {j} of {len(d)} has stiffness "
                 f"{d[j]:.2e}, {d[j] / ref[j] if ref[j] else 0.0:.1e} of its scale: a free "
                 "rigid-body mode): " + _SINGULAR_HINT)
-        self._K, self._Ac, self._KP = K.copy(), Ac, KP
-        self._absK = abs(K)  # the backward error's scale
-        return Ac, KP
+        self._K = Kc if self._S is not None else K.copy()
+        self._Ac, self._KP = Ac, KP
+        self._absKc = abs(self._K)  # the backward error's scale (with |S|)
+        return self._K, Ac, KP
 
     @staticmethod
     def _norms(a):
         return np.linalg.norm(a.reshape(a.shape[0], -1), axis=0)
 
-    def _cycle(self, K, Ac, KP, v):
-        """The two-level cycle applied to v: ``(z, K z)`` with ``z ~ K^-1 v`` (one pass over
-        K: the smoother's; the coarse corrections' ``K P c`` are ``KP c``)."""
+    def _cycle(self, Kc, Ac, KP, v):
+        """The two-level cycle applied to v: ``(z, K z)`` with ``z ~ K^-1 v`` (one product
+        with K: the smoother's; the coarse corrections' ``K P c`` are ``KP c``)."""
         c1 = self._coarse.solve(Ac, self.PT @ v)
         w = v - KP @ c1
         s = self._smooth(w)
-        Ks = K @ s
+        Ks = self._mul(Kc, s)
         c2 = self._coarse.solve(Ac, self.PT @ (w - Ks))
         c = c1 + c2
         return self.P @ c + s, KP @ c + Ks
 
-    def _gmres(self, K, Ac, KP, b, budget):
+    def _gmres(self, Kc, Ac, KP, b, budget):
         """Right-preconditioned GMRES on ``K x = b`` (one column) with the two-level cycle
         as the preconditioner, from x = 0; it minimises the true residual, so a few modes
         that the cycle alone would amplify (a bond node whose softening tangent rivals its
@@ -206,7 +255,7 @@ class TwoLevelSolver:
         den = None
         j = 0
         for j in range(m):
-            Z[j], w = self._cycle(K, Ac, KP, V[j])
+            Z[j], w = self._cycle(Kc, Ac, KP, V[j])
             for _ in range(2):  # modified Gram-Schmidt, twice (the basis stays orthogonal)
                 for i in range(j + 1):
                     h = float(V[i] @ w)
@@ -225,7 +274,7 @@ class TwoLevelSolver:
             g[j] = cs[j] * g[j]
             if den is None:  # |K| |x| after the first iteration (hardly changes later)
                 x1 = Z[0] * (g[0] / H[0, 0]) if H[0, 0] else np.zeros(n)
-                den = float(np.linalg.norm(self._absK @ np.abs(x1))) + beta
+                den = self._scale(x1) + beta
             if abs(g[j + 1]) <= ETA_STOP * den:  # |g[j + 1]| = |b - K x_j|
                 break
         k = j + 1
@@ -240,7 +289,7 @@ class TwoLevelSolver:
         if K.shape[0] != self.space.n:
             raise ValueError(f"two-level solver: a system of {K.shape[0]} unknowns for a "
                              f"coarse space of {self.space.n}")
-        Ac, KP = self._prepare(K)
+        Kc, Ac, KP = self._prepare(K)
         B = b.reshape(b.shape[0], -1)
         X = np.zeros_like(B)
         eta = np.full(B.shape[1], np.inf)
@@ -251,14 +300,14 @@ class TwoLevelSolver:
             r, k = B[:, c], 0
             nb = float(np.linalg.norm(r))
             for restart in range(MAX_RESTARTS + 1):
-                dx, kr = self._gmres(K, Ac, KP, r, MAX_ITERATIONS)
+                dx, kr = self._gmres(Kc, Ac, KP, r, MAX_ITERATIONS)
                 k += kr
                 X[:, c] += dx
                 if not np.all(np.isfinite(X[:, c])):
                     break
                 # the backward error of the result, from scratch
-                r = B[:, c] - K @ X[:, c]
-                den = float(np.linalg.norm(self._absK @ np.abs(X[:, c]))) + nb
+                r = B[:, c] - self._mul(Kc, X[:, c])
+                den = self._scale(X[:, c]) + nb
                 eta[c] = float(np.linalg.norm(r)) / (den if den > 0.0 else 1.0)
                 if eta[c] <= ETA_ACCEPT:
                     break

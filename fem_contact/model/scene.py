@@ -308,7 +308,7 @@ class Scene:
         pos = -np.ones(self.n_dofs, dtype=np.int64)
         pos[free] = np.arange(len(free))
         smoothed = np.zeros(self.n_dofs, dtype=bool)
-        rows, cols, vals, blocks = [], [], [], []
+        rows, cols, vals, blocks, stiffness = [], [], [], [], []
         m = 0  # coarse unknowns so far
         for i, b in enumerate(self.bodies):
             if getattr(b, "model", None) != "condensed":
@@ -324,6 +324,7 @@ class Scene:
                 if np.any(ok):
                     blocks.append((pos[off + dofs[ok]], Binv))
                     smoothed[off + dofs[ok].ravel()] = True
+                    stiffness.append(self._copies_stiffness(off + dofs[ok]))
             # the smoothed copies' rigid modes (their rows: all free)
             C = sp.csr_matrix(Pg)[:, np.nonzero(np.repeat(copy_ok, 3))[0]].tocoo()
             rows.append(pos[off + C.row])
@@ -338,7 +339,23 @@ class Scene:
         vals.append(np.ones(len(rest)))
         P = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                           shape=(len(free), m + len(rest)))
-        return CoarseSpace(P, blocks)
+        if any(S is None for S in stiffness):
+            stiffness = []  # a template whose copies differ: K is not split
+        else:
+            stiffness = [(idx, S) for (idx, _), S in zip(blocks, stiffness, strict=True)]
+        return CoarseSpace(P, blocks, stiffness)
+
+    def _copies_stiffness(self, dofs):
+        """The dense stiffness block (d, d) of the bodies' copies at ``dofs`` (copies, d),
+        the same for every copy (checked exactly: they are one template's), or None."""
+        c, d = dofs.shape
+        S = self.K_bodies[dofs[0]][:, dofs[0]].toarray()
+        sub = self.K_bodies[dofs.ravel()][:, dofs.ravel()].tocsr()
+        rows = np.repeat(np.arange(c * d).reshape(c, d), d, axis=1).ravel()
+        cols = np.tile(np.arange(c * d).reshape(c, d), (1, d)).ravel()
+        same = sp.csr_matrix((np.broadcast_to(S.ravel(), (c, d * d)).ravel(), (rows, cols)),
+                             shape=sub.shape)
+        return S if (sub - same).count_nonzero() == 0 else None
 
     # ------------------------------------------------------------------ contact
     def add_contact(self, name, law: ContactLaw, slave, master, *, algorithm="modified",
