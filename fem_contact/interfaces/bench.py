@@ -437,6 +437,11 @@ def main(args) -> int:
         models = tuple(args.models.split(",")) if args.models else ("rigid", "condensed")
         text = bs.bench_residual(models, *((10, 20) if args.quick else (25, 50)),
                                  repeat=max(args.repeat, 5))
+    elif args.name == "two_level":
+        from fem_contact.interfaces import bench_specimen as bs
+
+        text = bs.bench_two_level(*((10, 20) if args.quick else (25, 50)),
+                                  repeat=max(args.repeat, 5))
     elif args.name == "stall":
         from fem_contact.interfaces import bench_specimen as bs
 

@@ -346,3 +346,68 @@ def bench_residual(models=("rigid",), nx=25, ny=50, repeat=15):
         out.append(f"| {r['model']} | {r['disks']} | {r['dofs']} | {r['tangent']} | "
                    f"{r['residual_ms']:.1f} | {r['contact_ms']:.1f} | {r['assembly_ms']:.1f} |")
     return "\n".join(out)
+
+
+def bench_two_level(nx=25, ny=50, repeat=5):
+    """The two-level solver on the condensed macro specimen's tangent at an elastic state
+    (the first system of a load step), with K split into the disks' stiffness and the rest
+    (``K = S + K_c``) and without (``CoarseSpace.stiffness`` empty), for one and two
+    right-hand sides (the path-following Newton's): median time of ``repeat`` solves, each
+    of a new tangent (``K_c`` scaled by 1 + 1e-12 k: the coarse matrix formed again), the
+    iterations, the largest normwise backward error and the largest difference between the
+    two answers relative to the largest entry. The first solve of each (the coarse
+    ordering, once per run) is not timed."""
+    from fem_contact.interfaces.config import load_case
+    from fem_contact.kernels.two_level import CoarseSpace, TwoLevelSolver
+
+    case = load_case(MACRO, specimen_overrides(nx, ny) + ['bodies.specimen.model="condensed"',
+                                                          "output.vtk=false"])
+    sc, free, U, _ = elastic_state(case)
+    U1 = 1.01 * U
+    U1[free] = U[free]
+    R, K, _ = sc.residual(U1)
+    K = K[free][:, free].tocsr()
+    b = -R[free]
+    B = np.column_stack([b, np.random.default_rng(0).standard_normal(len(b)) * np.abs(b).max()])
+    space = sc.coarse_space(free)
+    S = TwoLevelSolver(space)._S
+    Kc = (K - S).tocsr()
+    variants = {"split": space, "not split": CoarseSpace(space.P, space.blocks)}
+    rows, answers = [], {}
+    for rhs in (1, 2):
+        bb = B[:, 0] if rhs == 1 else B
+        for name, space_v in variants.items():
+            solver = TwoLevelSolver(space_v)
+            solver.solve(K, bb)  # the coarse matrix' ordering, once per run: not timed
+            times, its, x = [], [], None
+            for k in range(repeat):
+                Kk = (S + Kc * (1.0 + 1e-12 * (k + 1))).tocsr()
+                t0 = time.perf_counter()
+                x = solver.solve(Kk, bb)
+                times.append(time.perf_counter() - t0)
+                its.append(solver.iterations[-1])
+            X = x.reshape(len(b), -1)
+            Bm = bb.reshape(len(b), -1)
+            eta = max(float(np.linalg.norm(Kk @ X[:, j] - Bm[:, j])
+                            / (np.linalg.norm(abs(Kk) @ np.abs(X[:, j]))
+                               + np.linalg.norm(Bm[:, j]))) for j in range(X.shape[1]))
+            answers[name, rhs] = X
+            rows.append({"variant": name, "rhs": rhs, "time_ms": 1e3 * statistics.median(times),
+                         "iterations": int(np.median(its)), "eta": eta,
+                         "fallbacks": solver.n_fallbacks, "K_entries": int(K.nnz),
+                         "Kc_entries": int(Kc.nnz) if name == "split" else int(K.nnz)})
+    for r in rows:
+        a, w = answers["split", r["rhs"]], answers["not split", r["rhs"]]
+        r["difference"] = float(np.abs(a - w).max() / np.abs(w).max())
+        ref = next(q for q in rows if q["rhs"] == r["rhs"] and q["variant"] == "not split")
+        r["ratio"] = r["time_ms"] / ref["time_ms"]
+    out = [f"two-level solver, {nx} x {ny} condensed disks, {len(b)} unknowns, "
+           f"median of {repeat}", "",
+           "| K | right-hand sides | time [ms] | ratio | iterations | backward error | "
+           "difference | fallbacks | entries of K (K_c) |",
+           "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for r in rows:
+        out.append(f"| {r['variant']} | {r['rhs']} | {r['time_ms']:.1f} | {r['ratio']:.2f} | "
+                   f"{r['iterations']} | {r['eta']:.1e} | {r['difference']:.1e} | "
+                   f"{r['fallbacks']} | {r['Kc_entries']} |")
+    return "\n".join(out)

@@ -118,10 +118,12 @@ def _parser():
     pl.add_argument("--y", default=None, metavar="COLUMN", help="history.csv column for y")
     b = sub.add_parser("bench", help="benchmarks (speed against error)")
     b.add_argument("name", choices=["hertz", "tuff", "nts", "hard", "predictor", "solvers",
-                                    "scaling", "specimen", "models", "stall", "residual"],
-                   help="which benchmark (scaling, specimen, models, stall, residual: disk "
-                        "assemblies; stall: solver.ls_stall on the macro lattice; residual: "
-                        "one residual and tangent of the macro specimen)")
+                                    "scaling", "specimen", "models", "stall", "residual",
+                                    "two_level"],
+                   help="which benchmark (scaling, specimen, models, stall, residual, "
+                        "two_level: disk assemblies; stall: solver.ls_stall on the macro "
+                        "lattice; residual: one residual and tangent of the macro specimen; "
+                        "two_level: its linear solver on the condensed specimen)")
     b.add_argument("--models", default=None, metavar="M1,M2",
                    help="scaling/specimen: body models (default rigid,condensed)")
     b.add_argument("--repeat", type=int, default=3)
