@@ -86,3 +86,38 @@ def test_free_and_fixed_blocks_are_gathered_on_the_pattern():
             assert got.shape == want.shape and got.nnz == want.nnz
             assert abs(got - want).max() == 0.0
     assert maps[0] is maps[1] and maps[2] is not maps[1]  # one pattern, then another
+
+
+@pytest.mark.parametrize("model", ["rigid", "condensed"])
+def test_tangent_in_parts_is_the_tangent(model):
+    """``residual(parts=True)``: the bodies' stiffness (the scene's own object) and the
+    contacts' part on the entries contact reaches; their sum is the tangent bit for bit, and
+    the stepper's blocks of the parts (a SplitMatrix and K_fd) are the tangent's blocks.
+    With stabilising springs the tangent stays whole (they are not the bodies')."""
+    from fem_contact.kernels.newton import SplitMatrix
+    from fem_contact.model.scene import TangentParts
+    from fem_contact.orchestration.stepping import _Blocks
+
+    case = load_case(MACRO, specimen_overrides(3, 6) + [f'bodies.specimen.model="{model}"'])
+    sc = build(case).scene
+    rng = np.random.default_rng(4)
+    fixed = np.sort(rng.choice(sc.n_dofs, 12, replace=False))
+    free = np.setdiff1d(np.arange(sc.n_dofs), fixed)
+    whole, parts = _Blocks(free, fixed), _Blocks(free, fixed)
+    for _ in range(2):
+        U = 3e-10 * rng.standard_normal(sc.n_dofs)
+        R, K, _ = sc.residual(U)
+        Rp, P, _ = sc.residual(U, parts=True)
+        assert isinstance(P, TangentParts) and P.bodies is sc.K_bodies
+        np.testing.assert_array_equal(R, Rp)
+        assert P.rest.nnz < K.nnz or model == "rigid"
+        assert (P.tocsr() != K).nnz == 0
+        Kff, Kfd = whole.split(K)
+        Sff, Sfd = parts.split(P)
+        assert isinstance(Sff, SplitMatrix)
+        assert (Sff.tocsr() != Kff).nnz == 0 and (Sfd != Kfd).nnz == 0
+        x = rng.standard_normal(len(free))
+        np.testing.assert_allclose(Sff @ x, Kff @ x, rtol=0, atol=1e-12 * abs(Kff @ x).max())
+    sc.stabilisation = (np.ones(3), np.arange(3), np.zeros(sc.n_dofs))
+    sc._K_base = None
+    assert sp.issparse(sc.residual(U, parts=True)[1])

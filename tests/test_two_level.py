@@ -152,6 +152,30 @@ def test_the_disks_stiffness_is_split_off(condensed):
         sc.K_bodies = orig
 
 
+def test_a_tangent_in_parts_is_solved_as_the_whole(condensed):
+    """The stepper hands over K_ff as a SplitMatrix (bodies + rest): the answer is the one
+    of the whole matrix; a bodies' part with stiffness outside the smoothed copies (here a
+    diagonal moved from the rest to it) is taken into K_c once, not lost."""
+    from fem_contact.kernels.newton import SplitMatrix
+
+    sc, free, K, b = condensed
+    space = sc.coarse_space(free)
+    Kb = sc.K_bodies[free][:, free].tocsr()
+    rest = (K - Kb).tocsr()
+    s_whole, s_parts = TwoLevelSolver(space), TwoLevelSolver(space)
+    x = s_whole.solve(K, b)
+    xp = s_parts.solve(SplitMatrix(Kb, rest), b)
+    assert s_parts.n_fallbacks == 0
+    assert _eta(K, xp, b) < 1e-15
+    assert np.abs(xp - x).max() <= 1e-9 * np.abs(x).max()
+    extra = sp.diags(np.full(K.shape[0], 1e-3 * abs(K.diagonal()).max())).tocsr()
+    s_moved = TwoLevelSolver(space)
+    xm = s_moved.solve(SplitMatrix((Kb + extra).tocsr(), (rest - extra).tocsr()), b)
+    assert s_moved._bodies[1] is not None  # the moved diagonal: outside S
+    assert _eta(K, xm, b) < 1e-15
+    assert np.abs(xm - x).max() <= 1e-9 * np.abs(x).max()
+
+
 def test_a_free_rigid_mode_is_singular(condensed):
     """The disks' stiffness alone (no contacts, no platens): every disk floats; the coarse
     matrix is singular and says so, as the direct solve would."""

@@ -71,6 +71,34 @@ class NewtonResult:
     info: dict = field(default_factory=dict)
 
 
+class SplitMatrix:
+    """A matrix kept as ``bodies + rest`` (CSR each, the same shape): the free block of
+    :class:`fem_contact.model.scene.TangentParts`. The two-level solver uses the parts
+    (its smoother is the bodies' stiffness); every other solver takes :meth:`tocsr`."""
+
+    def __init__(self, bodies, rest):
+        if bodies.shape != rest.shape:
+            raise ValueError(f"SplitMatrix: parts of shapes {bodies.shape} and {rest.shape}")
+        self.bodies, self.rest = bodies, rest
+        self._whole = None
+
+    @property
+    def shape(self):
+        return self.rest.shape
+
+    def tocsr(self):
+        """The sum (formed once)."""
+        if self._whole is None:
+            self._whole = (self.bodies + self.rest).tocsr()
+        return self._whole
+
+    def tocsc(self):
+        return self.tocsr().tocsc()
+
+    def __matmul__(self, x):
+        return self.bodies @ x + self.rest @ x
+
+
 def _nested_dissection(K):
     """METIS nested-dissection ordering of the symmetrised graph of K, or None."""
     try:
@@ -380,6 +408,8 @@ class DirectSolver:
     def solve(self, K, b):
         if b.size == 0:
             return b.copy()
+        if isinstance(K, SplitMatrix):
+            K = K.tocsr()
         K = sp.csc_matrix(K, dtype=float)
         b = np.asarray(b, dtype=float)
         errors = (RuntimeError, spla.MatrixRankWarning)

@@ -40,7 +40,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from fem_contact.errors import SingularTangentError
-from fem_contact.kernels.newton import _SINGULAR_HINT, DirectSolver
+from fem_contact.kernels.newton import _SINGULAR_HINT, DirectSolver, SplitMatrix
 
 log = logging.getLogger(__name__)
 
@@ -100,6 +100,7 @@ class TwoLevelSolver:
     :class:`DirectSolver` (``solve``, ``ordering``, ``forget``, ``release``, counters)."""
 
     method = "two_level"
+    takes_parts = True  # a SplitMatrix (bodies + rest) is used as its parts
 
     def __init__(self, space: CoarseSpace):
         self.space = space
@@ -113,6 +114,7 @@ class TwoLevelSolver:
         # product with K 3.3 -> 0.26 + 0.45 ms; forming K_c = K - S costs 12.6 ms.
         self._S = None
         self._S_diag = None
+        self._bodies = None  # (a SplitMatrix's bodies part, its part outside S)
         if space.stiffness:
             n = space.n
             rows, cols, vals = [], [], []
@@ -166,6 +168,15 @@ class TwoLevelSolver:
             out[idx] = r[idx] @ Binv.T if r.ndim == 1 else np.matmul(Binv, r[idx])
         return out
 
+    def _bodies_rest(self, bodies):
+        """``bodies - S`` (the bodies' stiffness that is not smoothed: copies with a
+        prescribed DOF, other bodies), None when it is empty; formed once per matrix."""
+        if self._bodies is None or self._bodies[0] is not bodies:
+            D = (bodies - self._S).tocsr()
+            D.eliminate_zeros()
+            self._bodies = (bodies, D if D.nnz else None)
+        return self._bodies[1]
+
     def _blocks_apply(self, blocks, v):
         out = np.zeros_like(v)
         for idx, S in blocks:
@@ -192,7 +203,15 @@ class TwoLevelSolver:
         from fem_contact.kernels.newton import _same_matrix
 
         # K_c is made here (no copy needed to recognise the next K); S is constant
-        Kc = (K - self._S).tocsr() if self._S is not None else K
+        if isinstance(K, SplitMatrix):  # the bodies' part apart: K_c = rest + (bodies - S)
+            if self._S is None:
+                K = K.tocsr()
+                Kc = K
+            else:
+                D = self._bodies_rest(K.bodies)
+                Kc = K.rest.copy() if D is None else (K.rest + D).tocsr()
+        else:
+            Kc = (K - self._S).tocsr() if self._S is not None else K
         if self._K is not None and _same_matrix(Kc, self._K):
             self.n_reuses += 1
             return self._K, self._Ac, self._KP
@@ -285,7 +304,8 @@ class TwoLevelSolver:
         b = np.asarray(b, dtype=float)
         if b.size == 0:
             return b.copy()
-        K = sp.csr_matrix(K, dtype=float)
+        if not isinstance(K, SplitMatrix):
+            K = sp.csr_matrix(K, dtype=float)
         if K.shape[0] != self.space.n:
             raise ValueError(f"two-level solver: a system of {K.shape[0]} unknowns for a "
                              f"coarse space of {self.space.n}")
@@ -326,7 +346,7 @@ class TwoLevelSolver:
                  "directly", float(np.max(eta)), it)
         if self._direct is None:
             self._direct = DirectSolver("auto")
-        x = self._direct.solve(K.tocsc(), b)
+        x = self._direct.solve(K.tocsr().tocsc(), b)
         if not np.all(np.isfinite(x)):  # pragma: no cover - DirectSolver checks already
             raise SingularTangentError("singular tangent (non-finite solution)")
         return x

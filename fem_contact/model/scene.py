@@ -123,12 +123,26 @@ class TangentPattern:
         # the constant part's values on the pattern
         self.base_data = (np.bincount(pos[:nb], weights=Bc.data, minlength=len(ukeys))
                           if nb else np.zeros(len(ukeys)))
+        # the entries contact reaches as a pattern of their own (sorted as the whole one's:
+        # canonical CSR), for the tangent in parts (contact_matrix)
+        hit_rows = (ukeys[self.hit] // n).astype(np.int64)
+        self.c_indices = self.indices[self.hit]
+        self.c_indptr = np.concatenate([[0], np.cumsum(np.bincount(hit_rows, minlength=n))]
+                                       ).astype(np.int32)
 
     def matches(self, rows, cols, base=None) -> bool:
         """Whether ``rows``/``cols`` (one array per interface) and the constant part
         (the same object) are this pattern's."""
         return (self.base is base and _same_arrays(self.rows, rows)
                 and _same_arrays(self.cols, cols))
+
+    def contact_matrix(self, vals):
+        """``T^T K_c T`` alone (without the constant part), on the entries contact reaches."""
+        data = self.M @ (np.concatenate(vals) if vals else np.zeros(0))
+        K = sp.csr_matrix((data, self.c_indices, self.c_indptr), shape=(self.n, self.n),
+                          copy=False)
+        K.has_canonical_format = True
+        return K
 
     def matrix(self, vals):
         """The tangent ``base + T^T K_c T`` for the contact entries' values ``vals``."""
@@ -146,6 +160,27 @@ class TangentPattern:
 def _same_arrays(a, b) -> bool:
     return len(a) == len(b) and all(x is y or np.array_equal(x, y)
                                     for x, y in zip(a, b, strict=True))
+
+
+@dataclass(frozen=True)
+class TangentParts:
+    """The tangent as ``bodies + rest``: the bodies' stiffness (:attr:`Scene.K_bodies`, the
+    same object for the whole run) and the contacts' part (CSR, on the entries contact
+    reaches). ``Scene.residual(..., parts=True)`` gives it to a linear solver that keeps
+    the bodies' part apart (the two-level solver): adding the 1250 condensed disks' 3.4 M
+    constant entries to every tangent, gathering the free block and subtracting them again
+    in the solver was ~39 ms per tangent."""
+
+    bodies: sp.csr_matrix
+    rest: sp.csr_matrix
+
+    @property
+    def shape(self):
+        return self.bodies.shape
+
+    def tocsr(self) -> sp.csr_matrix:
+        """The whole tangent."""
+        return (self.bodies + self.rest).tocsr()
 
 
 @dataclass
@@ -394,8 +429,10 @@ class Scene:
         return iface
 
     # ------------------------------------------------------------------ physics
-    def residual(self, U, tangent: bool = True):
-        """Internal force R(U) (n_dofs,) and tangent (CSR) or None; info dict."""
+    def residual(self, U, tangent: bool = True, parts: bool = False):
+        """Internal force R(U) (n_dofs,) and tangent (CSR) or None; info dict. ``parts``:
+        the tangent as :class:`TangentParts` (the bodies' stiffness and the rest) when there
+        are no stabilising springs (else CSR as without it)."""
         t_start = time.perf_counter()
         t_contact = 0.0
         self.counts["residuals"] += 1
@@ -428,7 +465,12 @@ class Scene:
         K = None
         if tangent:
             base = self._tangent_base()
-            K = self._contact_tangent(nc, rows, cols, vals, base) if rows else base.copy()
+            if parts and self.stabilisation is None:  # then base is K_bodies
+                rest = (self._contact_pattern(rows, cols, base).contact_matrix(vals) if rows
+                        else sp.csr_matrix(base.shape))
+                K = TangentParts(self.K_bodies, rest)
+            else:
+                K = self._contact_tangent(nc, rows, cols, vals, base) if rows else base.copy()
         if self.stabilisation is not None:
             k, idx, U_n = self.stabilisation
             R[idx] += k * (U[idx] - U_n[idx])
@@ -460,11 +502,14 @@ class Scene:
         on the current entries only, not on what was evaluated before, so that a resumed
         run is bit for bit the uninterrupted one. The constant part is in the pattern (a
         sum of two sparse matrices per tangent was 15 ms of the 1250 condensed disks')."""
+        return self._contact_pattern(rows, cols, base).matrix(vals)
+
+    def _contact_pattern(self, rows, cols, base):
         pat = self._pattern
         if pat is None or not pat.matches(rows, cols, base):
             pat = self._pattern = TangentPattern(self.n_dofs, self.T, rows, cols, base)
             self.pattern_builds += 1
-        return pat.matrix(vals)
+        return pat
 
     def yielding_bonds(self) -> set:
         """(interface index, bond) of the bonds with a node yielding in the normal direction

@@ -44,8 +44,15 @@ import numpy as np
 import scipy.sparse as sp
 
 from fem_contact.errors import SingularTangentError
-from fem_contact.kernels.newton import DirectSolver, NewtonOptions, newton, newton_path
+from fem_contact.kernels.newton import (
+    DirectSolver,
+    NewtonOptions,
+    SplitMatrix,
+    newton,
+    newton_path,
+)
 from fem_contact.kernels.two_level import TwoLevelSolver
+from fem_contact.model.scene import TangentParts
 
 log = logging.getLogger(__name__)
 
@@ -199,9 +206,17 @@ class _Blocks:
         self.free, self.fixed = free, fixed
         self._key = None  # (indptr, indices) of the pattern the maps are for
         self._maps = None
+        self._bodies = None  # (bodies' stiffness, its K_ff, its K_fd) of TangentParts
 
     def split(self, K):
-        """(K_ff, K_fd) of the CSR matrix K."""
+        """(K_ff, K_fd) of the CSR matrix K; of a TangentParts, K_ff a SplitMatrix (the
+        bodies' blocks formed once per run, the rest's gathered as a CSR tangent's)."""
+        if isinstance(K, TangentParts):
+            if self._bodies is None or self._bodies[0] is not K.bodies:
+                self._bodies = (K.bodies, *_Blocks(self.free, self.fixed).split(K.bodies))
+            Sff, Sfd = self._bodies[1:]
+            Rff, Rfd = self.split(K.rest)
+            return SplitMatrix(Sff, Rff), (Rfd + Sfd).tocsr() if Sfd.nnz else Rfd
         if not K.has_canonical_format:  # (not the scene's: its tangents are canonical)
             K = K.copy()
             K.sum_duplicates()
@@ -254,6 +269,8 @@ class Stepper:
         self.free = np.nonzero(~fixed)[0]
         self.solver = make_solver(newton_opts.linear_solver, scene, self.free)
         self._blocks = _Blocks(self.free, self.fixed)
+        # the tangent in parts (bodies' stiffness, the rest) for a solver that uses them
+        self._parts = bool(getattr(self.solver, "takes_parts", False))
         self._kmax = None
         self._softening = any(getattr(i.law, "can_soften", False) for i in scene.interfaces)
 
@@ -290,7 +307,7 @@ class Stepper:
 
         def fun(uf, tangent=True):
             U[free] = uf
-            R, K, info = scene.residual(U, tangent=tangent)
+            R, K, info = scene.residual(U, tangent=tangent, parts=self._parts)
             react = float(np.linalg.norm(R[fixed])) if len(fixed) else 0.0
             info["force_scale"] = max(react, f_scale)
             info["noise_floor"] = self._noise_floor(U)
@@ -309,7 +326,7 @@ class Stepper:
             U[fixed] = self.prescribed_values(t)
             U[free] = uf
             F = self.external_forces(t)
-            R, K, info = scene.residual(U, tangent=tangent)
+            R, K, info = scene.residual(U, tangent=tangent, parts=self._parts)
             react = float(np.linalg.norm(R[fixed])) if len(fixed) else 0.0
             info["force_scale"] = max(react, float(np.linalg.norm(F[free])))
             info["noise_floor"] = self._noise_floor(U)
@@ -338,7 +355,8 @@ class Stepper:
             _, K0, q0, _ = fun(uf_n, t, True)
             return K0, q0
         free = self.free
-        R, K, _ = self.scene.residual(U + self.DIRECTIONAL_EPS * self._last_inc, tangent=True)
+        R, K, _ = self.scene.residual(U + self.DIRECTIONAL_EPS * self._last_inc, tangent=True,
+                                      parts=self._parts)
         dUd, dF = self._rates(t, 1.0)
         Kff, Kfd = self._blocks.split(K)
         return Kff, Kfd @ dUd - dF[free]
@@ -354,7 +372,7 @@ class Stepper:
         stalls at 85 % of its strength that way; with this predictor it reaches the peak).
         """
         free, fixed = self.free, self.fixed
-        _, K, _ = self.scene.residual(U, tangent=True)
+        _, K, _ = self.scene.residual(U, tangent=True, parts=self._parts)
         Kff, Kfd = self._blocks.split(K)
         rhs = np.zeros(len(free))
         if len(fixed):
