@@ -121,3 +121,48 @@ def test_tangent_in_parts_is_the_tangent(model):
     sc.stabilisation = (np.ones(3), np.arange(3), np.zeros(sc.n_dofs))
     sc._K_base = None
     assert sp.issparse(sc.residual(U, parts=True)[1])
+
+
+@pytest.mark.parametrize("model", ["rigid", "condensed", "full"])
+def test_bodies_stiffness_applied_per_template(model):
+    """The residual's ``K_bodies U``: condensed disk groups apply their template's dense
+    condensed stiffness copy by copy (one matrix product per template), the other bodies
+    the sparse product; the same forces to round-off."""
+    case = load_case(MACRO, specimen_overrides(3, 6) + [f'bodies.specimen.model="{model}"'])
+    sc = build(case).scene
+    U = np.random.default_rng(5).standard_normal(sc.n_dofs)
+    want = sc.K_bodies @ U
+    got = sc._bodies_apply(U)
+    fast, K_rest = sc._apply
+    assert len(fast) == (model == "condensed")
+    assert (K_rest is None) == (model == "condensed")
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-14 * np.abs(want).max(initial=1.0))
+
+
+@pytest.mark.parametrize("model", ["rigid", "condensed"])
+def test_linear_bonds_are_not_formed_again(model):
+    """Bonds whose law answers its linear tangent (D = diag(E_n, G): intact and elastic)
+    keep their constant tangent values (formed once per set of bonds, with
+    element_vectors' formula); an evaluation forms only the others' (yielding, broken,
+    unbonded pairs). The tangent is the direct assembly's of every pair, at a point where
+    some bonds yield and at rest, where none does."""
+    case = load_case(MACRO, specimen_overrides(3, 6) + [f'bodies.specimen.model="{model}"'])
+    sc = build(case).scene
+    iface = sc.interfaces[0]
+    rng = np.random.default_rng(6)
+    for U in (np.zeros(sc.n_dofs), 3e-10 * rng.standard_normal(sc.n_dofs)):
+        _, K, _ = sc.residual(U)
+        ev = iface.last
+        m, nt = len(ev.pair_slave), len(iface._tied_pairs().idx)
+        assert ev.K_lin is iface._tied_pairs().lin and len(ev.K_lin) == 36 * nt
+        assert len(ev.K_vals) == 36 * len(ev.K_pairs)
+        assert set(range(nt, m)) <= set(ev.K_pairs.tolist())  # unbonded pairs: always
+        formed = len(ev.K_pairs) - (m - nt)
+        if not U.any():
+            assert formed == 0
+        else:
+            assert 0 < formed < nt  # some bonds yield, most do not
+        Kd = _direct(sc, U)
+        assert abs(K - Kd).max() <= 1e-13 * abs(Kd).max()
+    for_all = iface.evaluate(sc.contact_U(U))
+    assert for_all.K_pairs is None and len(for_all.K_vals) == 36 * m  # the default: all

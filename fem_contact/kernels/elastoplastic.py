@@ -618,6 +618,11 @@ class ElastoPlastic(ContactLaw):
         """True when ``G`` depends on the normal force (``update`` then needs ``area``)."""
         return isinstance(self.G, ShearModulusFN)
 
+    def linear_moduli(self) -> tuple[float, float] | None:
+        """``(E_n, G)``: an intact bond in its elastic range (the shortcut of
+        :meth:`_elastic_bonds`) has ``D = diag(E_n, G)``; None when G depends on the force."""
+        return None if self.depends_on_force else (float(self.E_n), float(self.G))
+
     @property
     def _stress_scale(self) -> float:
         return max(self.compression.sigma_y, self.tension.sigma_y, self.eta * self.c, 1.0)

@@ -83,6 +83,11 @@ class ContactLaw(ABC):
         """True when the law can carry tension through bonds."""
         return "bonded" in self.state_fields
 
+    def linear_moduli(self) -> tuple[float, float] | None:
+        """``(E_n, E_t)`` where an intact bond answers linearly, ``D = diag(E_n, E_t)``
+        (a bonded assembly's bulk: its tangent is constant there), or None."""
+        return None
+
     @abstractmethod
     def update(self, eps_n, eps_t, state_old: dict[str, np.ndarray], area=None) -> LawResult:
         """Stresses, trial history and consistent tangent; see the module docstring."""
@@ -172,6 +177,9 @@ class TiedPenalty(ContactLaw):
     l_n: float = 1.0
     l_t: float = 1.0
     state_fields: tuple[str, ...] = ("eps_t", "eps_t_p", "bonded")
+
+    def linear_moduli(self) -> tuple[float, float]:
+        return float(self.E_n), float(self.E_t)
 
     def update(self, eps_n, eps_t, state_old, area=None):
         eps_n = np.asarray(eps_n, dtype=float)

@@ -239,6 +239,23 @@ class DiskGroup:
                                        shape=(self.n_dofs, self.n_dofs))
         self._ring_tables = None
 
+    def stiffness_apply(self, u):
+        """``K u`` by one dense matrix product per class of condensed copies (their blocks
+        are the template's condensed stiffness: 1250 copies of 52 x 52, 0.45 ms against
+        3.3 ms for the sparse product of the 3.4 M entries); None for other models (their
+        blocks are sparse: the sparse product)."""
+        if self.model != "condensed":
+            return None
+        out = np.zeros(self.n_dofs)
+        for k, tk in enumerate(self.templates):
+            ck = np.nonzero(self.classes == k)[0]
+            if not len(ck):
+                continue
+            S = tk.condensation()[0]
+            idx = 2 * self.copy_offset[ck][:, None] + np.arange(S.shape[0])[None, :]
+            out[idx] = u[idx] @ S.T
+        return out
+
     @property
     def n_output_nodes(self) -> int:
         """Points of :meth:`output`: every FE node of every copy, or for rigid copies the

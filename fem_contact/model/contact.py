@@ -60,6 +60,12 @@ class ContactEvaluation:
     law: LawResult | None  # law output per pair
     kin: nts.Kinematics | None
     failed: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    # evaluate(..., linear_apart=True): the pairs whose tangent values K_vals holds (36
+    # each, in order), the others answering with their linear values ``K_lin`` (the
+    # bonds' constant tangent D = diag(E_n, E_t), (bonds * 36,), the same object while
+    # the bonds hold); None: K_vals holds every pair's
+    K_pairs: np.ndarray | None = None
+    K_lin: np.ndarray | None = None
 
 
 #: the most segments per contact group for which every segment of a slave node's group is a
@@ -77,6 +83,9 @@ class _TiedPairs:
     dg: np.ndarray  # (B, 6) d g / d pdofs in the bond frame (constant)
     ds: np.ndarray  # (B, 6) d s / d pdofs
     free: np.ndarray  # slave indices of the unbonded nodes (they search)
+    # (B * 36,) the bonds' tangent values when the law answers D = diag(E_n, E_t) (its
+    # linear_moduli), or None: constant, the same formula as element_vectors'
+    lin: np.ndarray | None = None
 
 
 def _group_table(slave_group, seg_group):
@@ -552,11 +561,26 @@ class ContactInterface:
             seg = self.seg_bond[idx]
             pdofs = np.concatenate([self.dofs[self.slaves[idx]], self.dofs[self.segments[seg, 0]],
                                     self.dofs[self.segments[seg, 1]]], axis=1)
-            tp = self._tied = _TiedPairs(idx, seg, pdofs, self._bond_dg[idx],
-                                         self._bond_ds[idx], np.flatnonzero(~self.bonded))
+            dg, ds = self._bond_dg[idx], self._bond_ds[idx]
+            lin = None
+            moduli = self.law.linear_moduli()
+            if moduli is not None and len(idx):
+                B = len(idx)
+                D = np.zeros((B, 2, 2))
+                D[:, 0, 0], D[:, 1, 1] = moduli
+                z = np.zeros(B)
+                z66 = np.zeros((0, 6, 6))  # fixed frames: no Hessians
+                kin = nts.Kinematics(z, z, z, self.bond_n[idx], self.bond_t[idx],
+                                     self.seg_len0[seg], dg, ds, z66, z66,
+                                     fixed=np.ones(B, dtype=bool))
+                lin = nts.element_vectors(kin, z, z, D, self.weights[idx], self.law.l_n,
+                                          self.law.l_t)[1].reshape(-1)
+            tp = self._tied = _TiedPairs(idx, seg, pdofs, dg, ds,
+                                         np.flatnonzero(~self.bonded), lin)
         return tp
 
-    def evaluate(self, U, *, tangent: bool = True) -> ContactEvaluation:
+    def evaluate(self, U, *, tangent: bool = True, linear_apart: bool = False
+                 ) -> ContactEvaluation:
         """Residual and tangent contributions at global displacement U (trial history kept).
 
         Bonded nodes, intact or broken, stay on their bond segment and frame (a broken bond
@@ -566,6 +590,11 @@ class ContactInterface:
         of :meth:`set_bonds`, so they need neither a search nor a projection (measured on the
         1250-disk specimen: 15042 of its 15750 slave nodes). Only the others search. The
         pairs are the bonded nodes first, then the unbonded nodes found in contact.
+
+        ``linear_apart``: the tangent values of the bonds whose law answers its linear
+        tangent (``D = diag(E_n, E_t)`` exactly: the bulk of a bonded assembly) are not
+        formed; ``K_pairs`` names the pairs whose values ``K_vals`` holds and ``K_lin`` has
+        the others' (constant): the scene keeps them in the tangent's constant part.
         """
         tp = self._tied_pairs()
         law = self.law
@@ -657,9 +686,26 @@ class ContactInterface:
         self._last_flags = flags
         pdofs = np.concatenate([tp.pdofs, f_pdofs]) if len(f_sl) else tp.pdofs
 
+        K_pairs = K_lin = None
         if self.algorithm == "one_pass" or self._pieces is None:
+            apart = linear_apart and tangent and tp.lin is not None
             res, Ke = nts.element_vectors(kin, out.sigma_n, out.tau, out.D, self.weights[p_sl],
-                                          law.l_n, law.l_t, tangent=tangent)
+                                          law.l_n, law.l_t, tangent=tangent and not apart)
+            if apart:
+                E, G = law.linear_moduli()
+                D = out.D
+                lin_ok = np.zeros(m, dtype=bool)
+                lin_ok[:nt] = ((D[:nt, 0, 0] == E) & (D[:nt, 1, 1] == G)
+                               & (D[:nt, 0, 1] == 0.0) & (D[:nt, 1, 0] == 0.0))
+                K_pairs = np.flatnonzero(~lin_ok)
+                K_lin = tp.lin
+                a = K_pairs
+                # the free pairs (after the bonds) are all in K_pairs: their Hessians too
+                kin_a = nts.Kinematics(kin.g[a], kin.xi[a], kin.s[a], kin.normal[a],
+                                       kin.tangent[a], kin.length[a], kin.dg[a], kin.ds[a],
+                                       kin.d2g, kin.d2s, fixed=kin.fixed[a])
+                Ke = nts.element_vectors(kin_a, out.sigma_n[a], out.tau[a], D[a],
+                                         self.weights[p_sl[a]], law.l_n, law.l_t)[1]
             rows = pdofs.reshape(-1)
             vals = res.reshape(-1)
             if tangent:
@@ -679,7 +725,7 @@ class ContactInterface:
         if not tangent:
             K_rows = K_cols = K_vals = None
         ev = ContactEvaluation(rows, vals, K_rows, K_cols, K_vals, p_sl, p_seg, out, kin,
-                               out.failed)
+                               out.failed, K_pairs, K_lin)
         self.last = ev
         return ev
 

@@ -129,6 +129,10 @@ class TangentPattern:
         self.c_indices = self.indices[self.hit]
         self.c_indptr = np.concatenate([[0], np.cumsum(np.bincount(hit_rows, minlength=n))]
                                        ).astype(np.int32)
+        # where each interface's values start, for values given per pair
+        self._offsets = np.concatenate([[0], np.cumsum([len(x) for x in self.rows])])[:-1]
+        self._M_csc = None
+        self._lin = None  # (ids, the linear values, as one vector, M times it)
 
     def matches(self, rows, cols, base=None) -> bool:
         """Whether ``rows``/``cols`` (one array per interface) and the constant part
@@ -136,19 +140,48 @@ class TangentPattern:
         return (self.base is base and _same_arrays(self.rows, rows)
                 and _same_arrays(self.cols, cols))
 
-    def contact_matrix(self, vals):
-        """``T^T K_c T`` alone (without the constant part), on the entries contact reaches."""
-        data = self.M @ (np.concatenate(vals) if vals else np.zeros(0))
+    def _contact_values(self, vals, pairs=None, lins=None):
+        """``M`` times the contact values: ``vals`` one array per interface, all its values;
+        or, where ``pairs[i]`` is given, the values of those pairs only (36 each), the
+        others' being ``lins[i]`` (its bonds' linear tangent, the first of its pairs):
+        then ``M lin`` (formed once per set of linear values) plus ``M`` on the given
+        pairs' columns times their difference from the linear values."""
+        if pairs is None or all(p is None for p in pairs):
+            return self.M @ (np.concatenate(vals) if vals else np.zeros(0))
+        key = [id(x) for x in lins]
+        if self._lin is None or self._lin[0] != key:
+            full = np.zeros(self.M.shape[1])
+            for off, lin in zip(self._offsets, lins, strict=True):
+                if lin is not None:
+                    full[off:off + len(lin)] = lin
+            # (the arrays are held: their ids stay theirs)
+            self._lin = (key, list(lins), full, self.M @ full)
+            if self._M_csc is None:
+                self._M_csc = self.M.tocsc()
+        _, _, full, M_lin = self._lin
+        cols = [off + (np.arange(len(v)) if p is None
+                       else (36 * p[:, None] + np.arange(36)).reshape(-1))
+                for off, v, p in zip(self._offsets, vals, pairs, strict=True)]
+        col = np.concatenate(cols)
+        corr = np.concatenate(vals) - full[col]
+        return M_lin + self._M_csc[:, col] @ corr
+
+    def contact_matrix(self, vals, pairs=None, lins=None):
+        """``T^T K_c T`` alone (without the constant part), on the entries contact reaches
+        (``pairs``, ``lins``: as :meth:`matrix`)."""
+        data = self._contact_values(vals, pairs, lins)
         K = sp.csr_matrix((data, self.c_indices, self.c_indptr), shape=(self.n, self.n),
                           copy=False)
         K.has_canonical_format = True
         return K
 
-    def matrix(self, vals):
-        """The tangent ``base + T^T K_c T`` for the contact entries' values ``vals``."""
+    def matrix(self, vals, pairs=None, lins=None):
+        """The tangent ``base + T^T K_c T`` for the contact entries' values ``vals`` (one
+        array per interface; with ``pairs`` and ``lins``, of the given pairs only, the
+        others' values being their linear ones: ContactEvaluation.K_pairs, K_lin)."""
         data = self.base_data.copy()
         # (the hit entries are distinct: add.at is a faster scatter than fancy +=)
-        np.add.at(data, self.hit, self.M @ (np.concatenate(vals) if vals else np.zeros(0)))
+        np.add.at(data, self.hit, self._contact_values(vals, pairs, lins))
         # the pattern's index arrays are shared by every matrix it makes (canonical: sorted,
         # no duplicates, so scipy does not sort them in place); only the data is new
         K = sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n),
@@ -200,6 +233,7 @@ class Scene:
         self.counts = {"residuals": 0, "tangents": 0}  # residual() calls, with a tangent
         self._pattern = None  # TangentPattern of the last tangent's contact entries
         self._K_base = None  # the tangent's constant part (_tangent_base)
+        self._apply = None  # how K_bodies is applied (_bodies_apply)
         self.pattern_builds = 0  # how often one was built (a new set of contact pairs)
 
     def stabilise(self, names, factor: float):
@@ -270,6 +304,7 @@ class Scene:
         self.K_bodies = sp.block_diag(blocks, format="csr")
         self._pattern = None  # built again for the new scene
         self._K_base = None
+        self._apply = None  # (bodies applying their stiffness, the others' K) (_bodies_apply)
         self._finalised = True
 
     def _build_map(self):
@@ -437,16 +472,16 @@ class Scene:
         t_contact = 0.0
         self.counts["residuals"] += 1
         self.counts["tangents"] += bool(tangent)
-        R = self.K_bodies @ U
+        R = self._bodies_apply(U)
         Uc = self.contact_U(U)
         nc = len(Uc)
         Rc = np.zeros(nc) if self.T is not None else R
-        rows, cols, vals = [], [], []
+        rows, cols, vals, pairs, lins = [], [], [], [], []
         failed = False
         reasons = []
         for iface in self.interfaces:
             t0 = time.perf_counter()
-            ev = iface.evaluate(Uc, tangent=tangent)
+            ev = iface.evaluate(Uc, tangent=tangent, linear_apart=True)
             t_contact += time.perf_counter() - t0
             if ev.failed is not None and np.any(ev.failed):
                 bad = iface.slaves[ev.pair_slave[np.asarray(ev.failed, bool)]]
@@ -459,6 +494,8 @@ class Scene:
                     rows.append(ev.K_rows)
                     cols.append(ev.K_cols)
                     vals.append(ev.K_vals)
+                    pairs.append(ev.K_pairs)
+                    lins.append(ev.K_lin)
             failed |= bool(np.any(ev.failed))
         if self.T is not None:
             R += self.TT @ Rc
@@ -466,11 +503,12 @@ class Scene:
         if tangent:
             base = self._tangent_base()
             if parts and self.stabilisation is None:  # then base is K_bodies
-                rest = (self._contact_pattern(rows, cols, base).contact_matrix(vals) if rows
-                        else sp.csr_matrix(base.shape))
+                rest = (self._contact_pattern(rows, cols, base).contact_matrix(vals, pairs, lins)
+                        if rows else sp.csr_matrix(base.shape))
                 K = TangentParts(self.K_bodies, rest)
             else:
-                K = self._contact_tangent(nc, rows, cols, vals, base) if rows else base.copy()
+                K = (self._contact_tangent(nc, rows, cols, vals, base, pairs, lins) if rows
+                     else base.copy())
         if self.stabilisation is not None:
             k, idx, U_n = self.stabilisation
             R[idx] += k * (U[idx] - U_n[idx])
@@ -485,6 +523,30 @@ class Scene:
             info["failed_reason"] = "local return mapping failed at " + "; ".join(reasons)
         return R, K, info
 
+    def _bodies_apply(self, U):
+        """``K_bodies U``: bodies that apply their stiffness themselves (condensed disk
+        groups: one dense product per template) do, the others' by the sparse product."""
+        if self._apply is None:
+            fast = []
+            for i, b in enumerate(self.bodies):
+                sl = slice(int(self.body_offset[i]), int(self.body_offset[i]) + b.n_dofs)
+                f = getattr(b, "stiffness_apply", None)
+                if f is not None and f(np.zeros(b.n_dofs)) is not None:
+                    fast.append((sl, f))
+            keep = np.ones(self.n_dofs)  # the rows the sparse product still makes
+            for sl, _ in fast:
+                keep[sl] = 0.0
+            K_rest = self.K_bodies
+            if fast:
+                K_rest = (sp.diags(keep) @ self.K_bodies).tocsr()
+                K_rest.eliminate_zeros()
+            self._apply = (fast, K_rest if K_rest.nnz or not fast else None)
+        fast, K_rest = self._apply
+        R = K_rest @ U if K_rest is not None else np.zeros(self.n_dofs)
+        for sl, f in fast:
+            R[sl] += f(U[sl])
+        return R
+
     def _tangent_base(self):
         """The tangent's constant part: the bodies' stiffness and the stabilising springs
         (one object while they hold: the tangent pattern is built on it)."""
@@ -496,13 +558,13 @@ class Scene:
             self._K_base = K
         return self._K_base
 
-    def _contact_tangent(self, nc, rows, cols, vals, base):
+    def _contact_tangent(self, nc, rows, cols, vals, base, pairs=None, lins=None):
         """``base + T^T K_c T`` of the contact entries, always through a TangentPattern
         (built for new pairs, reused while they hold): the tangent's round-off then depends
         on the current entries only, not on what was evaluated before, so that a resumed
         run is bit for bit the uninterrupted one. The constant part is in the pattern (a
         sum of two sparse matrices per tangent was 15 ms of the 1250 condensed disks')."""
-        return self._contact_pattern(rows, cols, base).matrix(vals)
+        return self._contact_pattern(rows, cols, base).matrix(vals, pairs, lins)
 
     def _contact_pattern(self, rows, cols, base):
         pat = self._pattern
