@@ -6,6 +6,7 @@ import errno
 import json
 import math
 import os
+import threading
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -517,6 +518,30 @@ def test_background_writes_the_same_files(tmp_path):
             assert (tmp_path / "now" / n).read_bytes() == (tmp_path / "bg" / n).read_bytes(), n
     ck = output.read_checkpoint(tmp_path / "bg" / "checkpoint.npz")
     np.testing.assert_array_equal(ck["U"], np.arange(5.0) * 3)
+
+
+def test_a_grid_made_in_the_writing_thread(tmp_path):
+    """``write_vtk`` with a function that makes the grid: called in the background thread,
+    the same file as the grid handed over itself; a function that gives something else
+    is an error raised by the next call."""
+    with ResultWriter(tmp_path / "a") as w:
+        w.write_vtk("bodies", 0, 0.0, _bodies_grid(2))
+    calls = []
+
+    def make():
+        calls.append(threading.current_thread().name)
+        return _bodies_grid(2)
+
+    with ResultWriter(tmp_path / "b", background=True) as w:
+        w.write_vtk("bodies", 0, 0.0, make)
+        w.flush()
+        assert calls == ["fem-contact-output"]
+        w.write_vtk("bodies", 1, 1.0, lambda: "not a grid")
+        with pytest.raises(TypeError, match="not a VtkGrid"):
+            w.flush()
+    name = "vtk/bodies_000000.vtu"
+    assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+    assert not (tmp_path / "b" / "vtk" / "bodies_000001.vtu").exists()
 
 
 def test_background_failure_is_raised_later_and_stops_the_writes_after_it(tmp_path,

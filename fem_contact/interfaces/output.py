@@ -1183,15 +1183,19 @@ class ResultWriter:
         return self._newton.columns
 
     # ---- VTK
-    def write_vtk(self, series: str, step: int, time: float, grid: VtkGrid) -> Path:
+    def write_vtk(self, series: str, step: int, time: float,
+                  grid: VtkGrid | Callable[[], VtkGrid]) -> Path:
         """Write ``vtk/{series}_{step:06d}.vtu`` (zlib-compressed binary XML, the layout
         meshio writes, at zlib level 1: :mod:`fem_contact.interfaces.vtu`) and
         rewrite ``{series}.pvd`` listing every step of the series so far, sorted by step,
         with its time. Writing a step again replaces it. Both files are replaced atomically;
-        the ``.vtu`` first, so the ``.pvd`` never names a missing file."""
+        the ``.vtu`` first, so the ``.pvd`` never names a missing file. ``grid`` may be a
+        function that makes the grid from data it holds (not the run's changing state):
+        with ``background=True`` it is called in the writing thread (the 1250 condensed
+        disks' snapshot, interior displacements and stresses recovered, took 0.4 s)."""
         _check_name(series, "series name")
-        if not isinstance(grid, VtkGrid):
-            raise TypeError("write_vtk needs a VtkGrid")
+        if not (isinstance(grid, VtkGrid) or callable(grid)):
+            raise TypeError("write_vtk needs a VtkGrid or a function that makes one")
         if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 0:
             raise ValueError(f"write_vtk: step must be an integer >= 0, got {step!r}")
         step, time = int(step), float(time)
@@ -1204,11 +1208,16 @@ class ResultWriter:
             raise OutputError(_write_failure(vtk_dir, exc), path=vtk_dir) from exc
         name = f"{series}_{step:06d}.vtu"
         vtu = vtk_dir / name
-        # the arrays as written (padded copies, or the grid's own: a grid is not changed
-        # after it is made)
-        arrays = (_pad3(grid.points), list(grid.cells),
-                  {k: _pad3(v) for k, v in grid.point_data.items()},
-                  {k: [_pad3(a) for a in v] for k, v in grid.cell_data.items()})
+
+        def arrays(g):  # as written (padded copies, or the grid's own: not changed later)
+            if not isinstance(g, VtkGrid):
+                raise TypeError(f"write_vtk {series}: the grid function gave a "
+                                f"{type(g).__name__}, not a VtkGrid")
+            return (_pad3(g.points), list(g.cells),
+                    {k: _pad3(v) for k, v in g.point_data.items()},
+                    {k: [_pad3(a) for a in v] for k, v in g.cell_data.items()})
+
+        made = arrays(grid) if isinstance(grid, VtkGrid) else None
 
         entries = dict(self._series.get(series, {}))
         entries[step] = (time, f"{VTK_DIR}/{name}")
@@ -1221,8 +1230,9 @@ class ResultWriter:
         before = {k: dict(v) for k, v in self._series.items()}
 
         def write() -> None:
+            data = made if made is not None else arrays(grid())
             with _atomic_path(vtu) as tmp, open(tmp, "wb") as fh:
-                write_vtu(fh, *arrays)
+                write_vtu(fh, *data)
             _atomic_write_bytes(pvd, lambda fh: fh.write(text))
 
         def undo() -> None:  # the series as it was on disk before this step

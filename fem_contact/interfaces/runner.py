@@ -20,6 +20,7 @@ continues an interrupted run from it and ends with the files an uninterrupted ru
 from __future__ import annotations
 
 import errno
+import functools
 import hashlib
 import json
 import logging
@@ -275,23 +276,11 @@ class _Observer:
 
     def write_vtk(self, step, t, U):
         sc = self.b.scene
-        grids = []
-        for i, body in enumerate(sc.bodies):
-            u = U[sc.body_dofs(sc.body_names[i])]
-            if hasattr(body, "output"):  # a group of bodies (assemblies)
-                pts, cells, fields = body.output(u)
-                grids.append(VtkGrid(pts, [cells], fields))
-                continue
-            st = body.nodal_stress(u)
-            ctype, conn = body.vtk_cells()
-            grids.append(VtkGrid(
-                body.X, [(ctype, conn)],
-                {"displacement": u.reshape(-1, 2),
-                 "stress": np.stack([st["sigma_xx"], st["sigma_yy"], st["sigma_xy"],
-                                     st["sigma_zz"]], axis=1),
-                 "von_mises": st["von_mises"]}))
-        if grids:
-            self.w.write_vtk("bodies", step, t, merge_grids(grids))
+        if sc.bodies:
+            # the bodies' grid depends on the displacements only (a copy): made in the
+            # writing thread (recovering 1250 condensed disks' interiors and stresses took
+            # 0.4 s per snapshot)
+            self.w.write_vtk("bodies", step, t, functools.partial(_bodies_grid, sc, U.copy()))
         parts = []
         for passes in self.b.contacts.values():
             for p in passes:
@@ -323,6 +312,26 @@ class _Observer:
             chain = _force_chain(sc, passes[0], U)
             if chain is not None:
                 self.w.write_vtk(f"force_chains_{k}" if k else "force_chains", step, t, chain)
+
+
+def _bodies_grid(sc, U):
+    """Every body in one grid: displacements, nodal stresses (DESIGN 3)."""
+    grids = []
+    for i, body in enumerate(sc.bodies):
+        u = U[sc.body_dofs(sc.body_names[i])]
+        if hasattr(body, "output"):  # a group of bodies (assemblies)
+            pts, cells, fields = body.output(u)
+            grids.append(VtkGrid(pts, [cells], fields))
+            continue
+        st = body.nodal_stress(u)
+        ctype, conn = body.vtk_cells()
+        grids.append(VtkGrid(
+            body.X, [(ctype, conn)],
+            {"displacement": u.reshape(-1, 2),
+             "stress": np.stack([st["sigma_xx"], st["sigma_yy"], st["sigma_xy"],
+                                 st["sigma_zz"]], axis=1),
+             "von_mises": st["von_mises"]}))
+    return merge_grids(grids)
 
 
 def _force_chain(sc, iface, U):
