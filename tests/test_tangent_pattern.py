@@ -95,7 +95,6 @@ def test_tangent_in_parts_is_the_tangent(model):
     the stepper's blocks of the parts (a SplitMatrix and K_fd) are the tangent's blocks.
     With stabilising springs the tangent stays whole (they are not the bodies')."""
     from fem_contact.kernels.newton import SplitMatrix
-    from fem_contact.model.scene import TangentParts
     from fem_contact.orchestration.stepping import _Blocks
 
     case = load_case(MACRO, specimen_overrides(3, 6) + [f'bodies.specimen.model="{model}"'])
@@ -108,7 +107,7 @@ def test_tangent_in_parts_is_the_tangent(model):
         U = 3e-10 * rng.standard_normal(sc.n_dofs)
         R, K, _ = sc.residual(U)
         Rp, P, _ = sc.residual(U, parts=True)
-        assert isinstance(P, TangentParts) and P.bodies is sc.K_bodies
+        assert isinstance(P, SplitMatrix) and P.bodies is sc.K_bodies
         np.testing.assert_array_equal(R, Rp)
         assert P.rest.nnz < K.nnz or model == "rigid"
         assert (P.tocsr() != K).nnz == 0

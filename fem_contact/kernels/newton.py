@@ -72,9 +72,10 @@ class NewtonResult:
 
 
 class SplitMatrix:
-    """A matrix kept as ``bodies + rest`` (CSR each, the same shape): the free block of
-    :class:`fem_contact.model.scene.TangentParts`. The two-level solver uses the parts
-    (its smoother is the bodies' stiffness); every other solver takes :meth:`tocsr`."""
+    """A matrix kept as ``bodies + rest`` (CSR each, the same shape): a tangent in parts
+    (``Scene.residual(..., parts=True)``) and its free block (the stepper's). The
+    two-level solver uses the parts (its smoother is the bodies' stiffness); every other
+    solver takes :meth:`tocsr`."""
 
     def __init__(self, bodies, rest):
         if bodies.shape != rest.shape:

@@ -26,6 +26,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from fem_contact.kernels.laws import FLAG_SLIP, FLAG_YIELD_N, ContactLaw
+from fem_contact.kernels.newton import SplitMatrix
 from fem_contact.model.contact import ContactInterface
 
 log = logging.getLogger(__name__)
@@ -193,27 +194,6 @@ class TangentPattern:
 def _same_arrays(a, b) -> bool:
     return len(a) == len(b) and all(x is y or np.array_equal(x, y)
                                     for x, y in zip(a, b, strict=True))
-
-
-@dataclass(frozen=True)
-class TangentParts:
-    """The tangent as ``bodies + rest``: the bodies' stiffness (:attr:`Scene.K_bodies`, the
-    same object for the whole run) and the contacts' part (CSR, on the entries contact
-    reaches). ``Scene.residual(..., parts=True)`` gives it to a linear solver that keeps
-    the bodies' part apart (the two-level solver): adding the 1250 condensed disks' 3.4 M
-    constant entries to every tangent, gathering the free block and subtracting them again
-    in the solver was ~39 ms per tangent."""
-
-    bodies: sp.csr_matrix
-    rest: sp.csr_matrix
-
-    @property
-    def shape(self):
-        return self.bodies.shape
-
-    def tocsr(self) -> sp.csr_matrix:
-        """The whole tangent."""
-        return (self.bodies + self.rest).tocsr()
 
 
 @dataclass
@@ -466,8 +446,12 @@ class Scene:
     # ------------------------------------------------------------------ physics
     def residual(self, U, tangent: bool = True, parts: bool = False):
         """Internal force R(U) (n_dofs,) and tangent (CSR) or None; info dict. ``parts``:
-        the tangent as :class:`TangentParts` (the bodies' stiffness and the rest) when there
-        are no stabilising springs (else CSR as without it)."""
+        the tangent as a :class:`~fem_contact.kernels.newton.SplitMatrix`, the bodies'
+        stiffness (:attr:`K_bodies` itself) and the contacts' part on the entries contact
+        reaches, when there are no stabilising springs (else CSR as without it), for a
+        linear solver that keeps the bodies' part apart (the two-level solver: adding the
+        1250 condensed disks' 3.4 M constant entries to every tangent, gathering the free
+        block and subtracting them again in the solver was ~39 ms per tangent)."""
         t_start = time.perf_counter()
         t_contact = 0.0
         self.counts["residuals"] += 1
@@ -505,7 +489,7 @@ class Scene:
             if parts and self.stabilisation is None:  # then base is K_bodies
                 rest = (self._contact_pattern(rows, cols, base).contact_matrix(vals, pairs, lins)
                         if rows else sp.csr_matrix(base.shape))
-                K = TangentParts(self.K_bodies, rest)
+                K = SplitMatrix(self.K_bodies, rest)
             else:
                 K = (self._contact_tangent(nc, rows, cols, vals, base, pairs, lins) if rows
                      else base.copy())

@@ -52,7 +52,6 @@ from fem_contact.kernels.newton import (
     newton_path,
 )
 from fem_contact.kernels.two_level import TwoLevelSolver
-from fem_contact.model.scene import TangentParts
 
 log = logging.getLogger(__name__)
 
@@ -206,12 +205,12 @@ class _Blocks:
         self.free, self.fixed = free, fixed
         self._key = None  # (indptr, indices) of the pattern the maps are for
         self._maps = None
-        self._bodies = None  # (bodies' stiffness, its K_ff, its K_fd) of TangentParts
+        self._bodies = None  # (bodies' stiffness, its K_ff, its K_fd) of a SplitMatrix
 
     def split(self, K):
-        """(K_ff, K_fd) of the CSR matrix K; of a TangentParts, K_ff a SplitMatrix (the
+        """(K_ff, K_fd) of the CSR matrix K; of a SplitMatrix, K_ff a SplitMatrix (the
         bodies' blocks formed once per run, the rest's gathered as a CSR tangent's)."""
-        if isinstance(K, TangentParts):
+        if isinstance(K, SplitMatrix):
             if self._bodies is None or self._bodies[0] is not K.bodies:
                 self._bodies = (K.bodies, *_Blocks(self.free, self.fixed).split(K.bodies))
             Sff, Sfd = self._bodies[1:]
