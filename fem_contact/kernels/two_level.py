@@ -114,6 +114,7 @@ class TwoLevelSolver:
         # product with K 3.3 -> 0.26 + 0.45 ms; forming K_c = K - S costs 12.6 ms.
         self._S = None
         self._S_diag = None
+        self._ranges = {}  # id(idx) -> (start, stop) of contiguous copies, or ()
         self._bodies = None  # (a SplitMatrix's bodies part, its part outside S)
         if space.stiffness:
             n = space.n
@@ -162,10 +163,12 @@ class TwoLevelSolver:
 
     # -- the iteration
     def _smooth(self, r):
+        if r.ndim == 1:
+            return self._blocks_apply(self.space.blocks, r)
         out = np.zeros_like(r)
         for idx, Binv in self.space.blocks:
-            # (copies, d[, k]) <- B_inv (d, d) applied copy by copy
-            out[idx] = r[idx] @ Binv.T if r.ndim == 1 else np.matmul(Binv, r[idx])
+            # (copies, d, k) <- B_inv (d, d) applied copy by copy
+            out[idx] = np.matmul(Binv, r[idx])
         return out
 
     def _bodies_rest(self, bodies):
@@ -178,9 +181,22 @@ class TwoLevelSolver:
         return self._bodies[1]
 
     def _blocks_apply(self, blocks, v):
+        """``A v`` for a block-diagonal ``A``: ``[(idx (copies, d), A_t (d, d)), ...]``, one
+        dense product per template. Copies whose unknowns are one contiguous range in
+        template order (the macro specimen's: its DOFs come first) are a view of ``v``, not
+        a gather and a scatter (measured: 0.6 -> 0.3 ms per product, 65000 unknowns)."""
         out = np.zeros_like(v)
-        for idx, S in blocks:
-            out[idx] = v[idx] @ S.T
+        for idx, A in blocks:
+            rng = self._ranges.get(id(idx))
+            if rng is None:
+                a = int(idx[0, 0]) if idx.size else 0
+                contiguous = idx.size and np.array_equal(
+                    idx.ravel(), np.arange(a, a + idx.size))
+                rng = self._ranges[id(idx)] = (a, a + idx.size) if contiguous else ()
+            if rng:
+                out[rng[0]:rng[1]] = (v[rng[0]:rng[1]].reshape(idx.shape) @ A.T).ravel()
+            else:
+                out[idx] = v[idx] @ A.T
         return out
 
     def _mul(self, Kc, v):
