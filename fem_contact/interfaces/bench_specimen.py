@@ -316,35 +316,48 @@ def bench_stall(nx=10, ny=20, values=(0, 2)):
 
 
 def bench_residual(models=("rigid",), nx=25, ny=50, repeat=15):
-    """Time of one residual (with and without the tangent) of the macro specimen at a
-    generic small displacement, median of ``repeat``, split into contact evaluation and
-    assembly (Scene.timing): what an iteration costs outside the linear solver."""
+    """Time of one residual (with and without the tangent) of the macro specimen, median of
+    ``repeat``, split into contact evaluation and assembly (Scene.timing): what an
+    iteration costs outside the linear solver. Two states: ``elastic`` (a linear step of
+    the prescribed motion: every bond in its linear range, as most are in a run) and
+    ``generic`` (random displacements of 1e-10 m: a third of the bonds yield or soften,
+    every branch of the law at once). ``formed pairs``: the pairs whose tangent values the
+    evaluation formed (the others keep their bonds' constant ones)."""
     from fem_contact.interfaces.config import load_case
-    from fem_contact.orchestration.build import build
 
     rows = []
     for model in models:
         case = load_case(MACRO, specimen_overrides(nx, ny) + [f'bodies.specimen.model="{model}"',
                                                               "output.vtk=false"])
-        sc = build(case).scene
-        U = 1e-10 * np.random.default_rng(0).standard_normal(sc.n_dofs)
-        for tangent in (True, False):
-            times, split = [], []
-            for _ in range(repeat):
-                c0, a0 = sc.timing["contact"], sc.timing["assembly"]
-                t0 = time.perf_counter()
-                sc.residual(U, tangent=tangent)
-                times.append(time.perf_counter() - t0)
-                split.append((sc.timing["contact"] - c0, sc.timing["assembly"] - a0))
-            i = int(np.argsort(times)[len(times) // 2])
-            rows.append({"model": model, "disks": nx * ny, "dofs": sc.n_dofs,
-                         "tangent": tangent, "residual_ms": 1e3 * times[i],
-                         "contact_ms": 1e3 * split[i][0], "assembly_ms": 1e3 * split[i][1]})
-    out = ["| body model | disks | DOFs | tangent | residual [ms] | contact [ms] | "
-           "assembly [ms] |", "| --- | ---: | ---: | --- | ---: | ---: | ---: |"]
+        sc, _, U_el, _ = elastic_state(case)
+        states = {"elastic": U_el,
+                  "generic": 1e-10 * np.random.default_rng(0).standard_normal(sc.n_dofs)}
+        for state, U in states.items():
+            for tangent in (True, False):
+                times, split = [], []
+                for _ in range(repeat):
+                    c0, a0 = sc.timing["contact"], sc.timing["assembly"]
+                    t0 = time.perf_counter()
+                    sc.residual(U, tangent=tangent)
+                    times.append(time.perf_counter() - t0)
+                    split.append((sc.timing["contact"] - c0, sc.timing["assembly"] - a0))
+                i = int(np.argsort(times)[len(times) // 2])
+                evs = [it.last for it in sc.interfaces if it.last is not None]
+                formed = sum(len(e.pair_slave) if e.K_pairs is None else len(e.K_pairs)
+                             for e in evs) if tangent else None
+                rows.append({"model": model, "state": state, "disks": nx * ny,
+                             "dofs": sc.n_dofs, "tangent": tangent,
+                             "residual_ms": 1e3 * times[i], "contact_ms": 1e3 * split[i][0],
+                             "assembly_ms": 1e3 * split[i][1], "formed": formed,
+                             "pairs": sum(len(e.pair_slave) for e in evs)})
+    out = ["| body model | state | disks | DOFs | tangent | residual [ms] | contact [ms] | "
+           "assembly [ms] | formed pairs / pairs |",
+           "| --- | --- | ---: | ---: | --- | ---: | ---: | ---: | ---: |"]
     for r in rows:
-        out.append(f"| {r['model']} | {r['disks']} | {r['dofs']} | {r['tangent']} | "
-                   f"{r['residual_ms']:.1f} | {r['contact_ms']:.1f} | {r['assembly_ms']:.1f} |")
+        formed = "" if r["formed"] is None else f"{r['formed']} / {r['pairs']}"
+        out.append(f"| {r['model']} | {r['state']} | {r['disks']} | {r['dofs']} | "
+                   f"{r['tangent']} | {r['residual_ms']:.1f} | {r['contact_ms']:.1f} | "
+                   f"{r['assembly_ms']:.1f} | {formed} |")
     return "\n".join(out)
 
 

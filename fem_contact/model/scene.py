@@ -63,6 +63,14 @@ class Prescribed:
     amplitude: object  # callable t -> factor, or None for constant 1
 
 
+# Above this fraction of the contact values given per pair (ContactEvaluation.K_pairs), the
+# tangent pattern forms all values (the bonds' linear ones where none are given) and takes
+# one product with M, instead of M's columns of the given pairs: on the 1250 rigid disks
+# (577800 values, M 2.3 M entries) the columns cost 0.5, 1.5, 3.1 and 4.8 ms at 2, 10, 20
+# and 30 % of the pairs, all the values 3.0-3.9 ms.
+LIN_COLUMNS_MAX = 0.2
+
+
 class TangentPattern:
     """The tangent ``base + T^T K_c T`` as a linear map of the contact entries' values, for
     one sparsity pattern.
@@ -164,6 +172,10 @@ class TangentPattern:
                        else (36 * p[:, None] + np.arange(36)).reshape(-1))
                 for off, v, p in zip(self._offsets, vals, pairs, strict=True)]
         col = np.concatenate(cols)
+        if len(col) > LIN_COLUMNS_MAX * len(full):  # many pairs formed: M on all values
+            w = full.copy()
+            w[col] = np.concatenate(vals)
+            return self.M @ w
         corr = np.concatenate(vals) - full[col]
         return M_lin + self._M_csc[:, col] @ corr
 
