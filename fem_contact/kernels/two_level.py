@@ -72,6 +72,31 @@ MAX_RESTARTS = 2
 COARSE_RATIO_MIN = 1e-13
 
 
+def copies_range(idx) -> tuple[int, int] | None:
+    """``(start, stop)`` when the copies' unknowns ``idx`` (copies, d) are one contiguous
+    range in copy and template order (then ``v[start:stop]`` reshaped is ``v[idx]``, a
+    view), else None."""
+    if not idx.size:
+        return None
+    a = int(idx.flat[0])
+    return (a, a + idx.size) if np.array_equal(idx.ravel(), np.arange(a, a + idx.size)) else None
+
+
+def apply_copies(blocks, v, ranges=None):
+    """``A v`` for a block-diagonal ``A`` of copies: ``blocks`` ``[(idx (copies, d), A_t (d,
+    d)), ...]``, one dense product per template; ``ranges`` (:func:`copies_range` of each
+    ``idx``, or None) lets contiguous copies be a view of ``v``, not a gather and a scatter
+    (measured: 0.50 -> 0.24 ms per product, 1250 copies of 52 unknowns)."""
+    out = np.zeros_like(v)
+    for j, (idx, A) in enumerate(blocks):
+        rng = ranges[j] if ranges is not None else None
+        if rng is not None:
+            out[rng[0]:rng[1]] = (v[rng[0]:rng[1]].reshape(idx.shape) @ A.T).ravel()
+        else:
+            out[idx] = v[idx] @ A.T
+    return out
+
+
 @dataclass
 class CoarseSpace:
     """What the two-level solver needs to know of the scene, on the free unknowns.
@@ -114,7 +139,8 @@ class TwoLevelSolver:
         # product with K 3.3 -> 0.26 + 0.45 ms; forming K_c = K - S costs 12.6 ms.
         self._S = None
         self._S_diag = None
-        self._ranges = {}  # id(idx) -> (start, stop) of contiguous copies, or ()
+        # contiguous copies (copies_range) of the blocks, the same for the stiffness'
+        self._ranges = [copies_range(idx) for idx, _ in space.blocks]
         self._bodies = None  # (a SplitMatrix's bodies part, its part outside S)
         if space.stiffness:
             n = space.n
@@ -164,7 +190,7 @@ class TwoLevelSolver:
     # -- the iteration
     def _smooth(self, r):
         if r.ndim == 1:
-            return self._blocks_apply(self.space.blocks, r)
+            return apply_copies(self.space.blocks, r, self._ranges)
         out = np.zeros_like(r)
         for idx, Binv in self.space.blocks:
             # (copies, d, k) <- B_inv (d, d) applied copy by copy
@@ -180,37 +206,18 @@ class TwoLevelSolver:
             self._bodies = (bodies, D if D.nnz else None)
         return self._bodies[1]
 
-    def _blocks_apply(self, blocks, v):
-        """``A v`` for a block-diagonal ``A``: ``[(idx (copies, d), A_t (d, d)), ...]``, one
-        dense product per template. Copies whose unknowns are one contiguous range in
-        template order (the macro specimen's: its DOFs come first) are a view of ``v``, not
-        a gather and a scatter (measured: 0.6 -> 0.3 ms per product, 65000 unknowns)."""
-        out = np.zeros_like(v)
-        for idx, A in blocks:
-            rng = self._ranges.get(id(idx))
-            if rng is None:
-                a = int(idx[0, 0]) if idx.size else 0
-                contiguous = idx.size and np.array_equal(
-                    idx.ravel(), np.arange(a, a + idx.size))
-                rng = self._ranges[id(idx)] = (a, a + idx.size) if contiguous else ()
-            if rng:
-                out[rng[0]:rng[1]] = (v[rng[0]:rng[1]].reshape(idx.shape) @ A.T).ravel()
-            else:
-                out[idx] = v[idx] @ A.T
-        return out
-
     def _mul(self, Kc, v):
         """``K v = S v + K_c v`` (one vector)."""
         if self._S is None:
             return Kc @ v
-        return self._blocks_apply(self.space.stiffness, v) + Kc @ v
+        return apply_copies(self.space.stiffness, v, self._ranges) + Kc @ v
 
     def _scale(self, x):
         """``| |K| |x| |``, the backward error's scale, as ``|S| |x| + |K_c| |x|`` (at least
         ``|K| |x|``, the same where S and K_c do not overlap or agree in sign)."""
         y = self._absKc @ np.abs(x)
         if self._S is not None:
-            y += self._blocks_apply(self._S_abs, np.abs(x))
+            y += apply_copies(self._S_abs, np.abs(x), self._ranges)
         return float(np.linalg.norm(y))
 
     def _prepare(self, K):
@@ -251,10 +258,6 @@ class TwoLevelSolver:
         self._Ac, self._KP = Ac, KP
         self._absKc = abs(self._K)  # the backward error's scale (with |S|)
         return self._K, Ac, KP
-
-    @staticmethod
-    def _norms(a):
-        return np.linalg.norm(a.reshape(a.shape[0], -1), axis=0)
 
     def _cycle(self, Kc, Ac, KP, v):
         """The two-level cycle applied to v: ``(z, K z)`` with ``z ~ K^-1 v`` (one product

@@ -36,6 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from fem_contact.kernels.two_level import apply_copies, copies_range
 from fem_contact.model.bodies import ElasticBody
 from fem_contact.model.contact import ContactInterface
 
@@ -238,23 +239,27 @@ class DiskGroup:
                                                                np.concatenate(cols))),
                                        shape=(self.n_dofs, self.n_dofs))
         self._ring_tables = None
+        self._stiffness_blocks = None  # stiffness_apply's blocks
 
     def stiffness_apply(self, u):
         """``K u`` by one dense matrix product per class of condensed copies (their blocks
         are the template's condensed stiffness: 1250 copies of 52 x 52, 0.45 ms against
-        3.3 ms for the sparse product of the 3.4 M entries); None for other models (their
+        3.3 ms for the sparse product of the 3.4 M entries; the two-level solver's
+        :func:`~fem_contact.kernels.two_level.apply_copies`); None for other models (their
         blocks are sparse: the sparse product)."""
         if self.model != "condensed":
             return None
-        out = np.zeros(self.n_dofs)
-        for k, tk in enumerate(self.templates):
-            ck = np.nonzero(self.classes == k)[0]
-            if not len(ck):
-                continue
-            S = tk.condensation()[0]
-            idx = 2 * self.copy_offset[ck][:, None] + np.arange(S.shape[0])[None, :]
-            out[idx] = u[idx] @ S.T
-        return out
+        if self._stiffness_blocks is None:  # per class: (its copies' DOFs, S), made once
+            blocks = []
+            for k, tk in enumerate(self.templates):
+                ck = np.nonzero(self.classes == k)[0]
+                if len(ck):
+                    S = tk.condensation()[0]
+                    blocks.append((2 * self.copy_offset[ck][:, None]
+                                   + np.arange(S.shape[0])[None, :], S))
+            self._stiffness_blocks = (blocks, [copies_range(idx) for idx, _ in blocks])
+        blocks, ranges = self._stiffness_blocks
+        return apply_copies(blocks, np.asarray(u, dtype=float), ranges)
 
     @property
     def n_output_nodes(self) -> int:
