@@ -266,6 +266,29 @@ def test_resume_of_path_following_in_process(tmp_path, path, extra, steps):
         assert read_checkpoint(tmp_path / "k23" / "checkpoint.npz")["final"]
 
 
+def test_resume_in_the_softening_control_of_the_macro_specimen(tmp_path):
+    """6 x 12 disks of the macro compression case, interrupted past the peak, where the path
+    control is the mean closure of the bonds yielding at the step start: the resumed run
+    has no last evaluation and takes their stresses from the checkpoint (with none, it
+    controlled every intact bond, and the paths parted at the first resumed step)."""
+    from fem_contact.interfaces.bench_specimen import specimen_overrides
+
+    macro = REPO / "cases" / "tuff_macro_compression.toml"
+    sets = specimen_overrides(6, 12) + ["solver.path.max_steps=22", "output.vtk_every=4"]
+    ref = tmp_path / "ref"
+    summary, code = run_case(load_case(macro, sets), ref)
+    h = read_history(ref / "history.csv")
+    k = 17
+    assert h["specimen.stress"][k - 1] < h["specimen.stress"].max()  # past the peak
+    assert h["specimen.contacts.yield_n"][k - 2] > 0
+    out = tmp_path / "k"
+    _interrupted_at(load_case(macro, sets), out, k)
+    s, c = run_case(load_case(macro, sets), out, resume=True)
+    assert (s["status"], c) == (summary["status"], code)
+    assert s["resumed_from_step"] == k - 1
+    assert_same_results(ref, out)
+
+
 def test_checkpoint_round_trip_is_exact_and_deterministic(tmp_path):
     state = {"a": np.array([0.1, -0.0, np.inf, np.nan, 5e-324]),
              "i": np.arange(4, dtype=np.int64), "b": np.array([True, False]),

@@ -217,6 +217,9 @@ class ContactInterface:
         self.changes = 0  # slave nodes whose state flags changed since the last evaluation
         self.freeze_breakage = False  # see evaluate(); set by the stepper against cycling
         self.broke_in_step = np.zeros(len(self.slaves), dtype=bool)
+        # |sigma_n| per slave of the committed evaluation (commit), kept in checkpoints: a
+        # path control reads the last evaluation's (``last``), which a resumed run has not
+        self.step_sigma_n = np.zeros(S)
 
     # ------------------------------------------------------------------ bonds
     def _reference_projection(self):
@@ -406,7 +409,13 @@ class ContactInterface:
             self._pieces = self._split_areas(U, self._seg_coords(U), seg, xi, found)
 
     def commit(self):
-        """Accept the trial history of the last evaluation (after global convergence)."""
+        """Accept the trial history of the last evaluation (after global convergence); its
+        normal stresses are kept (``step_sigma_n``)."""
+        sig = np.zeros(len(self.slaves))
+        ev = self.last
+        if ev is not None and ev.law is not None and len(ev.pair_slave):
+            sig[ev.pair_slave] = np.abs(ev.law.sigma_n)
+        self.step_sigma_n = sig
         if self._trial_state is None:
             return
         self.state = self._trial_state
@@ -416,15 +425,17 @@ class ContactInterface:
     def state_dict(self) -> dict:
         """The committed history after a converged step, as copies: what the next steps
         depend on beyond the set-up (which ``__init__`` and ``set_bonds`` rebuild): the law
-        state per slave node, the committed contact point (``seg_c``, ``xi_c``) and the
-        state flags of the last evaluation (``changes`` of the next evaluation is counted
-        against them). ``_pieces`` and ``broke_in_step`` are made by :meth:`begin_step`,
-        the trial values by :meth:`evaluate`; neither is needed at a step boundary."""
+        state per slave node, the committed contact point (``seg_c``, ``xi_c``), the state
+        flags of the last evaluation (``changes`` of the next evaluation is counted against
+        them) and the committed evaluation's normal stresses (a path control's, after a
+        resume). ``_pieces`` and ``broke_in_step`` are made by :meth:`begin_step`, the trial
+        values by :meth:`evaluate`; neither is needed at a step boundary."""
         return {"name": self.name,
                 "state_keys": list(self.state),
                 "state": {k: np.array(v, copy=True) for k, v in self.state.items()},
                 "seg_c": self.seg_c.copy(), "xi_c": self.xi_c.copy(),
-                "last_flags": self._last_flags.copy()}
+                "last_flags": self._last_flags.copy(),
+                "step_sigma_n": self.step_sigma_n.copy()}
 
     def load_state_dict(self, d) -> None:
         """Restore :meth:`state_dict` (a checkpoint) into an interface built the same way.
@@ -444,6 +455,10 @@ class ContactInterface:
         self.seg_c = np.array(d["seg_c"], dtype=np.int64, copy=True)
         self.xi_c = np.array(d["xi_c"], dtype=float, copy=True)
         self._last_flags = np.array(d["last_flags"], dtype=np.uint8, copy=True)
+        sig = d.get("step_sigma_n")  # not in checkpoints of before 2026-12-17
+        if sig is not None and np.shape(sig) != (S,):
+            raise ValueError(f"contact {self.name!r}: saved state is not of {S} slave nodes")
+        self.step_sigma_n = np.zeros(S) if sig is None else np.array(sig, float, copy=True)
         self._trial_state = self._trial_seg = self._trial_xi = None
         self._pieces = None
         self.last = None

@@ -395,13 +395,22 @@ def _softening_set(passes, intact):
     none, the nodes of the one bond holding the largest normal stress magnitude (the next
     to yield). Not a band of the most loaded bonds: bonds in series controlled together
     soften together, an equilibrium path, but not the stable one (measured on a column of
-    50 disks: seven bonds softened in unison and the snap-back was lost)."""
+    50 disks: seven bonds softened in unison and the snap-back was lost).
+
+    "At the step start" is the last evaluation: the converged state's on a first attempt
+    (its ``step_sigma_n`` after a resume), and on a retry the failed attempt's last iterate,
+    which has seen the bonds this step makes yield. Measured on the 1250-disk rigid
+    compression: the converged state's set on retries too reaches 0.117 MPa past the peak
+    in 520 path steps instead of 240 (the same plateaus of the curve)."""
     stress = []
     for p, m in zip(passes, intact, strict=True):
-        s_ = np.zeros(len(p.slaves))
         ev = p.last
-        if ev is not None and ev.law is not None and len(ev.pair_slave):
-            s_[ev.pair_slave] = np.abs(ev.law.sigma_n)
+        if ev is None:  # a run resumed from a checkpoint: the committed evaluation's
+            s_ = p.step_sigma_n.copy()
+        else:
+            s_ = np.zeros(len(p.slaves))
+            if ev.law is not None and len(ev.pair_slave):
+                s_[ev.pair_slave] = np.abs(ev.law.sigma_n)
         s_[~m] = 0.0
         stress.append(s_)
     smax = max((float(s_.max()) for s_ in stress if len(s_)), default=0.0)
