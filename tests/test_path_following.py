@@ -263,3 +263,28 @@ def test_newton_path_traces_an_analytic_snap_back():
         us.append(u)
     assert np.all(np.diff(us) > 0)  # it went on along the path, through the turning points
     assert us[-1] > 6.0
+
+
+def test_a_retried_path_step_reuses_its_predictor_and_changes_nothing(tmp_path, monkeypatch):
+    """6 x 12 disks of the macro compression through its peak, with cut-backs: taking a
+    retry's predictor from the first attempt (the same converged state) gives the same
+    files bit for bit as forming and solving it again, with fewer solves."""
+    from fem_contact.interfaces.bench_specimen import specimen_overrides
+    from fem_contact.orchestration.stepping import Stepper
+
+    macro = REPO / "cases" / "tuff_macro_compression.toml"
+    sets = specimen_overrides(6, 12) + ["solver.path.max_steps=22", "output.vtk=false",
+                                        "output.plots=false"]
+    runs = {}
+    for reuse in (True, False):
+        monkeypatch.setattr(Stepper, "REUSE_PREDICTOR", reuse)
+        out = tmp_path / str(reuse)
+        runs[reuse] = run_case(load_case(macro, sets), out, log_file=False)[0]
+    assert runs[True]["cutbacks"] + runs[True]["jump_refinements"] >= 5
+    for f in ("history.csv", "newton.csv"):
+        assert (tmp_path / "True" / f).read_bytes() == (tmp_path / "False" / f).read_bytes()
+    ev = {k: r["evaluations"] for k, r in runs.items()}
+    assert ev[True]["linear_solves"] < ev[False]["linear_solves"]
+    assert ev[True]["tangents"] < ev[False]["tangents"]
+    # the stepper's evaluation of each converged state is Newton's last one, not made again
+    assert ev[True]["repeated"] >= runs[True]["steps"]

@@ -165,3 +165,36 @@ def test_linear_bonds_are_not_formed_again(model):
         assert abs(K - Kd).max() <= 1e-13 * abs(Kd).max()
     for_all = iface.evaluate(sc.contact_U(U))
     assert for_all.K_pairs is None and len(for_all.K_vals) == 36 * m  # the default: all
+
+
+def test_a_repeated_evaluation_answers_as_a_new_one():
+    """Scene.residual(..., reuse=True) at the U just evaluated: the same R, tangent and
+    info as evaluating again (changes 0), counted as repeated; another U, another tangent
+    form, or a step boundary in between (begin_step, commit) evaluate again."""
+    case = load_case(MACRO, specimen_overrides(3, 6) + ['bodies.specimen.model="rigid"'])
+    sc = build(case).scene
+    rng = np.random.default_rng(7)
+    U = 3e-8 * rng.standard_normal(sc.n_dofs)  # bonds yielding and slipping
+    R0, K0, i0 = sc.residual(U, tangent=True)
+    assert i0["plastic"] > 0
+    n = dict(sc.counts)
+    R1, K1, i1 = sc.residual(U, tangent=False, reuse=True)
+    R2, K2, i2 = sc.residual(U, tangent=True, reuse=True)
+    assert sc.counts["residuals"] == n["residuals"] and sc.counts["repeated"] == n["repeated"] + 2
+    assert K1 is None and K2 is K0
+    R3, K3, i3 = sc.residual(U, tangent=True)  # a new evaluation
+    assert np.array_equal(R1, R3) and np.array_equal(R2, R3)
+    assert abs(K2 - K3).max() == 0.0
+    assert i1 == i2 == i3 and i3["changes"] == 0
+    R1[:] = 0.0  # an answer is the caller's: changing it changes no later one
+    assert np.array_equal(sc.residual(U, tangent=False, reuse=True)[0], R3)
+    counted = sc.counts["residuals"]
+    sc.residual(U, tangent=True, parts=True, reuse=True)  # another form of the tangent
+    sc.residual(U + 1e-12, tangent=False, reuse=True)  # another U
+    assert sc.counts["residuals"] == counted + 2
+    sc.residual(U, tangent=False)
+    sc.commit()  # the history the last evaluation read has changed
+    sc.residual(U, tangent=False, reuse=True)
+    sc.begin_step(U)
+    sc.residual(U, tangent=False, reuse=True)
+    assert sc.counts["residuals"] == counted + 5

@@ -208,6 +208,19 @@ def _same_arrays(a, b) -> bool:
                                     for x, y in zip(a, b, strict=True))
 
 
+@dataclass(frozen=True)
+class _Memo:
+    """The last :meth:`Scene.residual`: its U, R, tangent (None without), tangent form and
+    info. Dropped by whatever changes the history an evaluation reads (``begin_step``,
+    ``commit``, ``freeze_breakage``, ``load_state_dict``, ``stabilise``, ``add_contact``)."""
+
+    U: np.ndarray
+    R: np.ndarray
+    K: object
+    parts: bool
+    info: dict
+
+
 @dataclass
 class Scene:
     bodies: list = field(default_factory=list)  # ElasticBody
@@ -222,7 +235,9 @@ class Scene:
         # wall time [s] spent in contact evaluation (search, kinematics, law, element
         # vectors) and in assembly (scatter, sparse matrix, node map) by residual()
         self.timing = {"contact": 0.0, "assembly": 0.0}
-        self.counts = {"residuals": 0, "tangents": 0}  # residual() calls, with a tangent
+        # residual() calls computed, with a tangent, and answered by the last one (_memo)
+        self.counts = {"residuals": 0, "tangents": 0, "repeated": 0}
+        self._memo = None  # the last evaluation (_Memo) while the history it used holds
         self._pattern = None  # TangentPattern of the last tangent's contact entries
         self._K_base = None  # the tangent's constant part (_tangent_base)
         self._apply = None  # how K_bodies is applied (_bodies_apply)
@@ -241,6 +256,7 @@ class Scene:
         many small springs is not small.) ``begin_step`` moves the anchors.
         """
         self._K_base = None
+        self._memo = None
         if not names or factor <= 0:
             self.stabilisation = None
             return
@@ -297,6 +313,7 @@ class Scene:
         self._pattern = None  # built again for the new scene
         self._K_base = None
         self._apply = None  # (bodies applying their stiffness, the others' K) (_bodies_apply)
+        self._memo = None
         self._finalised = True
 
     def _build_map(self):
@@ -426,6 +443,7 @@ class Scene:
 
         ``algorithm``: "one_pass" or "modified" (two-pass is two calls with weight 1/2).
         """
+        self._memo = None
         sb, sbnd = slave
         body = self.bodies[self.body_index(sb)]
         if algorithm == "modified" and getattr(body, "order", 1) == 2:
@@ -456,14 +474,30 @@ class Scene:
         return iface
 
     # ------------------------------------------------------------------ physics
-    def residual(self, U, tangent: bool = True, parts: bool = False):
+    def residual(self, U, tangent: bool = True, parts: bool = False, reuse: bool = False):
         """Internal force R(U) (n_dofs,) and tangent (CSR) or None; info dict. ``parts``:
         the tangent as a :class:`~fem_contact.kernels.newton.SplitMatrix`, the bodies'
         stiffness (:attr:`K_bodies` itself) and the contacts' part on the entries contact
         reaches, when there are no stabilising springs (else CSR as without it), for a
         linear solver that keeps the bodies' part apart (the two-level solver: adding the
         1250 condensed disks' 3.4 M constant entries to every tangent, gathering the free
-        block and subtracting them again in the solver was ~39 ms per tangent)."""
+        block and subtracting them again in the solver was ~39 ms per tangent).
+
+        ``reuse``: when the last evaluation was at this U bit for bit (with a tangent of the
+        same form if one is asked for) and nothing it read has changed since through the
+        scene's methods (``begin_step``, ``commit``, ``freeze_breakage``, ...), answer with
+        it, counted in ``counts["repeated"]``: the same R and K, and ``changes`` 0, as a new
+        evaluation would give (the stepper's evaluation of the converged state Newton has
+        just evaluated: 311 of 4656 in the 1250-disk rigid compression). An interface
+        changed directly (e.g. its ``search_distance``) is not seen: do not ask then."""
+        m = self._memo
+        if (reuse and m is not None and (not tangent or (m.K is not None and m.parts == parts))
+                and np.array_equal(m.U, U)):
+            # the same U as the last evaluation, on the same history: its answer (what the
+            # interfaces hold is already its trial history; their state flags equal its own,
+            # so no contact changed state)
+            self.counts["repeated"] += 1
+            return m.R.copy(), (m.K if tangent else None), {**m.info, "changes": 0}
         t_start = time.perf_counter()
         t_contact = 0.0
         self.counts["residuals"] += 1
@@ -517,6 +551,7 @@ class Scene:
                 "signature": hash(b"".join(i._last_flags.tobytes() for i in self.interfaces))}
         if reasons:
             info["failed_reason"] = "local return mapping failed at " + "; ".join(reasons)
+        self._memo = _Memo(U.copy(), R.copy(), K, parts, dict(info))
         return R, K, info
 
     def _bodies_apply(self, U):
@@ -581,7 +616,20 @@ class Scene:
             out.update((k, int(b)) for b in np.unique(bid[y]))
         return out
 
+    def last_flags(self) -> list:
+        """The interfaces' state flags of the last evaluation (copies): what the next
+        evaluation counts its ``changes`` against."""
+        return [i._last_flags.copy() for i in self.interfaces]
+
+    def set_last_flags(self, flags) -> None:
+        """Put back :meth:`last_flags`, as if the evaluation they came from were the last
+        (the stepper, when it takes a retried step's predictor from the first attempt)."""
+        self._memo = None
+        for iface, f in zip(self.interfaces, flags, strict=True):
+            iface._last_flags = f.copy()
+
     def begin_step(self, U):
+        self._memo = None
         if self.stabilisation is not None:
             self.stabilisation[2][:] = U
         Uc = self.contact_U(U)
@@ -591,10 +639,12 @@ class Scene:
     def freeze_breakage(self, on: bool):
         """While on, a bond that breaks in an iteration stays broken for the rest of the
         attempt (the stepper's remedy for active-set cycling at bond breakage)."""
+        self._memo = None
         for iface in self.interfaces:
             iface.freeze_breakage = on
 
     def commit(self):
+        self._memo = None
         for iface in self.interfaces:
             iface.commit()
 
@@ -610,6 +660,7 @@ class Scene:
     def load_state_dict(self, d) -> None:
         """Restore :meth:`state_dict` into a scene built the same way (``ValueError`` if it
         is not: other interfaces, slave counts or stabilisation)."""
+        self._memo = None
         saved = d["interfaces"]
         if [s["name"] for s in saved] != [i.name for i in self.interfaces]:
             raise ValueError(f"contact interfaces {[s['name'] for s in saved]} saved, "

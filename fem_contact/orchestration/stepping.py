@@ -338,6 +338,10 @@ class Stepper:
 
         return fun, state
 
+    # a retried path step takes the first attempt's predictor (the same state: the same
+    # predictor); off only to test that it changes nothing
+    REUSE_PREDICTOR = True
+
     # the predictor's tangent is taken a hair along the last increment (this fraction of it)
     DIRECTIONAL_EPS = 1e-6
 
@@ -627,7 +631,7 @@ class Stepper:
                 U_try = U.copy()
                 U_try[self.fixed] = Ud
                 U_try[self.free] = nr.u
-                R, _, _ = scene.residual(U_try, tangent=False)
+                R, _, _ = scene.residual(U_try, tangent=False, reuse=True)
                 # a jump: the driving force falls by more than jump_tolerance of its peak
                 # both measured along this step's prescribed motion
                 direc = Ud - U[self.fixed]
@@ -722,6 +726,7 @@ class Stepper:
         csign = None
         flipped, flip_sign = False, 1.0
         start_step = c["step"]
+        pred = None  # (step, frozen), the predictor's v and the flags after its evaluation
         if resume is not None:
             dl[0], dl0, csign = resume["dl"], resume["dl0"], resume["csign"]
             n_path, start_step = int(resume["n_path"]), int(resume["start_step"])
@@ -739,16 +744,26 @@ class Stepper:
             uf_n = U[free].copy()
             # tangent predictor: K v = -q (du_f/dt), V = [v; dUd/dt]
             fstate["dir"] = 1.0
-            try:
-                if method == "indirect":
-                    K0, q0 = self._path_predictor_tangent(U, t, fun, uf_n)
-                else:
-                    _, K0, q0, _ = fun(uf_n, t, True)
-                v = self.solver.solve(K0, -q0)
-            except SingularTangentError as exc:
-                res.status = "failed"
-                res.message = f"path following at t={t:.6g}: {exc}"
-                break
+            key = (c["step"], self._frozen)
+            if self.REUSE_PREDICTOR and pred is not None and pred[0] == key:
+                # a retry of this step: the same converged state, history, last increment
+                # and control, so the same predictor (1706 -> 1534 factorisations in the
+                # 1250-disk rigid compression); the next evaluation counts its contact
+                # changes against the predictor's, as in the first attempt
+                v = pred[1]
+                scene.set_last_flags(pred[2])
+            else:
+                try:
+                    if method == "indirect":
+                        K0, q0 = self._path_predictor_tangent(U, t, fun, uf_n)
+                    else:
+                        _, K0, q0, _ = fun(uf_n, t, True)
+                    v = self.solver.solve(K0, -q0)
+                except SingularTangentError as exc:
+                    res.status = "failed"
+                    res.message = f"path following at t={t:.6g}: {exc}"
+                    break
+                pred = (key, v, scene.last_flags())
             dUd, _ = self._rates(t, 1.0)
             V = np.zeros(scene.n_dofs)
             V[free], V[fixed] = v, dUd
@@ -862,7 +877,7 @@ class Stepper:
             U_new = U.copy()
             U_new[fixed] = self.prescribed_values(t_new)
             U_new[free] = nr.u
-            R, _, _ = scene.residual(U_new, tangent=False)
+            R, _, _ = scene.residual(U_new, tangent=False, reuse=True)
             if yield_before is not None:
                 started = len(scene.yielding_bonds() - yield_before)
                 if started > po.max_new_yielding and dl[0] * 0.5 >= po.min_factor * dl0:
@@ -914,7 +929,7 @@ class Stepper:
         U_new = U.copy()
         U_new[self.fixed] = Ud
         U_new[self.free] = nr.u
-        R, _, _ = self.scene.residual(U_new, tangent=False)
+        R, _, _ = self.scene.residual(U_new, tangent=False, reuse=True)
         self._last_inc = U_new - U
         stop = self._accept(U_new, t_new, R, nr)
         if stop:
