@@ -43,6 +43,7 @@ from fem_contact.interfaces.config import load_case
 from fem_contact.interfaces.output import read_history
 from fem_contact.interfaces.runner import run_case
 from fem_contact.kernels.elastoplastic import drive_path
+from fem_contact.model import contact as contact_mod
 from fem_contact.orchestration.build import build, make_law
 
 REPO = Path(__file__).resolve().parents[1]
@@ -408,7 +409,9 @@ def _point_segment_distance(x, a, b):
 
 
 @pytest.mark.parametrize("model", ["rigid", "condensed"])
-def test_contact_search_stays_in_its_group(model):
+def test_contact_search_stays_in_its_group(model, monkeypatch):
+    # every unbonded node searched, also those apart at the step start (the search is tested)
+    monkeypatch.setattr(contact_mod, "APART_MARGIN", np.inf)
     # hex packing with the widest window (30 deg): a node at a window's edge is as close
     # to the next neighbour as to its own pair's partner
     sets = ['bodies.specimen.packing="hex"', "bodies.specimen.window=30.0",
@@ -457,9 +460,10 @@ def test_contact_search_stays_in_its_group(model):
     assert tempting > 0
 
 
-def test_group_candidates_search_as_the_tree():
+def test_group_candidates_search_as_the_tree(monkeypatch):
     """Where the contact groups are small, a slave node's candidates are all the segments
     of its group (no KD-tree): the same pairs and forces as the tree's k nearest."""
+    monkeypatch.setattr(contact_mod, "APART_MARGIN", np.inf)  # every unbonded node searched
     sets = ['bodies.specimen.packing="hex"', "bodies.specimen.window=30.0",
             "bodies.specimen.nx=3", "bodies.specimen.ny=3", 'bodies.specimen.model="rigid"',
             'laws.slick={type = "frictionless", E_n = 1e14}',
@@ -486,6 +490,57 @@ def test_group_candidates_search_as_the_tree():
     np.testing.assert_array_equal(out[0][0], out[1][0])
     np.testing.assert_array_equal(out[0][1], out[1][1])
     np.testing.assert_allclose(out[0][2], out[1][2], rtol=0, atol=1e-12 * np.abs(out[1][2]).max())
+
+
+def test_unbonded_nodes_apart_at_the_step_start_are_not_searched(monkeypatch):
+    """An unbonded node whose gap at the step start exceeds APART_MARGIN x the largest
+    motion of a contact node since cannot touch: it is skipped, and the residual, the
+    tangent and the state flags are those of searching every node (the skipped ones are
+    open pairs there, or no pair); a larger motion, or a law that may hold an unbonded
+    point apart, skips none."""
+    sets = ['bodies.specimen.packing="hex"', "bodies.specimen.window=30.0",
+            "bodies.specimen.nx=3", "bodies.specimen.ny=3", 'bodies.specimen.model="rigid"',
+            'laws.slick={type = "coulomb", E_n = 1e14, E_t = 1e13, mu = 0.3}',
+            'bodies.specimen.contact={law = "slick", algorithm = "one_pass"}']
+    case = load_case(LATTICE, sets, drop=["contacts"])
+    sc = build(case).scene
+    group = sc.bodies[sc.body_index("specimen")]
+    iface = next(i for i in sc.interfaces if i.name == "specimen.contacts")
+    R = case.bodies["specimen"].radius
+    rng = np.random.default_rng(5)
+
+    def motion(amp):
+        q = np.zeros((group.n_copies, 3))
+        q[:, :2] = amp * R * rng.standard_normal((group.n_copies, 2))
+        q[:, 2] = amp * rng.standard_normal(group.n_copies)
+        return _rigid_motion(sc, group, q)
+
+    U0 = motion(0.002)  # some contacts closed, most nodes apart
+    margin0 = contact_mod.APART_MARGIN
+    for amp, expect_skips in ((1e-5, True), (0.02, False)):
+        U = U0 + motion(amp)
+        out = {}
+        for margin in (margin0, np.inf):
+            monkeypatch.setattr(contact_mod, "APART_MARGIN", margin)
+            sc.begin_step(U0)
+            Rr, K, info = sc.residual(U)
+            K = K.tocsr().copy()  # the scene's tangents share their pattern's index arrays
+            K.eliminate_zeros()
+            out[margin] = (Rr, K, iface._last_flags.copy(), iface.skipped, iface.last)
+        (Ra, Ka, fa, skipped, ev_a), (Rb, Kb, fb, none, ev_b) = out.values()
+        assert np.array_equal(Ra, Rb) and np.array_equal(fa, fb)
+        assert none == 0 and (skipped > 0) == expect_skips
+        assert abs(Ka - Kb).max() == 0.0 and Ka.nnz == Kb.nnz
+        assert np.count_nonzero(ev_b.law.sigma_n > 0) > 0  # some contacts carry load
+        gone = np.setdiff1d(ev_b.pair_slave, ev_a.pair_slave)
+        assert len(gone) == (skipped > 0) * len(gone)
+        if expect_skips:
+            assert len(gone) > 0  # skipped nodes that the full search makes open pairs
+            assert np.all(ev_b.law.sigma_n[np.isin(ev_b.pair_slave, gone)] == 0.0)
+    monkeypatch.setattr(type(iface.law), "apart_is_open", False)
+    sc.begin_step(U0)
+    sc.residual(U0 + motion(1e-5))
+    assert iface.skipped == 0
 
 
 # ------------------------------------------------------------------ 5: rigid node map

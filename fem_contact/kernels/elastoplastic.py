@@ -529,6 +529,8 @@ class ElastoPlastic(ContactLaw):
     # unstable, softened branch from a poor start: the stepper then uses its tangent
     # predictor (orchestration/stepping.py)
     can_soften = True
+    # unbonded points never yield in tension: eps_n_p >= 0, open at any positive gap
+    apart_is_open = True
 
     E_n: float
     l_n: float = 1.0

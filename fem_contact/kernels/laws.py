@@ -68,6 +68,10 @@ class ContactLaw(ABC):
     l_t: float = 1.0
     #: names of the (n,) float arrays in the history dict; "eps_t" is always present
     state_fields: tuple[str, ...] = ("eps_t", "eps_t_p")
+    #: an unbonded point at a positive gap (eps_n < 0) is open whatever its history: no
+    #: stress, no tangent (ContactInterface skips the search of unbonded nodes that cannot
+    #: reach their master in a step); False for a law with adhesion
+    apart_is_open: bool = False
 
     def initial_state(self, n: int, bonded: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """History of ``n`` virgin contact points. ``bonded`` (n,) bool marks bonds."""
@@ -117,6 +121,8 @@ class FrictionlessPenalty(ContactLaw):
     With ``l_n = 1`` the stiffness ``E_n`` is the penalty in Pa/m.
     """
 
+    apart_is_open = True
+
     E_n: float
     l_n: float = 1.0
     l_t: float = 1.0
@@ -137,6 +143,8 @@ class CoulombPenalty(ContactLaw):
     ``|tau_trial| > mu sigma_n``, then ``tau = mu sigma_n sign(tau_trial)`` and the tangent has
     the unsymmetric coupling ``d tau / d eps_n = mu E_n sign(tau_trial)``.
     """
+
+    apart_is_open = True
 
     E_n: float
     E_t: float
@@ -171,6 +179,8 @@ class TiedPenalty(ContactLaw):
     Unbonded points: frictionless unilateral penalty. With ``l_n = l_t = 1`` the
     stiffnesses are penalties in Pa/m.
     """
+
+    apart_is_open = True
 
     E_n: float
     E_t: float

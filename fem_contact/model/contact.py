@@ -104,6 +104,12 @@ def _group_table(slave_group, seg_group):
     return table
 
 
+# an unbonded node is skipped while its gap at the step start exceeds this multiple of the
+# largest displacement component change of any contact node since (2 sqrt 2 ~ 2.83 bounds
+# the relative motion of two points)
+APART_MARGIN = 4.0
+
+
 class ContactInterface:
     """One pass of node-to-segment contact (see the module docstring).
 
@@ -212,6 +218,9 @@ class ContactInterface:
         self._trial_xi = None
         self._k_pattern = None  # (pair DOFs, K_rows, K_cols) of the last tangent
         self._tied = None  # _TiedPairs of the bonds (made by evaluate; set_bonds resets it)
+        # (U at the step start, gap there per unbonded slave (-inf: not found)) (begin_step)
+        self._apart = None
+        self.skipped = 0  # unbonded slave nodes the last evaluation did not search
         self.last: ContactEvaluation | None = None
         self._last_flags = np.zeros(S, dtype=np.uint8)  # per slave, previous evaluation
         self.changes = 0  # slave nodes whose state flags changed since the last evaluation
@@ -310,6 +319,7 @@ class ContactInterface:
         self._bond_ds = (coef[:, :, None] * self.bond_t[:, None, :]).reshape(-1, 6)
         self.state = self.law.initial_state(len(self.slaves), bonded)
         self._tied = None
+        self._apart = None
         log.info("contact %s: %d of %d slave nodes bonded", self.name, int(bonded.sum()),
                  len(bonded))
         return bonded
@@ -407,6 +417,13 @@ class ContactInterface:
         self.xi_c[idx[new]] = xi[new]
         if self.algorithm == "modified":
             self._pieces = self._split_areas(U, self._seg_coords(U), seg, xi, found)
+        self._apart = None
+        if self.algorithm == "one_pass" and getattr(self.law, "apart_is_open", False):
+            free = self._tied_pairs().free
+            if len(free):
+                _, _, g, ok = self._closest(self._current(U, self.slaves[free]), U,
+                                            group=self.slave_group[free])
+                self._apart = (np.array(U, dtype=float, copy=True), np.where(ok, g, -np.inf))
 
     def commit(self):
         """Accept the trial history of the last evaluation (after global convergence); its
@@ -460,6 +477,7 @@ class ContactInterface:
             raise ValueError(f"contact {self.name!r}: saved state is not of {S} slave nodes")
         self.step_sigma_n = np.zeros(S) if sig is None else np.array(sig, float, copy=True)
         self._trial_state = self._trial_seg = self._trial_xi = None
+        self._apart = None
         self._pieces = None
         self.last = None
         self.changes = 0
@@ -622,6 +640,17 @@ class ContactInterface:
         trial_xi = self.xi_c.copy()
         free = tp.free
         f_sl = free[:0]
+        self.skipped = 0
+        if len(free) and self._apart is not None and self._apart[0].shape == U.shape:
+            # an unbonded node open at the step start by more than any relative motion of
+            # two contact nodes since (2 sqrt 2 max |dU_i|, with a margin) is still open:
+            # it carries nothing, so it is not searched, and not a pair (measured on the
+            # 1250-disk specimen: 708 nodes 27 um apart, motions of ~1e-10 m per step)
+            U0, g0 = self._apart
+            reach = APART_MARGIN * float(np.abs(U - U0).max(initial=0.0))
+            near_start = ~(g0 > reach)
+            self.skipped = len(free) - int(np.count_nonzero(near_start))
+            free = free[near_start]
         if len(free):
             sf, xif, gf, ff = self._closest(self._current(U, self.slaves[free]), U,
                                             group=self.slave_group[free])
