@@ -13,7 +13,7 @@ from fem_contact.interfaces.bench_specimen import (
     specimen_overrides,
 )
 from fem_contact.interfaces.config import load_case
-from fem_contact.kernels import two_level
+from fem_contact.kernels import krylov, two_level
 from fem_contact.kernels.newton import DirectSolver
 from fem_contact.kernels.two_level import TwoLevelSolver
 from fem_contact.orchestration.stepping import make_solver
@@ -218,4 +218,4 @@ def test_two_level_on_a_case_without_condensed_disks_names_the_key():
 
 
 def test_constants_are_ordered():
-    assert 0 < two_level.ETA_STOP < two_level.ETA_ACCEPT < 1e-10
+    assert 0 < krylov.ETA_STOP < two_level.ETA_ACCEPT < 1e-10

@@ -40,17 +40,14 @@ import numpy as np
 import scipy.sparse as sp
 
 from fem_contact.errors import SingularTangentError
+from fem_contact.kernels import krylov
 from fem_contact.kernels.newton import _SINGULAR_HINT, DirectSolver, SplitMatrix
 
 log = logging.getLogger(__name__)
 
-# Stop, per right-hand side, when the normwise backward error
-#     eta = |K x - b| / (| |K| |x| | + |b|)
-# is at most ETA_STOP (round-off: the direct solve of the macro specimen gives 1.3e-16 for
-# its residual and for a unit load alike, while their relative residuals |K x - b| / |b|
-# are 3.6e-12 and 4.4e-8: the latter depends on the load, eta does not), or after
-# MAX_ITERATIONS; accept if eta is at most ETA_ACCEPT, else solve directly.
-ETA_STOP = 1e-15
+# GMRES (kernels/krylov.py) stops, per right-hand side, at a normwise backward error of
+# krylov.ETA_STOP or after MAX_ITERATIONS; accept if it is at most ETA_ACCEPT, else solve
+# directly.
 ETA_ACCEPT = 1e-13
 MAX_ITERATIONS = 30
 # GMRES's own residual (the Arnoldi recurrence, with K z of the cycle formed as
@@ -270,55 +267,6 @@ class TwoLevelSolver:
         c = c1 + c2
         return self.P @ c + s, KP @ c + Ks
 
-    def _gmres(self, Kc, Ac, KP, b, budget):
-        """Right-preconditioned GMRES on ``K x = b`` (one column) with the two-level cycle
-        as the preconditioner, from x = 0; it minimises the true residual, so a few modes
-        that the cycle alone would amplify (a bond node whose softening tangent rivals its
-        disk's stiffness: measured, the plain iteration then grows by 1.5 per step) cost a
-        few more iterations instead of the direct fallback. Stops at a backward error of
-        ETA_STOP (its scale taken after the first iteration) or after ``budget``
-        iterations. Returns (x, iterations)."""
-        n = b.shape[0]
-        beta = float(np.linalg.norm(b))
-        if beta == 0.0:
-            return np.zeros(n), 0
-        m = budget
-        V = np.empty((m + 1, n))
-        Z = np.empty((m, n))
-        H = np.zeros((m + 1, m))
-        cs, sn = np.zeros(m), np.zeros(m)
-        g = np.zeros(m + 1)
-        g[0] = beta
-        V[0] = b / beta
-        den = None
-        j = 0
-        for j in range(m):
-            Z[j], w = self._cycle(Kc, Ac, KP, V[j])
-            for _ in range(2):  # modified Gram-Schmidt, twice (the basis stays orthogonal)
-                for i in range(j + 1):
-                    h = float(V[i] @ w)
-                    H[i, j] += h
-                    w -= h * V[i]
-            H[j + 1, j] = float(np.linalg.norm(w))
-            if H[j + 1, j] > 0.0:
-                V[j + 1] = w / H[j + 1, j]
-            for i in range(j):  # the Givens rotations so far
-                H[i, j], H[i + 1, j] = (cs[i] * H[i, j] + sn[i] * H[i + 1, j],
-                                        -sn[i] * H[i, j] + cs[i] * H[i + 1, j])
-            rho = float(np.hypot(H[j, j], H[j + 1, j]))
-            cs[j], sn[j] = (H[j, j] / rho, H[j + 1, j] / rho) if rho > 0 else (1.0, 0.0)
-            H[j, j], H[j + 1, j] = rho, 0.0
-            g[j + 1] = -sn[j] * g[j]
-            g[j] = cs[j] * g[j]
-            if den is None:  # |K| |x| after the first iteration (hardly changes later)
-                x1 = Z[0] * (g[0] / H[0, 0]) if H[0, 0] else np.zeros(n)
-                den = self._scale(x1) + beta
-            if abs(g[j + 1]) <= ETA_STOP * den:  # |g[j + 1]| = |b - K x_j|
-                break
-        k = j + 1
-        y = np.linalg.solve(np.triu(H[:k, :k]), g[:k]) if k else np.zeros(0)
-        return Z[:k].T @ y, k
-
     def solve(self, K, b):
         b = np.asarray(b, dtype=float)
         if b.size == 0:
@@ -336,24 +284,10 @@ class TwoLevelSolver:
         # column by column: scipy's product of a sparse matrix with a block of two vectors
         # costs 3.5 x one product (measured, 65000 unknowns), not 2 x
         for c in range(B.shape[1]):
-            r, k = B[:, c], 0
-            nb = float(np.linalg.norm(r))
-            for restart in range(MAX_RESTARTS + 1):
-                dx, kr = self._gmres(Kc, Ac, KP, r, MAX_ITERATIONS)
-                k += kr
-                X[:, c] += dx
-                if not np.all(np.isfinite(X[:, c])):
-                    break
-                # the backward error of the result, from scratch
-                r = B[:, c] - self._mul(Kc, X[:, c])
-                den = self._scale(X[:, c]) + nb
-                eta[c] = float(np.linalg.norm(r)) / (den if den > 0.0 else 1.0)
-                if eta[c] <= ETA_ACCEPT:
-                    break
-                if restart < MAX_RESTARTS:
-                    self.n_restarts += 1
-                    log.debug("two-level solver: backward error %.2e after %d iterations; "
-                              "restarting from the true residual", eta[c], k)
+            X[:, c], eta[c], k, used = krylov.refined(
+                lambda v: self._cycle(Kc, Ac, KP, v), lambda x: self._mul(Kc, x),
+                self._scale, B[:, c], MAX_ITERATIONS, MAX_RESTARTS, ETA_ACCEPT)
+            self.n_restarts += used
             it = max(it, k)
         x = X.reshape(b.shape)
         self.iterations = (self.iterations + [it])[-50:]
