@@ -431,6 +431,43 @@ def test_vtu_reads_back_as_the_meshio_written_file(writer, tmp_path):
             np.testing.assert_array_equal(a, b)
 
 
+def test_a_repeated_mesh_is_compressed_once(tmp_path, monkeypatch):
+    """A series' snapshots repeat their mesh: an array's encoding is kept when it is seen a
+    second time and written again from then on (vtu._Encodings); an array that differs in
+    one value is encoded anew; the files are those of a writer that keeps nothing, bit for
+    bit."""
+    from fem_contact.interfaces import vtu
+
+    rng = np.random.default_rng(4)
+    n = 40000  # points 960 kB, connectivity 960 kB, offsets 320 kB: above MIN_BYTES
+    pts = rng.standard_normal((n, 3))
+    tri = rng.integers(0, n, (n, 3))
+    other = tri.copy()
+    other[7, 1] += 1
+    u1, u2 = rng.standard_normal((n, 2)), rng.standard_normal((n, 2))
+
+    def write(name, u, conn):
+        with open(tmp_path / name, "wb") as fh:
+            vtu.write_vtu(fh, pts, [("triangle", conn)], {"u": u})
+        return (tmp_path / name).read_bytes()
+
+    monkeypatch.setattr(vtu, "_ENCODINGS", vtu._Encodings())
+    jobs = [(u1, tri), (u2, tri), (u2, other), (u1, tri), (u2, other)]
+    hits = []
+    files = []
+    for k, (u, conn) in enumerate(jobs):
+        files.append(write(f"a{k}.vtu", u, conn))
+        hits.append(vtu._ENCODINGS.hits)
+    # kept on the second sight: points, tri, offsets after 2; u2 after 3; u1 after 4
+    # (the 40 kB types array is below MIN_BYTES)
+    assert hits == [0, 0, 2, 5, 8]
+    monkeypatch.setattr(vtu._Encodings, "MIN_BYTES", 1 << 40)  # nothing kept
+    monkeypatch.setattr(vtu, "_ENCODINGS", vtu._Encodings())
+    for k, (u, conn) in enumerate(jobs):
+        assert write(f"b{k}.vtu", u, conn) == files[k]
+    assert vtu._ENCODINGS.hits == 0
+
+
 def test_empty_contacts_grid_in_series(writer):
     import pyvista as pv
 

@@ -870,7 +870,8 @@ class _Background:
     def __init__(self, depth: int = 8):
         self._jobs: queue.Queue = queue.Queue(maxsize=depth)
         self._error: tuple[BaseException, Any] | None = None
-        self.busy = 0.0  # seconds spent writing
+        self.busy = 0.0  # seconds spent writing (wall time: with waits for the GIL)
+        self.cpu = 0.0  # of which the thread's own CPU time
         self.done = 0  # jobs written
         self._thread = threading.Thread(target=self._work, name="fem-contact-output",
                                         daemon=True)
@@ -884,7 +885,7 @@ class _Background:
                     return
                 write, undo = job
                 if self._error is None:
-                    t0 = time.perf_counter()
+                    t0, c0 = time.perf_counter(), time.thread_time()
                     try:
                         write()
                     except BaseException as exc:  # raised in the run's thread
@@ -892,6 +893,7 @@ class _Background:
                     else:
                         self.done += 1
                     self.busy += time.perf_counter() - t0
+                    self.cpu += time.thread_time() - c0
             finally:
                 self._jobs.task_done()
 
@@ -951,7 +953,7 @@ class ResultWriter:
         self._newton = _CsvLog(self.out_dir / NEWTON)
         self._series: dict[str, dict[int, tuple[float, str]]] = {}
         self._background = _Background() if background else None
-        self._background_done = (0, 0.0)  # the counts of threads closed before
+        self._background_done = (0, 0.0, 0.0)  # the counts of threads closed before
 
     def _write(self, write: Callable[[], None], undo: Callable[[], None] | None = None) -> None:
         """Run ``write`` now, or hand it to the background thread (``background=True``)."""
@@ -972,10 +974,11 @@ class ResultWriter:
             self._background.flush()
 
     @property
-    def background_time(self) -> tuple[int, float]:
-        """Files written by the background thread so far and the seconds it spent."""
-        b, (n, t) = self._background, self._background_done
-        return (n + b.done, t + b.busy) if b is not None else (n, t)
+    def background_time(self) -> tuple[int, float, float]:
+        """Files written by the background thread so far, the seconds it spent, and its
+        CPU seconds of them."""
+        b, (n, t, c) = self._background, self._background_done
+        return (n + b.done, t + b.busy, c + b.cpu) if b is not None else (n, t, c)
 
     # ---- folder
     def _prepare(self, overwrite: bool, resume: bool = False) -> None:
@@ -1292,8 +1295,8 @@ class ResultWriter:
                 try:
                     bg.close()
                 finally:
-                    self._background_done = (self._background_done[0] + bg.done,
-                                             self._background_done[1] + bg.busy)
+                    n, t, c = self._background_done
+                    self._background_done = (n + bg.done, t + bg.busy, c + bg.cpu)
         finally:
             try:
                 self._history.close()

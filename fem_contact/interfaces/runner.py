@@ -774,10 +774,10 @@ def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, check
                 code = 1
             elif str(exc) not in summary["message"]:
                 summary["message"] += f"; {exc}"
-        files, busy = writer.background_time
+        files, busy, cpu = writer.background_time
         if files:
-            log.info("output thread: %d files written, %.2f s", files, busy,
-                     extra={FILE_ONLY: True})
+            log.info("output thread: %d files written, %.2f s (%.2f s of CPU)", files, busy,
+                     cpu, extra={FILE_ONLY: True})
         try:
             _curve(case, writer)
         except Exception as exc:  # a plot must never lose results

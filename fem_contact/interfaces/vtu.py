@@ -16,7 +16,9 @@ for every type here but the wedge, which is permuted as meshio does).
 from __future__ import annotations
 
 import base64
+import threading
 import zlib
+from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from typing import IO
 from xml.sax.saxutils import quoteattr
@@ -60,10 +62,79 @@ _VTK_TYPES = {
 }
 
 
+class _Encodings:
+    """The encodings of large arrays written more than once, reused for an array of the
+    same type and bytes: a series repeats its mesh (points, connectivity, offsets, types) in
+    every snapshot, and compressing it again was most of a snapshot of 1250 condensed disks
+    (26 of its 44 MB). An array of at least MIN_BYTES is remembered by its CRC-32 when first
+    seen and its encoding kept when seen again (fields that change every snapshot are never
+    kept); at most MAX_BYTES are kept, the least recently used dropped first. One lock: the
+    runner's output thread and the main thread may both write."""
+
+    MIN_BYTES = 1 << 18
+    MAX_BYTES = 1 << 27
+    SEEN_MAX = 256  # CRCs of arrays seen once
+
+    def __init__(self):
+        self._kept: OrderedDict = OrderedDict()  # key -> (raw bytes, encoding)
+        self._seen: OrderedDict = OrderedDict()  # key -> None
+        self._size = 0
+        self._lock = threading.Lock()
+        self.hits = 0
+
+    def encoding(self, a: np.ndarray, level: int, encode) -> bytes:
+        """``a``'s encoding: a kept one, else ``encode(raw bytes)`` (kept if ``a`` was seen
+        before)."""
+        raw = np.ascontiguousarray(a).reshape(-1).view(np.uint8)
+        if raw.nbytes < self.MIN_BYTES:
+            return encode(memoryview(raw))
+        raw = raw.tobytes()
+        key = (a.dtype.str, a.shape, level, zlib.crc32(raw))
+        with self._lock:
+            item = self._kept.get(key)
+            if item is not None and item[0] == raw:
+                self._kept.move_to_end(key)
+                self.hits += 1
+                return item[1]
+            again = key in self._seen
+            if not again:
+                self._seen[key] = None
+                if len(self._seen) > self.SEEN_MAX:
+                    self._seen.popitem(last=False)
+        enc = encode(memoryview(raw))
+        if again and len(raw) + len(enc) <= self.MAX_BYTES:
+            with self._lock:
+                old = self._kept.pop(key, None)
+                if old is not None:
+                    self._size -= len(old[0]) + len(old[1])
+                self._kept[key] = (raw, enc)
+                self._size += len(raw) + len(enc)
+                while self._size > self.MAX_BYTES:
+                    _, (r, e) = self._kept.popitem(last=False)
+                    self._size -= len(r) + len(e)
+        return enc
+
+
+_ENCODINGS = _Encodings()
+
+
 def _encoded(a: np.ndarray, level: int) -> bytes:
     """The base64 text of one compressed array: header (number of blocks, block size, size
     of the last block, compressed size of each block), then the compressed blocks."""
-    raw = memoryview(np.ascontiguousarray(a).reshape(-1).view(np.uint8))
+    return _ENCODINGS.encoding(a, level, lambda raw: _compressed(raw, level))
+
+
+# an array whose first block zlib shrinks to more than this fraction is stored (level 0):
+# float fields of a snapshot hardly compress (1250 condensed disks: displacements and
+# stresses, 17.7 MB, to 93 %, at 0.4 s a snapshot; stored, 0.02 s)
+INCOMPRESSIBLE = 0.9
+
+
+def _compressed(raw: memoryview, level: int) -> bytes:
+    if level > 0 and len(raw) > 2 * BLOCK:
+        first = zlib.compress(raw[:BLOCK], level)
+        if len(first) > INCOMPRESSIBLE * BLOCK:
+            level = 0
     blocks = [zlib.compress(raw[i:i + BLOCK], level) for i in range(0, len(raw), BLOCK)]
     last = len(raw) - (len(blocks) - 1) * BLOCK if blocks else 0
     header = np.array([len(blocks), BLOCK, last, *map(len, blocks)], dtype="<u4")

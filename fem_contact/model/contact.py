@@ -86,6 +86,15 @@ class _TiedPairs:
     # (B * 36,) the bonds' tangent values when the law answers D = diag(E_n, E_t) (its
     # linear_moduli), or None: constant, the same formula as element_vectors'
     lin: np.ndarray | None = None
+    # (B,) / (B, 2) the bonds' constant kinematics (g_0, xi_0, frame, reference length),
+    # weights, and their Kinematics.fixed (all True): no gathers per evaluation
+    g0: np.ndarray | None = None
+    xi0: np.ndarray | None = None
+    normal: np.ndarray | None = None
+    tangent: np.ndarray | None = None
+    length: np.ndarray | None = None
+    weights: np.ndarray | None = None
+    fixed: np.ndarray | None = None
 
 
 def _group_table(slave_group, seg_group):
@@ -608,8 +617,10 @@ class ContactInterface:
                                      fixed=np.ones(B, dtype=bool))
                 lin = nts.element_vectors(kin, z, z, D, self.weights[idx], self.law.l_n,
                                           self.law.l_t)[1].reshape(-1)
-            tp = self._tied = _TiedPairs(idx, seg, pdofs, dg, ds,
-                                         np.flatnonzero(~self.bonded), lin)
+            tp = self._tied = _TiedPairs(
+                idx, seg, pdofs, dg, ds, np.flatnonzero(~self.bonded), lin,
+                self.g0[idx], self.bond_xi0[idx], self.bond_n[idx], self.bond_t[idx],
+                self.seg_len0[seg], self.weights[idx], np.ones(len(idx), dtype=bool))
         return tp
 
     def evaluate(self, U, *, tangent: bool = True, linear_apart: bool = False
@@ -666,7 +677,7 @@ class ContactInterface:
         self._trial_state = trial
 
         nt = len(tp.idx)
-        p_sl = np.concatenate([tp.idx, f_sl])
+        p_sl = np.concatenate([tp.idx, f_sl]) if len(f_sl) else tp.idx
         m = len(p_sl)
         if m == 0:
             ev = ContactEvaluation(np.zeros(0, np.int64), np.zeros(0), None, None, None,
@@ -697,19 +708,27 @@ class ContactInterface:
             z66 = np.zeros((0, 6, 6)) if tangent else None
             kf = nts.Kinematics(z1, z1, z1, z2, z2, z1, z6, z6, z66, z66)
             f_pdofs = np.zeros((0, 6), dtype=np.int64)
-        p_seg = np.concatenate([tp.seg, f_seg])
-        ib = tp.idx
-        fixed = np.zeros(m, dtype=bool)
-        fixed[:nt] = True
         # the bonds' frames are fixed: no Hessians (Kinematics.fixed); their "length" is the
         # reference one (only rotating frames use it)
-        kin = nts.Kinematics(
-            np.concatenate([self.g0[ib] + gd, kf.g]), np.concatenate([self.bond_xi0[ib], kf.xi]),
-            np.concatenate([sd, kf.s]), np.concatenate([self.bond_n[ib], kf.normal]),
-            np.concatenate([self.bond_t[ib], kf.tangent]),
-            np.concatenate([self.seg_len0[tp.seg], kf.length]),
-            np.concatenate([tp.dg, kf.dg]), np.concatenate([tp.ds, kf.ds]), kf.d2g, kf.d2s,
-            fixed=fixed)
+        if len(f_sl):
+            p_seg = np.concatenate([tp.seg, f_seg])
+            fixed = np.zeros(m, dtype=bool)
+            fixed[:nt] = True
+            kin = nts.Kinematics(
+                np.concatenate([tp.g0 + gd, kf.g]), np.concatenate([tp.xi0, kf.xi]),
+                np.concatenate([sd, kf.s]), np.concatenate([tp.normal, kf.normal]),
+                np.concatenate([tp.tangent, kf.tangent]),
+                np.concatenate([tp.length, kf.length]),
+                np.concatenate([tp.dg, kf.dg]), np.concatenate([tp.ds, kf.ds]), kf.d2g,
+                kf.d2s, fixed=fixed)
+            eps_n = np.concatenate([-gd, -(kf.g - self.g0[f_sl])]) / law.l_n
+            weights = self.weights[p_sl]
+        else:  # bonds only (an intact assembly's contacts): their arrays as they are
+            p_seg = tp.seg
+            kin = nts.Kinematics(tp.g0 + gd, tp.xi0, sd, tp.normal, tp.tangent, tp.length,
+                                 tp.dg, tp.ds, kf.d2g, kf.d2s, fixed=tp.fixed)
+            eps_n = -gd / law.l_n
+            weights = tp.weights
         old = {k: v[p_sl] for k, v in self.state.items()}
         if self.freeze_breakage and "broken" in old and self.broke_in_step[p_sl].any():
             # remedy for active-set cycling: a bond that broke in an earlier iteration of
@@ -717,9 +736,9 @@ class ContactInterface:
             old["broken"] = np.where(self.broke_in_step[p_sl], 1.0, old["broken"])
         # bonds: the strains from the stress-free state (no round-off of g_0 + gd - g_0);
         # kf.s is the slip of this step (an increment), sd the bond's total slip
-        eps_n = np.concatenate([-gd, -(kf.g - self.g0[f_sl])]) / law.l_n
-        eps_t = np.concatenate([sd / law.l_t, old["eps_t"][nt:] + kf.s / law.l_t])
-        out = law.update(eps_n, eps_t, old, area=self.weights[p_sl])
+        eps_t = (np.concatenate([sd / law.l_t, old["eps_t"][nt:] + kf.s / law.l_t])
+                 if len(f_sl) else sd / law.l_t)
+        out = law.update(eps_n, eps_t, old, area=weights)
         for k, v in out.state.items():
             trial[k][p_sl] = v
         if self.freeze_breakage and "broken" in out.state:
@@ -733,7 +752,7 @@ class ContactInterface:
         K_pairs = K_lin = None
         if self.algorithm == "one_pass" or self._pieces is None:
             apart = linear_apart and tangent and tp.lin is not None
-            res, Ke = nts.element_vectors(kin, out.sigma_n, out.tau, out.D, self.weights[p_sl],
+            res, Ke = nts.element_vectors(kin, out.sigma_n, out.tau, out.D, weights,
                                           law.l_n, law.l_t, tangent=tangent and not apart)
             if apart:
                 E, G = law.linear_moduli()
@@ -749,7 +768,7 @@ class ContactInterface:
                                        kin.tangent[a], kin.length[a], kin.dg[a], kin.ds[a],
                                        kin.d2g, kin.d2s, fixed=kin.fixed[a])
                 Ke = nts.element_vectors(kin_a, out.sigma_n[a], out.tau[a], D[a],
-                                         self.weights[p_sl[a]], law.l_n, law.l_t)[1]
+                                         weights[a], law.l_n, law.l_t)[1]
             rows = pdofs.reshape(-1)
             vals = res.reshape(-1)
             if tangent:
