@@ -406,13 +406,9 @@ class DirectSolver:
 
         return solve_pardiso
 
-    def solve(self, K, b):
-        if b.size == 0:
-            return b.copy()
-        if isinstance(K, SplitMatrix):
-            K = K.tocsr()
-        K = sp.csc_matrix(K, dtype=float)
-        b = np.asarray(b, dtype=float)
+    def _guarded(self, fn):
+        """``fn()`` with the singular tangent's errors turned into SingularTangentError
+        (the kept factors dropped): SuperLU's RuntimeError and rank warning, PARDISO's."""
         errors = (RuntimeError, spla.MatrixRankWarning)
         if self._pardiso is not None:
             errors += (self._pardiso.error,)
@@ -424,24 +420,51 @@ class DirectSolver:
                 # solve: the residual check judges instead
                 warnings.filterwarnings("ignore", module=r"scikits\.umfpack")
             try:
-                if self._factor is not None and _same_matrix(K, self._K):
-                    self.n_reuses += 1
-                else:
-                    self.forget()
-                    K = K.copy()  # kept (the caller may change its matrix in place)
-                    self.n_factorisations += 1
-                    self._factor = self._factorise(K)
-                    self._K = K
-                x = self._factor(b)
+                return fn()
             except SingularTangentError:
                 self.forget()
                 raise
             except errors as exc:
                 self.forget()
                 raise SingularTangentError(f"singular tangent ({exc})") from exc
-        if not np.all(np.isfinite(x)):
-            raise SingularTangentError("singular tangent (non-finite solution)")
-        return x
+
+    def factors(self, K):
+        """A function ``b -> x`` with the factors of K: made now, or the kept ones when K is
+        the last factorised matrix bit for bit (counted in ``n_reuses``), with the checks of
+        :meth:`solve`. For many solves with one matrix (the two-level solver's coarse
+        solves: converting and comparing K at each of them was 0.8 of their 1.33 ms)."""
+        if isinstance(K, SplitMatrix):
+            K = K.tocsr()
+        K = sp.csc_matrix(K, dtype=float)
+
+        def ensure():
+            if self._factor is not None and _same_matrix(K, self._K):
+                self.n_reuses += 1
+                return
+            self.forget()
+            Kk = K.copy()  # kept (the caller may change its matrix in place)
+            self.n_factorisations += 1
+            self._factor = self._factorise(Kk)
+            self._K = Kk
+
+        self._guarded(ensure)
+        factor = self._factor
+
+        def solve(b):
+            b = np.asarray(b, dtype=float)
+            if b.size == 0:
+                return b.copy()
+            x = self._guarded(lambda: factor(b))
+            if not np.all(np.isfinite(x)):
+                raise SingularTangentError("singular tangent (non-finite solution)")
+            return x
+
+        return solve
+
+    def solve(self, K, b):
+        if b.size == 0:
+            return b.copy()
+        return self.factors(K)(b)
 
 
 def _cycling(sigs, hist, changes) -> str | None:

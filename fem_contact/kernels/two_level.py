@@ -153,6 +153,7 @@ class TwoLevelSolver:
             self._S_diag = self._S.diagonal()
             self._S_abs = [(idx, np.abs(S)) for idx, S in space.stiffness]
         self._coarse = DirectSolver("auto")
+        self._coarse_solve = None  # b -> x with the coarse matrix's factors (_prepare)
         self._direct = None  # for the fallback, made on first use
         self._K = None  # the last matrix whose coarse matrix was formed
         self._Ac = None
@@ -234,6 +235,7 @@ class TwoLevelSolver:
             Kc = (K - self._S).tocsr() if self._S is not None else K
         if self._K is not None and _same_matrix(Kc, self._K):
             self.n_reuses += 1
+            self._coarse_solve = self._coarse.factors(self._Ac)
             return self._K, self._Ac, self._KP
         self.n_factorisations += 1
         KP = (Kc @ self.P).tocsr()
@@ -254,16 +256,17 @@ class TwoLevelSolver:
         self._K = Kc if self._S is not None else K.copy()
         self._Ac, self._KP = Ac, KP
         self._absKc = abs(self._K)  # the backward error's scale (with |S|)
+        self._coarse_solve = self._coarse.factors(Ac)
         return self._K, Ac, KP
 
     def _cycle(self, Kc, Ac, KP, v):
         """The two-level cycle applied to v: ``(z, K z)`` with ``z ~ K^-1 v`` (one product
         with K: the smoother's; the coarse corrections' ``K P c`` are ``KP c``)."""
-        c1 = self._coarse.solve(Ac, self.PT @ v)
+        c1 = self._coarse_solve(self.PT @ v)
         w = v - KP @ c1
         s = self._smooth(w)
         Ks = self._mul(Kc, s)
-        c2 = self._coarse.solve(Ac, self.PT @ (w - Ks))
+        c2 = self._coarse_solve(self.PT @ (w - Ks))
         c = c1 + c2
         return self.P @ c + s, KP @ c + Ks
 
