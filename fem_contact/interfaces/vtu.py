@@ -8,6 +8,9 @@ three quarters of the time a run spent writing its output; level 1 is 2.4 x fast
 snapshots for files 2 % larger (the float fields of a snapshot hardly compress at any level):
 measured on a 1250-disk snapshot (41250 points, 40000 triangles, 8 fields), 0.095 s and
 1.45 MB at level 6 against 0.039 s and 1.48 MB at level 1; uncompressed 0.029 s and 7.2 MB.
+An array that zlib cannot shrink (its first block to more than INCOMPRESSIBLE) is stored at
+level 0, and the encodings of arrays a series repeats (its mesh) are kept (_Encodings):
+docs/outputs.md.
 
 Cell types are meshio's names (``"triangle6"`` ...) in VTK's node order (meshio's own
 for every type here but the wedge, which is permuted as meshio does).

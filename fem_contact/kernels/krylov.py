@@ -28,8 +28,9 @@ def gmres(apply, scale, b, budget, eta_stop=ETA_STOP):
     """GMRES on ``K x = b`` (one column) from x = 0, right-preconditioned: ``apply(v)``
     returns ``(z, K z)`` with ``z = M v``; ``scale(x)`` is ``| |K| |x| |``. Stops when its
     residual is at most ``eta_stop`` times the backward error's scale (taken after the
-    first iteration: it hardly changes later) or after ``budget`` iterations. Modified
-    Gram-Schmidt twice (the basis stays orthogonal), Givens rotations. Returns
+    first iteration: it hardly changes later) or after ``budget`` iterations. Classical
+    Gram-Schmidt twice (the basis stays orthogonal to round-off, as with modified
+    Gram-Schmidt twice, in two matrix-vector products per pass), Givens rotations. Returns
     ``(x, iterations)``."""
     n = b.shape[0]
     beta = float(np.linalg.norm(b))
@@ -47,11 +48,11 @@ def gmres(apply, scale, b, budget, eta_stop=ETA_STOP):
     j = 0
     for j in range(m):
         Z[j], w = apply(V[j])
-        for _ in range(2):
-            for i in range(j + 1):
-                h = float(V[i] @ w)
-                H[i, j] += h
-                w -= h * V[i]
+        Vj = V[:j + 1]
+        for _ in range(2):  # classical Gram-Schmidt twice, as matrix-vector products
+            h = Vj @ w
+            H[:j + 1, j] += h
+            w -= h @ Vj
         H[j + 1, j] = float(np.linalg.norm(w))
         if H[j + 1, j] > 0.0:
             V[j + 1] = w / H[j + 1, j]
