@@ -460,18 +460,25 @@ def test_contact_search_stays_in_its_group(model, monkeypatch):
     assert tempting > 0
 
 
-def test_group_candidates_search_as_the_tree(monkeypatch):
-    """Where the contact groups are small, a slave node's candidates are all the segments
-    of its group (no KD-tree): the same pairs and forces as the tree's k nearest."""
-    monkeypatch.setattr(contact_mod, "APART_MARGIN", np.inf)  # every unbonded node searched
+def _hex_lattice(law):
+    """3 x 3 rigid disks in a hex packing with the widest window (30 deg), their contacts
+    one-pass with ``law`` (TOML) and unbonded: (case, scene, disk group, interface)."""
     sets = ['bodies.specimen.packing="hex"', "bodies.specimen.window=30.0",
             "bodies.specimen.nx=3", "bodies.specimen.ny=3", 'bodies.specimen.model="rigid"',
-            'laws.slick={type = "frictionless", E_n = 1e14}',
+            f"laws.slick={law}",
             'bodies.specimen.contact={law = "slick", algorithm = "one_pass"}']
     case = load_case(LATTICE, sets, drop=["contacts"])
     sc = build(case).scene
     group = sc.bodies[sc.body_index("specimen")]
     iface = next(i for i in sc.interfaces if i.name == "specimen.contacts")
+    return case, sc, group, iface
+
+
+def test_group_candidates_search_as_the_tree(monkeypatch):
+    """Where the contact groups are small, a slave node's candidates are all the segments
+    of its group (no KD-tree): the same pairs and forces as the tree's k nearest."""
+    monkeypatch.setattr(contact_mod, "APART_MARGIN", np.inf)  # every unbonded node searched
+    case, sc, group, iface = _hex_lattice('{type = "frictionless", E_n = 1e14}')
     assert iface._group_segments is not None
     R = case.bodies["specimen"].radius
     rng = np.random.default_rng(3)
@@ -498,14 +505,7 @@ def test_unbonded_nodes_apart_at_the_step_start_are_not_searched(monkeypatch):
     tangent and the state flags are those of searching every node (the skipped ones are
     open pairs there, or no pair); a larger motion, or a law that may hold an unbonded
     point apart, skips none."""
-    sets = ['bodies.specimen.packing="hex"', "bodies.specimen.window=30.0",
-            "bodies.specimen.nx=3", "bodies.specimen.ny=3", 'bodies.specimen.model="rigid"',
-            'laws.slick={type = "coulomb", E_n = 1e14, E_t = 1e13, mu = 0.3}',
-            'bodies.specimen.contact={law = "slick", algorithm = "one_pass"}']
-    case = load_case(LATTICE, sets, drop=["contacts"])
-    sc = build(case).scene
-    group = sc.bodies[sc.body_index("specimen")]
-    iface = next(i for i in sc.interfaces if i.name == "specimen.contacts")
+    case, sc, group, iface = _hex_lattice('{type = "coulomb", E_n = 1e14, E_t = 1e13, mu = 0.3}')
     R = case.bodies["specimen"].radius
     rng = np.random.default_rng(5)
 
