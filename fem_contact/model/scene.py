@@ -211,8 +211,10 @@ def _same_arrays(a, b) -> bool:
 @dataclass(frozen=True)
 class _Memo:
     """The last :meth:`Scene.residual`: its U, R, tangent (None without), tangent form and
-    info. Dropped by whatever changes the history an evaluation reads (``begin_step``,
-    ``commit``, ``freeze_breakage``, ``load_state_dict``, ``stabilise``, ``add_contact``)."""
+    info. Dropped by whatever changes what an evaluation reads or leaves behind
+    (``begin_step``, ``commit``, ``freeze_breakage``, ``load_state_dict``, ``stabilise``,
+    ``add_contact``, ``finalise``, ``set_last_flags``). It holds the last tangent (the
+    caller's, not a copy) until the next evaluation."""
 
     U: np.ndarray
     R: np.ndarray
