@@ -175,6 +175,21 @@ def test_nodal_stress_uniform_exact_and_vectorised_shape():
         assert np.allclose(b.stress(u)["von_mises"], vm, rtol=1e-9)
 
 
+@pytest.mark.parametrize("n_fields", [3, bodies.STRESS_OPERATOR_MIN + 4])
+def test_nodal_stresses_of_many_fields_are_each_fields_nodal_stress(n_fields):
+    """ElasticBody.nodal_stresses: N random fields at once (element by element below
+    STRESS_OPERATOR_MIN, by the stress operator from it on) give each field's
+    nodal_stress to round-off."""
+    rng = np.random.default_rng(11)
+    for b in (CASES["P1"](), CASES["P2curved"]()):
+        ud = 1e-3 * rng.standard_normal((n_fields, b.n_nodes, 2))
+        got = b.nodal_stresses(ud)
+        for k in ("sigma_xx", "sigma_yy", "sigma_xy", "sigma_zz", "von_mises"):
+            want = np.concatenate([b.nodal_stress(u.ravel())[k] for u in ud])
+            assert np.abs(got[k] - want).max() <= 1e-13 * np.abs(want).max(), k
+    assert (b._stress_op is not None) == (n_fields >= bodies.STRESS_OPERATOR_MIN)
+
+
 # ---------------------------------------------------------------------- uniaxial
 @pytest.mark.parametrize("order", [1, 2])
 def test_uniaxial_plane_strain(order):

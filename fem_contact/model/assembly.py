@@ -442,7 +442,7 @@ class DiskGroup:
             stress = np.full((N * nt, 4), np.nan)
             vm = np.full(N * nt, np.nan)
         else:
-            st = _nodal_stress_batched(b, ud)
+            st = b.nodal_stresses(ud)
             stress = np.stack([st["sigma_xx"], st["sigma_yy"], st["sigma_xy"],
                                st["sigma_zz"]], axis=1)
             vm = st["von_mises"]
@@ -468,7 +468,7 @@ class DiskGroup:
             pts[idx] = self.centres[ck][:, None, :] + b.X[None]
             disp[idx] = ud
             if self.model != "rigid":
-                st = _nodal_stress_batched(b, ud)
+                st = b.nodal_stresses(ud)
                 stress[idx.ravel()] = np.stack([st["sigma_xx"], st["sigma_yy"],
                                                 st["sigma_xy"], st["sigma_zz"]], axis=1)
                 vm[idx.ravel()] = st["von_mises"]
@@ -520,61 +520,6 @@ def _rigid_fan(template: DiskTemplate):
     i = np.arange(m)
     tri = np.stack([np.zeros(m, dtype=np.int64), 1 + i, 1 + (i + 1) % m], axis=1)
     return Xo, tri
-
-
-def _nodal_stress_batched(body: ElasticBody, ud):
-    """Nodal stresses (as :meth:`ElasticBody.nodal_stress`) of N displacement fields
-    (N, n, 2) of one body: for many fields by the body's stress operator (the map is
-    linear: one matrix product per component, :func:`_stress_operator`; 1250 condensed
-    disks' snapshot 0.23 -> 0.04 s), else vectorised over fields and elements."""
-    from fem_contact.model.bodies import _stress_dict
-
-    if ud.shape[0] >= STRESS_OPERATOR_MIN:
-        op = _stress_operator(body)
-        u2 = ud.reshape(ud.shape[0], -1)
-        return _stress_dict(*((u2 @ op[c]).reshape(-1) for c in range(4)))
-    return _stress_fields(body, ud)
-
-
-# from this many displacement fields of one body on, their nodal stresses are taken from
-# its stress operator
-STRESS_OPERATOR_MIN = 16
-
-
-def _stress_operator(body: ElasticBody) -> np.ndarray:
-    """(4, 2 n, n): the nodal stresses sigma_xx, sigma_yy, sigma_xy, sigma_zz of the
-    body's displacement field (2 n values, node-major), as :func:`_stress_fields` forms
-    them: its answer for the 2 n unit fields. Made once per body (kept on it)."""
-    op = getattr(body, "_stress_op", None)
-    if op is None:
-        n = body.n_nodes
-        st = _stress_fields(body, np.eye(2 * n).reshape(2 * n, n, 2))
-        op = np.stack([st[k].reshape(2 * n, n)
-                       for k in ("sigma_xx", "sigma_yy", "sigma_xy", "sigma_zz")])
-        body._stress_op = op
-    return op
-
-
-def _stress_fields(body: ElasticBody, ud):
-    """:func:`_nodal_stress_batched` by elements: gradients, Hooke's law, area-weighted
-    nodal averages."""
-    from skfem.models.elasticity import lame_parameters
-
-    from fem_contact.model.bodies import _stress_dict
-
-    N, n = ud.shape[0], body.n_nodes
-    Ue = ud[:, body.conn]  # (N, nel, nloc, 2)
-    G = np.einsum("neja,eqjb->neqab", Ue, body._dN_nodal)
-    exx, eyy = G[..., 0, 0], G[..., 1, 1]
-    gxy = G[..., 0, 1] + G[..., 1, 0]
-    lam, mu = lame_parameters(body.E, body.nu)
-    tr = exx + eyy
-    comps = (lam * tr + 2 * mu * exx, lam * tr + 2 * mu * eyy, mu * gxy, lam * tr)
-    idx = (body.conn.ravel()[None, :] + n * np.arange(N)[:, None]).ravel()
-    wa = body.area[None, :, None]
-    wsum = np.tile(body._node_wsum, N)
-    return _stress_dict(*(np.bincount(idx, (c * wa).ravel(), minlength=N * n) / wsum
-                          for c in comps))
 
 
 # ---------------------------------------------------------------------------------- contacts

@@ -104,6 +104,11 @@ def _von_mises(sxx, syy, sxy, szz):
     return np.sqrt(0.5 * ((sxx - syy) ** 2 + (syy - szz) ** 2 + (szz - sxx) ** 2) + 3.0 * sxy**2)
 
 
+# from this many displacement fields of one body on, ElasticBody.nodal_stresses takes them
+# from its stress operator
+STRESS_OPERATOR_MIN = 16
+
+
 def _stress_dict(sxx, syy, sxy, szz) -> dict[str, np.ndarray]:
     return {"sigma_xx": sxx, "sigma_yy": syy, "sigma_xy": sxy, "sigma_zz": szz,
             "von_mises": _von_mises(sxx, syy, sxy, szz)}
@@ -247,6 +252,7 @@ class ElasticBody:
             self.conn.ravel(), np.repeat(self.area, self.conn.shape[1]), minlength=n_nodes
         )
         self._node_wsum = np.where(wsum > 0, wsum, 1.0)
+        self._stress_op = None  # stress_operator(), made on first use
 
         # --- stiffness, memoised
         self._cache_key = _stiffness_key(
@@ -421,16 +427,16 @@ class ElasticBody:
         if u.shape != (self.n_dofs,):
             raise ValueError(f"displacement must have shape ({self.n_dofs},), got {u.shape}")
         Ue = u.reshape(-1, 2)[self.conn]  # (nel, nloc, 2)
-        G = np.einsum("eja,eqjb->eqab", Ue, dN)  # du_a/dx_b
+        return self._hooke(np.einsum("eja,eqjb->eqab", Ue, dN))  # du_a/dx_b
+
+    def _hooke(self, G):
+        """Plane-strain stresses (sxx, syy, sxy, szz) of displacement gradients G
+        (..., 2, 2), ``G[..., a, b] = du_a/dx_b``."""
         exx, eyy = G[..., 0, 0], G[..., 1, 1]
         gxy = G[..., 0, 1] + G[..., 1, 0]
         lam, mu = lame_parameters(self.E, self.nu)
         tr = exx + eyy
-        sxx = lam * tr + 2 * mu * exx
-        syy = lam * tr + 2 * mu * eyy
-        sxy = mu * gxy
-        szz = lam * tr
-        return sxx, syy, sxy, szz
+        return lam * tr + 2 * mu * exx, lam * tr + 2 * mu * eyy, mu * gxy, lam * tr
 
     def stress(self, u: np.ndarray) -> dict[str, np.ndarray]:
         """Element-averaged plane-strain stresses, each (n_elements,) [Pa].
@@ -451,6 +457,39 @@ class ElasticBody:
             np.bincount(idx, (c * wa).ravel(), minlength=self.n_nodes) / self._node_wsum
             for c in comps
         ))
+
+    def nodal_stresses(self, ud) -> dict[str, np.ndarray]:
+        """:meth:`nodal_stress` of N displacement fields ``ud`` (N, n_nodes, 2) at once, each
+        (N n_nodes,): from STRESS_OPERATOR_MIN fields on by the body's stress operator
+        (:meth:`stress_operator`: one matrix product per component; 1250 condensed disks'
+        snapshot 0.21 -> 0.02 s, equal to 5e-16), else element by element."""
+        if ud.shape[0] >= STRESS_OPERATOR_MIN:
+            op = self.stress_operator()
+            u2 = ud.reshape(ud.shape[0], -1)
+            return _stress_dict(*((u2 @ op[c]).reshape(-1) for c in range(4)))
+        return self._nodal_stresses_by_elements(ud)
+
+    def stress_operator(self) -> np.ndarray:
+        """(4, 2 n, n): the nodal stresses sigma_xx, sigma_yy, sigma_xy, sigma_zz of a
+        displacement field (2 n values, node-major), linear in it: the element-by-element
+        answer for the 2 n unit fields, made once."""
+        if self._stress_op is None:
+            n = self.n_nodes
+            st = self._nodal_stresses_by_elements(np.eye(2 * n).reshape(2 * n, n, 2))
+            self._stress_op = np.stack([st[k].reshape(2 * n, n) for k in
+                                        ("sigma_xx", "sigma_yy", "sigma_xy", "sigma_zz")])
+        return self._stress_op
+
+    def _nodal_stresses_by_elements(self, ud):
+        """:meth:`nodal_stresses` by elements: gradients, Hooke's law, area-weighted nodal
+        averages, vectorised over fields and elements."""
+        N, n = ud.shape[0], self.n_nodes
+        G = np.einsum("neja,eqjb->neqab", ud[:, self.conn], self._dN_nodal)
+        idx = (self.conn.ravel()[None, :] + n * np.arange(N)[:, None]).ravel()
+        wa = self.area[None, :, None]
+        wsum = np.tile(self._node_wsum, N)
+        return _stress_dict(*(np.bincount(idx, (c * wa).ravel(), minlength=N * n) / wsum
+                              for c in self._hooke(G)))
 
     # ------------------------------------------------------------------ output / copies
     def vtk_cells(self) -> tuple[str, np.ndarray]:
