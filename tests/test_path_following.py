@@ -190,6 +190,79 @@ def test_newton_detects_active_set_cycling():
     assert res.iterations < 10
 
 
+def _kink(calls):
+    """R(u) = u - 1 below the kink at u = 0.5 (state 0, elastic), -0.5 - 4 (u - 0.5) above
+    it (state 1, softening): continuous, and each branch's root lies on the other side.
+    Newton from 0 cycles between u = 0.375 (|R| = 0.625) and u = 1 (|R| = 2.5)."""
+    import scipy.sparse as sp
+
+    def fun(u, tangent=True):
+        calls.append(float(u[0]))
+        up = u[0] >= 0.5
+        R = np.array([-0.5 - 4.0 * (u[0] - 0.5) if up else u[0] - 1.0])
+        K = sp.csr_matrix([[-4.0 if up else 1.0]]) if tangent else None
+        return R, K, {"signature": int(up)}
+
+    return fun
+
+
+@pytest.mark.parametrize("ref, offered", [(1e5, True), (10.0, False)])
+def test_a_cycle_at_a_kink_offers_its_iterate_that_meets_the_tolerance(ref, offered):
+    """An active set cycling at a kink fails as before; with rtol * ref = 1 the elastic
+    iterate (|R| = 0.625) meets the tolerance, and the result offers it: accepting
+    evaluates it last (the contacts' trial state is its own) and returns it converged.
+    With rtol * ref = 1e-4 no iterate does and nothing is offered."""
+    calls = []
+    opts = NewtonOptions(line_search=False, rtol=1e-5)
+    res = newton(_kink(calls), np.array([0.0]), opts, ref_norm=ref)
+    assert not res.converged and res.reason.startswith("active-set cycling")
+    assert ("kink_accept" in res.info) == offered
+    if offered:
+        acc = res.info["kink_accept"]()
+        assert acc.converged and "at a kink" in acc.reason
+        assert acc.u[0] == pytest.approx(0.375) and calls[-1] == pytest.approx(0.375)
+
+
+def test_newton_path_offers_the_cycle_iterate_too():
+    from fem_contact.kernels.newton import newton_path
+
+    calls = []
+    base = _kink(calls)
+
+    def fun(u, t, tangent=True):
+        R, K, info = base(u, tangent)
+        return R, K, (np.zeros(1) if tangent else None), info
+
+    def constraint(u, t):  # the load factor is held
+        return t - 1.0, np.zeros(1), 1.0
+
+    opts = NewtonOptions(line_search=False, rtol=1e-5)
+    res = newton_path(fun, constraint, np.array([0.0]), 1.0, opts, ref_norm=1e5)
+    assert not res.converged and res.reason.startswith("active-set cycling")
+    acc = res.info["kink_accept"]()
+    assert acc.converged and "at a kink" in acc.reason
+    assert acc.u[0] == pytest.approx(0.375) and calls[-1] == pytest.approx(0.375)
+    assert acc.info["t"] == 1.0
+
+
+@pytest.mark.slow
+def test_the_macro_compression_completes_where_a_step_cycles_at_a_kink(tmp_path):
+    """The 1250-disk rigid compression with solver.growth = 1.25: at step 189 every attempt
+    cycles about a bond at its yield point, down to a 3.7e-15 m step, and the run failed
+    (measured, 2026-12-17); as a last resort the cycle's iterate that meets the tolerance is
+    accepted, and the run reaches half the peak. Without it (cycle_accept = false) it fails
+    there as before."""
+    case_file = REPO / "cases" / "tuff_macro_compression.toml"
+    sets = ["solver.growth=1.25", "solver.path.max_steps=1500", "output.vtk=false"]
+    case, summary, code, h = _run(tmp_path / "on", case_file, sets)
+    assert code == 0, summary["message"]
+    assert summary["kink_accepts"] >= 1
+    assert summary["specimen"]["final_over_peak"] <= 0.5
+    case, summary, code, h = _run(tmp_path / "off", case_file,
+                                  sets + ["solver.cycle_accept=false"])
+    assert code == 1 and "active-set cycling" in summary["message"]
+
+
 def test_newton_path_traces_an_analytic_snap_back():
     """Kernel level: a smoothly softening spring f(u) = k1 u exp(-u/u0) in series with a
     linear spring k pulled at its end t. Equilibrium t = u + f(u)/k turns back where

@@ -712,7 +712,7 @@ def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, check
                        status=res.status, message=res.message, steps=res.steps,
                        newton_iterations=res.iterations, cutbacks=res.cutbacks,
                        end_time=res.time, jump_refinements=res.refinements,
-                       freeze_retries=res.freeze_retries,
+                       freeze_retries=res.freeze_retries, kink_accepts=res.kink_accepts,
                        warnings=res.warnings, path_following_from_step=res.path_from_step,
                        iterations_per_step={
                            "mean": float(np.mean(res.step_iterations)) if res.steps else None,

@@ -467,6 +467,11 @@ class DirectSolver:
         return self.factors(K)(b)
 
 
+def _kink_reason(R) -> str:
+    return ("converged at a kink: the contact states alternated between two sets; the "
+            f"iterate within the residual tolerance taken (|R| = {np.linalg.norm(R):.3e})")
+
+
 def _cycling(sigs, hist, changes) -> str | None:
     """Active-set cycling: the contact states alternate A B A B over the last four
     iterations while the residual does not fall (a plain Newton would go on forever)."""
@@ -477,6 +482,34 @@ def _cycling(sigs, hist, changes) -> str | None:
         return (f"active-set cycling: the contact states alternate between two sets "
                 f"while |R| stays at {hist[-1]:.3e}")
     return None
+
+
+CYCLE = 4  # iterates an A B A B cycle spans (_cycling)
+
+
+def _kink_point(recent):
+    """The iterate of an active-set cycle to accept, or None: among ``recent``, the last
+    ``CYCLE`` iterates as ``(merit, ok, u, t)``, the one of smallest merit that met the
+    residual tolerance (and the path constraint).
+
+    Such a cycle is a contact at the kink of its law: a bond on its yield surface, elastic
+    in one set and yielding in the other. From the elastic iterate, Newton's correction
+    makes it yield and the force drops; from the yielding one, the softening tangent
+    unloads it. Neither set holds an exact equilibrium nearby, and cutting back does not
+    help, because the step's own start is such a point: on the 1250-disk compression with
+    ``solver.growth = 1.25`` the residual of the first iterate went to 3.2e-5 N (tolerance
+    7.2e-5 N) as the step was cut from 1.9e-12 to 3.7e-15 m, and every attempt cycled
+    until the run failed. The iterate that meets the residual tolerance is an equilibrium
+    to that tolerance, which is what convergence promises. A failed result then carries
+    ``info["kink_accept"]``: a function that evaluates that iterate again (so that the
+    contacts' trial state is its own) and returns it as a converged result; the stepper
+    calls it only as a last resort, when the step would otherwise fail (solver.cycle_accept),
+    so that runs that converge without it are unchanged."""
+    ok = [r for r in recent[-CYCLE:] if r[1]]
+    if not ok:
+        return None
+    best = min(ok, key=lambda r: r[0])
+    return best[2], best[3]
 
 
 def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
@@ -494,6 +527,7 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
     short = 0  # consecutive short line-search steps (NewtonOptions.ls_stall)
     ref = max(ref_norm, float(np.linalg.norm(R)))
     sigs: list = []
+    recent: list = []  # the last CYCLE iterates, (|R|, residual met, u, None)
     for it in range(opts.max_iterations + 1):
         rn = float(np.linalg.norm(R))
         sigs.append(info.get("signature"))
@@ -510,6 +544,7 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
         if not np.isfinite(rn):
             return NewtonResult(u, False, it, "non-finite residual", rows, info)
         res_ok = rn <= max(opts.rtol * ref, opts.atol, info.get("noise_floor", 0.0))
+        recent = (recent + [(rn, res_ok, u, None)])[-CYCLE:]
         # converged on the residual and on the energy norm of the last correction: no
         # further factorisation is needed to find out
         if (res_ok and e_last is not None and e_last <= opts.etol * e0) or rn == 0.0 or (
@@ -529,6 +564,12 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
         cyc = _cycling(sigs, hist, info.get("changes", 0))
         if cyc and not res_ok:
             rows.append(row)
+            kink = _kink_point(recent)
+            if kink is not None:
+                def accept(u_k=kink[0], it=it, rows=rows):
+                    R_k, _, info_k = fun(u_k, False)  # the contacts' trial state: its own
+                    return NewtonResult(u_k, True, it, _kink_reason(R_k), rows, info_k)
+                info = {**info, "kink_accept": accept}
             return NewtonResult(u, False, it, cyc, rows, info)
         short = _ls_short(opts, rows, info, short)
         if opts.ls_stall and short >= opts.ls_stall and not res_ok:
@@ -646,6 +687,7 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
     short = 0
     ref = max(ref_norm, float(np.linalg.norm(R)))
     sigs: list = []
+    recent: list = []  # the last CYCLE iterates, (merit, residual and constraint met, u, t)
 
     def merit(R_, g_):
         return float(np.linalg.norm(R_)) + scale * abs(g_)
@@ -669,6 +711,7 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
             return NewtonResult(u, False, it, "non-finite residual", rows, {**info, "t": t})
         res_ok = rn <= max(opts.rtol * ref, opts.atol, info.get("noise_floor", 0.0))
         g_ok = abs(g) <= 1e-6 * gs
+        recent = (recent + [(rn + scale * abs(g), res_ok and g_ok, u, t)])[-CYCLE:]
         if res_ok and g_ok and ((e_last is not None and e_last <= opts.etol * e0)
                                 or rn <= max(opts.atol, info.get("noise_floor", 0.0))
                                 or rn == 0.0):
@@ -687,7 +730,15 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
         cyc = _cycling(sigs, hist, info.get("changes", 0))
         if cyc and not res_ok:
             rows.append(row)
-            return NewtonResult(u, False, it, cyc, rows, {**info, "t": t})
+            kink = _kink_point(recent)
+            out = {**info, "t": t}
+            if kink is not None:
+                def accept(u_k=kink[0], t_k=kink[1], it=it, rows=rows):
+                    R_k, _, _, info_k = fun(u_k, t_k, False)  # the contacts' trial state
+                    return NewtonResult(u_k, True, it, _kink_reason(R_k), rows,
+                                        {**info_k, "t": t_k})
+                out["kink_accept"] = accept
+            return NewtonResult(u, False, it, cyc, rows, out)
         short = _ls_short(opts, rows, info, short)
         if opts.ls_stall and short >= opts.ls_stall and not res_ok:
             rows.append(row)

@@ -224,7 +224,7 @@ def build(case) -> Built:
                         easy_iterations=sv.easy_iterations, max_cutbacks=sv.max_cutbacks,
                         breakpoints=tuple(b for b in bps if 0 < b < ld.end_time),
                         path=path, predictor=sv.predictor, jump_tolerance=sv.jump_tolerance,
-                        jump_refinements=sv.jump_refinements)
+                        jump_refinements=sv.jump_refinements, cycle_accept=sv.cycle_accept)
     # bodies that nothing holds at the start: no Dirichlet condition and no bond
     bonded_bodies = set(assemblies)  # held by their contacts; springs on a whole
     # assembly's extreme nodes would not be on its disks' rigid modes

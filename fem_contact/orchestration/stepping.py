@@ -98,6 +98,9 @@ class StepOptions:
     path: PathOptions | None = None
     jump_tolerance: float = 0.25  # fraction of the peak driving force; 0 disables
     jump_refinements: int = 3
+    # a step about to fail (its last cut-back) whose last attempt cycled between two active
+    # sets, one iterate meeting the tolerance: that iterate is accepted (newton._kink_point)
+    cycle_accept: bool = True
 
 
 @dataclass
@@ -115,6 +118,7 @@ class RunResult:
     path_from_step: int | None = None  # first step taken by path following
     refinements: int = 0  # steps halved because the driving force jumped (not failures)
     freeze_retries: int = 0  # steps retried with bond breakage frozen (cycling remedy)
+    kink_accepts: int = 0  # steps accepted at an active-set cycle (StepOptions.cycle_accept)
 
 
 class _Sphere:
@@ -414,8 +418,8 @@ class Stepper:
         s = self.sopts
         self._t_start = _time.perf_counter()
         self._res = RunResult("completed", "completed")
-        self._ctr = {"step": 0, "it": 0, "cut": 0, "refine": 0, "freeze": 0, "ref": 0.0,
-                     "pmax": 0.0}
+        self._ctr = {"step": 0, "it": 0, "cut": 0, "refine": 0, "freeze": 0, "kink": 0,
+                     "ref": 0.0, "pmax": 0.0}
         self._frozen = False
         self._last_inc = None  # last converged increment of all DOFs
         self._R_last = None
@@ -442,6 +446,7 @@ class Stepper:
         c = self._ctr
         res.steps, res.iterations, res.cutbacks = c["step"], c["it"], c["cut"]
         res.refinements, res.freeze_retries = c["refine"], c["freeze"]
+        res.kink_accepts = c["kink"]
         res.time, res.U, res.wall = t, U, _time.perf_counter() - self._t_start
         return res
 
@@ -503,7 +508,8 @@ class Stepper:
             raise ValueError(f"saved displacements of {U.size} DOFs, the scene has "
                              f"{self.scene.n_dofs}")
         c = st["counters"]
-        self._ctr = {k: (float(c[k]) if k in ("ref", "pmax") else int(c[k]))
+        # a counter a checkpoint of an earlier version lacks starts at 0
+        self._ctr = {k: (float(c.get(k, 0)) if k in ("ref", "pmax") else int(c.get(k, 0)))
                      for k in self._ctr}
         self._last_inc = None if st["last_inc"] is None else np.array(st["last_inc"], float)
         self._R_last = None if st["R_last"] is None else np.array(st["R_last"], float)
@@ -525,6 +531,21 @@ class Stepper:
         if mode == "path":
             return U, t, mode, None, local
         raise ValueError(f"saved stepper state has an unknown mode {mode!r}")
+
+    def _last_resort(self, nr):
+        """A step about to fail: the converged result at the kink its last attempt cycled
+        about (NewtonResult ``info["kink_accept"]``, newton._kink_point), or None."""
+        accept = (nr.info.get("kink_accept") if nr is not None and self.sopts.cycle_accept
+                  else None)
+        if accept is None:
+            return None
+        kink = accept()
+        self._ctr["kink"] += 1
+        msg = (f"step {self._ctr['step'] + 1}: {kink.reason}, rather than failing the run "
+               "(solver.cycle_accept)")
+        log.warning(msg)
+        self._res.warnings.append(msg)
+        return kink
 
     def _notify_newton(self, nr, step, attempt, t):
         if self.observer is not None and nr is not None and hasattr(self.observer, "on_newton"):
@@ -675,7 +696,15 @@ class Stepper:
                 retry = s.predictor == "auto" and not tangent_retry
                 log.info("step %d at t=%.6g failed (%s); %s", c["step"] + 1, t_new, reason,
                          "retrying from the tangent predictor" if retry else "cutting back")
-                if consecutive > s.max_cutbacks or (not retry and dt * 0.5 < s.dt_min):
+                last = consecutive > s.max_cutbacks or (not retry and dt * 0.5 < s.dt_min)
+                kink = self._last_resort(nr) if last and not allow_switch else None
+                if kink is not None:  # accepted at the kink it cycled about
+                    nr = kink
+                    U_try = U.copy()
+                    U_try[self.fixed] = Ud
+                    U_try[self.free] = nr.u
+                    R, _, _ = scene.residual(U_try, tangent=False, reuse=True)
+                elif last:
                     why = (f"after {consecutive - 1} cut-backs in a row"
                            if consecutive > s.max_cutbacks
                            else f"the step would fall below loading.min_step ({s.dt_min:.3g})")
@@ -687,11 +716,12 @@ class Stepper:
                     res.message = (f"no convergence at t={t_new:.6g} (dt={dt:.3g}, {why}; "
                                    f"{c['cut']} cut-backs in all): {reason}")
                     return U, t, True
-                if retry:  # the same step again, from the tangent predictor
+                elif retry:  # the same step again, from the tangent predictor
                     tangent_retry = True
                     continue
-                dt *= 0.5
-                continue
+                else:
+                    dt *= 0.5
+                    continue
             dU_last, dt_last = U_try - U, t_new - t
             self._last_inc = dU_last
             tangent_retry = False
@@ -842,6 +872,11 @@ class Stepper:
             c["it"] += nr.iterations if nr is not None else 0
             if (nr is None or not nr.converged) and self._freeze_remedy(reason):
                 continue
+            if (nr is not None and not nr.converged
+                    and (consecutive + 1 > s.max_cutbacks
+                         or dl[0] * 0.5 < po.min_factor * dl0)):
+                nr = self._last_resort(nr) or nr
+                t_new = nr.info.get("t", t)
             if nr is None or not nr.converged:
                 consecutive += 1
                 c["cut"] += 1
