@@ -341,7 +341,9 @@ def test_newton_path_traces_an_analytic_snap_back():
 def test_a_retried_path_step_reuses_its_predictor_and_changes_nothing(tmp_path, monkeypatch):
     """6 x 12 disks of the macro compression through its peak, with cut-backs: taking a
     retry's predictor from the first attempt (the same converged state) gives the same
-    files bit for bit as forming and solving it again, with fewer solves."""
+    files bit for bit as forming and solving it again, with fewer solves. (Bit for bit
+    without low-rank updates, which make a solve's round-off depend on the first matrix
+    factorised in the attempt; with them, the same steps and the curve to round-off.)"""
     from fem_contact.interfaces.bench_specimen import specimen_overrides
     from fem_contact.orchestration.stepping import Stepper
 
@@ -349,15 +351,23 @@ def test_a_retried_path_step_reuses_its_predictor_and_changes_nothing(tmp_path, 
     sets = specimen_overrides(6, 12) + ["solver.path.max_steps=22", "output.vtk=false",
                                         "output.plots=false"]
     runs = {}
-    for reuse in (True, False):
-        monkeypatch.setattr(Stepper, "REUSE_PREDICTOR", reuse)
-        out = tmp_path / str(reuse)
-        runs[reuse] = run_case(load_case(macro, sets), out, log_file=False)[0]
-    assert runs[True]["cutbacks"] + runs[True]["jump_refinements"] >= 5
+    for low_rank in (False, True):
+        for reuse in (True, False):
+            monkeypatch.setattr(Stepper, "REUSE_PREDICTOR", reuse)
+            out = tmp_path / f"{low_rank}{reuse}"
+            case = load_case(macro, sets + [f"solver.low_rank_updates={str(low_rank).lower()}"])
+            runs[low_rank, reuse] = run_case(case, out, log_file=False)[0]
+    assert runs[False, True]["cutbacks"] + runs[False, True]["jump_refinements"] >= 5
     for f in ("history.csv", "newton.csv"):
-        assert (tmp_path / "True" / f).read_bytes() == (tmp_path / "False" / f).read_bytes()
+        assert ((tmp_path / "FalseTrue" / f).read_bytes()
+                == (tmp_path / "FalseFalse" / f).read_bytes())
     ev = {k: r["evaluations"] for k, r in runs.items()}
-    assert ev[True]["linear_solves"] < ev[False]["linear_solves"]
-    assert ev[True]["tangents"] < ev[False]["tangents"]
+    assert ev[False, True]["linear_solves"] < ev[False, False]["linear_solves"]
+    h = {k: read_history(tmp_path / f"{k[0]}{k[1]}" / "history.csv") for k in runs}
+    for k in [(True, True), (True, False)]:
+        assert runs[k]["steps"] == runs[False, True]["steps"]
+        s0, s1 = (np.asarray(h[j]["specimen.stress"]) for j in [(False, True), k])
+        assert np.abs(s1 - s0).max() <= 1e-9 * np.abs(s0).max()
+    assert ev[False, True]["tangents"] < ev[False, False]["tangents"]
     # the stepper's evaluation of each converged state is Newton's last one, not made again
-    assert ev[True]["repeated"] >= runs[True]["steps"]
+    assert ev[False, True]["repeated"] >= runs[False, True]["steps"]

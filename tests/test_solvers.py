@@ -156,6 +156,7 @@ def test_no_reuse_after_a_one_ulp_change(method):
     K = _nonsymmetric()
     b = np.random.default_rng(7).normal(size=K.shape[0])
     s = DirectSolver(method)
+    s.low_rank = False  # the reuse rule alone (updates: the tests below)
     s.solve(K, b)
     K2 = K.copy()
     K2.data[17] = np.nextafter(K2.data[17], np.inf)
@@ -175,9 +176,105 @@ def test_changed_values_are_refactorised(method):
     K3 = _nonsymmetric(seed=9)
     b = np.random.default_rng(10).normal(size=K1.shape[0])
     s = DirectSolver(method)
+    s.low_rank = False  # every entry changed: no update would be taken anyway
     for K in (K1, K2, K1, K3, K2):
         assert _rel_residual(K, s.solve(K, b), b) < 1e-10
     assert (s.n_factorisations, s.n_reuses) == (5, 0)
+
+
+def _changed(K, rows, seed=3):
+    """K with its entries in the given rows and their columns scaled at random."""
+    K2 = sp.lil_matrix(K, copy=True)
+    rng = np.random.default_rng(seed)
+    for i in rows:
+        for j in K2.rows[i]:
+            f = rng.uniform(0.5, 1.5)
+            K2[i, j] = K2[i, j] * f
+            K2[j, i] = K2[j, i] * f
+    return K2.tocsr()
+
+
+@pytest.mark.parametrize("m", ["auto", "superlu"])
+@pytest.mark.parametrize("make", [_spd, _nonsymmetric], ids=["spd", "nonsymmetric"])
+def test_a_low_rank_change_is_solved_by_an_update_to_round_off(m, make):
+    """A few rows and columns changed (a few contacts' states): the kept factors are
+    updated, not made again, and the answer is that of a new factorisation to round-off,
+    for one and two right-hand sides; the columns of K0^-1 are computed once each."""
+    K = make()
+    rng = np.random.default_rng(4)
+    B = rng.normal(size=(K.shape[0], 2))
+    s = DirectSolver(m)
+    s.solve(K, B[:, 0])
+    for rows in ([3, 50], [3, 50, 77]):
+        K2 = _changed(K, rows)
+        X = s.solve(K2, B)
+        fresh = DirectSolver(m).solve(K2, B)
+        assert np.abs(X - fresh).max() <= 1e-12 * np.abs(fresh).max()
+        assert _rel_residual(K2, X, B) < 1e-12
+    assert (s.n_factorisations, s.n_updates, s.n_update_fallbacks) == (1, 2, 0)
+    # the second change asked only for the columns of the unknowns not asked before
+    r, c, _ = sp.find(K2 - K)
+    assert s._cols.k == len(np.union1d(r, c))
+
+
+def test_an_update_is_refused_above_update_max(monkeypatch):
+    import fem_contact.kernels.newton as nw
+
+    K = _nonsymmetric()
+    b = np.ones(K.shape[0])
+    s = DirectSolver("auto")
+    s.solve(K, b)
+    monkeypatch.setattr(nw, "UPDATE_MAX", 3)
+    x = s.solve(_changed(K, [3, 50]), b)  # more than 3 unknowns
+    assert (s.n_factorisations, s.n_updates) == (2, 0)
+    assert np.array_equal(x, DirectSolver("auto").solve(_changed(K, [3, 50]), b))
+
+
+def test_an_update_that_misses_the_residual_check_factorises(monkeypatch):
+    import fem_contact.kernels.newton as nw
+
+    K = _nonsymmetric()
+    b = np.ones(K.shape[0])
+    s = DirectSolver("auto")
+    s.solve(K, b)
+    monkeypatch.setattr(nw, "UPDATE_RESIDUAL_MAX", 0.0)  # nothing passes
+    K2 = _changed(K, [3])
+    x = s.solve(K2, b)
+    assert (s.n_factorisations, s.n_update_fallbacks) == (2, 1)
+    assert np.array_equal(x, DirectSolver("auto").solve(K2, b))  # K2's own factors
+
+
+def test_a_singular_change_is_caught_not_updated():
+    """det K = det K0 det C: a change that makes K singular (an unknown losing all its
+    stiffness, e.g. a disk whose last bond breaks) gives a singular capacitance matrix;
+    the update is refused and the factorisation's own check names the singular tangent."""
+    K = sp.lil_matrix(_spd())
+    s = DirectSolver("auto")
+    s.solve(K.tocsr(), np.ones(K.shape[0]))
+    K[5, :] = 0.0
+    K[:, 5] = 0.0
+    with pytest.raises(SingularTangentError):
+        s.solve(K.tocsr(), np.ones(K.shape[0]))
+    assert s.n_updates == 0
+
+
+def test_begin_step_updates_only_factors_made_after_it():
+    """After begin_step a changed matrix is factorised (a step's solves depend on its own
+    matrices: a run resumed at its start repeats them bit for bit); a matrix equal bit for
+    bit to the kept one reuses it, and then may be updated."""
+    K = _nonsymmetric()
+    b = np.ones(K.shape[0])
+    s = DirectSolver("auto")
+    s.solve(K, b)
+    s.begin_step()
+    K2 = _changed(K, [3])
+    x = s.solve(K2, b)
+    assert (s.n_factorisations, s.n_updates) == (2, 0)
+    assert np.array_equal(x, DirectSolver("auto").solve(K2, b))
+    s.begin_step()
+    s.solve(K2, b)  # the kept factors, matched bit for bit
+    s.solve(_changed(K2, [50]), b)
+    assert (s.n_factorisations, s.n_reuses, s.n_updates) == (2, 1, 1)
 
 
 def test_ordering_reset_forgets_the_factorisation():
@@ -233,3 +330,16 @@ def test_cli_has_bench_solvers():
 
     args = _parser().parse_args(["bench", "solvers", "--repeat", "1"])
     assert args.name == "solvers" and args.repeat == 1
+
+
+def test_bench_updates_table():
+    """`fem-contact bench updates` on 6 x 12 rigid disks: the updates are taken and agree
+    with a new factorisation."""
+    from fem_contact.interfaces.bench_specimen import bench_updates
+    from fem_contact.interfaces.cli import _parser
+
+    assert _parser().parse_args(["bench", "updates"]).name == "updates"
+    text = bench_updates(6, 12, disks=(2,), repeat=1)
+    row = text.splitlines()[-1].strip("|").split("|")
+    assert int(row[0]) == 2 and int(row[1]) > 0  # disks moved, unknowns changed
+    assert float(row[7]) < 1e-10 and float(row[8]) < 1e-9  # difference, residual

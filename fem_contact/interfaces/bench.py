@@ -442,6 +442,11 @@ def main(args) -> int:
 
         text = bs.bench_two_level(*((10, 20) if args.quick else (25, 50)),
                                   repeat=max(args.repeat, 5))
+    elif args.name == "updates":
+        from fem_contact.interfaces import bench_specimen as bs
+
+        text = bs.bench_updates(*((10, 20) if args.quick else (25, 50)),
+                                repeat=max(args.repeat, 5))
     elif args.name == "stall":
         from fem_contact.interfaces import bench_specimen as bs
 

@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import scipy.sparse as sp
 
 log = logging.getLogger(__name__)
 
@@ -423,4 +424,67 @@ def bench_two_level(nx=25, ny=50, repeat=5):
         out.append(f"| {r['variant']} | {r['rhs']} | {r['time_ms']:.1f} | {r['ratio']:.2f} | "
                    f"{r['iterations']} | {r['eta']:.1e} | {r['difference']:.1e} | "
                    f"{r['fallbacks']} | {r['Kc_entries']} |")
+    return "\n".join(out)
+
+
+def bench_updates(nx=25, ny=50, disks=(1, 4, 16, 48), repeat=5):
+    """Low-rank updates of kept factors (DirectSolver._updated) on the rigid macro
+    specimen's tangent: K0 at an elastic state, K1 with ``m`` disks moved by 1e-10 m at
+    random (their bonds yield or soften: the tangent changes in their rows and columns,
+    ``|S|`` unknowns). Median of ``repeat``: a new factorisation of K1 and its solve (two
+    right-hand sides, the path-following Newton's; the ordering kept, as in a run), the
+    update's first solve of K1 (the columns of K0^-1 for S computed in it), and a second
+    update on the same unknowns (K0 + 1.01 (K1 - K0): a next iteration, columns kept); the
+    largest difference from the new factorisation's answer relative to its largest entry,
+    and the relative residual of the update."""
+    from fem_contact.interfaces.config import load_case
+    from fem_contact.kernels.newton import DirectSolver
+
+    case = load_case(MACRO, specimen_overrides(nx, ny) + ["output.vtk=false"])
+    sc, free, U, solver = elastic_state(case)
+    _, K, _ = sc.residual(U)
+    K0 = K[free][:, free].tocsc()
+    rng = np.random.default_rng(0)
+    B = rng.standard_normal((len(free), 2))
+    rows = []
+    for m in disks:
+        U1 = U.copy()
+        moved = free[rng.choice(len(free), 3 * m, replace=False)]
+        U1[moved] += 1e-10 * rng.standard_normal(len(moved))
+        _, K1, _ = sc.residual(U1)
+        K1 = K1[free][:, free].tocsc()
+        K1b = (K0 + 1.01 * (K1 - K0)).tocsc()
+        t_new, t_up, t_up2 = [], [], []
+        for _ in range(repeat):
+            d = DirectSolver("auto")
+            d.ordering = solver.ordering
+            d.low_rank = False
+            t0 = time.perf_counter()
+            x_new = d.solve(K1, B)
+            t_new.append(time.perf_counter() - t0)
+            u = DirectSolver("auto")
+            u.ordering = solver.ordering
+            u.solve(K0, B)  # the kept factors
+            t0 = time.perf_counter()
+            x_up = u.solve(K1, B)
+            t_up.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            u.solve(K1b, B)
+            t_up2.append(time.perf_counter() - t0)
+        r, c, _ = sp.find(K1 - K0)
+        res = float(np.max(np.linalg.norm(K1 @ x_up - B, axis=0) / np.linalg.norm(B, axis=0)))
+        rows.append({"disks": m, "S": len(np.union1d(r, c)), "new": statistics.median(t_new),
+                     "up": statistics.median(t_up), "up2": statistics.median(t_up2),
+                     "updates": u.n_updates, "diff": float(np.abs(x_up - x_new).max()
+                                                           / np.abs(x_new).max()),
+                     "res": res})
+    out = [f"low-rank updates, {nx} x {ny} rigid disks, {len(free)} unknowns, 2 right-hand "
+           f"sides, median of {repeat}", "",
+           "| disks moved | unknowns changed | factorise + solve [ms] | update, first [ms] | "
+           "ratio | update, columns kept [ms] | ratio | difference | residual |",
+           "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for q in rows:
+        out.append(f"| {q['disks']} | {q['S']} | {1e3 * q['new']:.2f} | {1e3 * q['up']:.2f} | "
+                   f"{q['up'] / q['new']:.2f} | {1e3 * q['up2']:.2f} | "
+                   f"{q['up2'] / q['new']:.2f} | {q['diff']:.1e} | {q['res']:.1e} |")
     return "\n".join(out)

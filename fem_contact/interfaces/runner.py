@@ -655,6 +655,9 @@ def _log_solver(solver) -> None:
                  f"{np.median(its) if its else 0:g}, max {max(its, default=0)}; "
                  f"{solver.n_restarts} restart(s) from the true residual, "
                  f"{solver.n_fallbacks} direct fallback(s)")
+    if getattr(solver, "n_updates", 0):
+        extra += (f", {solver.n_updates} low-rank updates of kept factors "
+                  f"({solver.n_update_fallbacks} refused by their residual check)")
     log.info("linear solver %s: %d factorisations, %d reuses%s", solver.method,
              solver.n_factorisations, solver.n_reuses, extra, extra={FILE_ONLY: True})
 

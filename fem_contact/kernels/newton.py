@@ -25,6 +25,7 @@ import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
@@ -59,6 +60,9 @@ class NewtonOptions:
     # stall at its peak
     ls_giveup: bool = False
     linear_solver: str = "auto"
+    # low-rank updates of kept SuperLU factors (DirectSolver._updated); false: factorise
+    # every new matrix
+    low_rank: bool = True
 
 
 @dataclass
@@ -221,6 +225,11 @@ def _same_pattern(a, b) -> bool:
             and np.array_equal(a.indptr, b.indptr) and np.array_equal(a.indices, b.indices))
 
 
+def _columns_of(A):
+    """The column of every stored entry of a CSC matrix."""
+    return np.repeat(np.arange(A.shape[1]), np.diff(A.indptr))
+
+
 def _same_matrix(a, b) -> bool:
     """The same CSC arrays bit for bit: pattern and values (-0.0 is not 0.0 here)."""
     return (_same_pattern(a, b)
@@ -276,6 +285,50 @@ class _Pardiso:
         self.ps.free_memory(everything=True)
 
 
+# low-rank updates of kept factors (DirectSolver._updated): at most this many unknowns in
+# the difference and this many kept columns of K0^-1 (a column costs a solve, ~0.35 ms
+# against ~11 ms for a factorisation of the 1250-disk rigid tangent: `fem-contact bench
+# updates`; refusing updates that need more than 32 new columns was measured slower, 765
+# against 278 factorisations in the 1250-disk compression), and this relative residual per
+# solve (an inexact Newton step: the next residual is within 1e-9 of the current one of
+# the exact step's; the updates refused in that run had residuals of 6e-3 to 1e3, the
+# others below 1e-10)
+UPDATE_MAX = 200
+UPDATE_COLUMNS_MAX = 600
+UPDATE_RESIDUAL_MAX = 1e-9
+
+
+class _Columns:
+    """Columns of ``K0^-1`` (``solve``: b -> K0^-1 b with K0's factors) for the unknowns
+    asked so far, computed once each, in blocks; stored as rows (``ZT``, capacity doubled as
+    needed), so that gathering those of a set of unknowns copies contiguous memory."""
+
+    def __init__(self, solve, n):
+        self.solve, self.n = solve, n
+        self.where = np.full(n, -1, dtype=np.int64)  # unknown -> row of self.ZT
+        self.ZT = np.empty((0, n))
+        self.k = 0  # rows in use
+
+    def get(self, S):
+        """The (len(S), n) rows of ``(K0^-1 P_S)^T``, or None above UPDATE_COLUMNS_MAX."""
+        new = S[self.where[S] < 0]
+        if len(new):
+            k = self.k
+            if k + len(new) > UPDATE_COLUMNS_MAX:
+                return None
+            E = np.zeros((self.n, len(new)))
+            E[new, np.arange(len(new))] = 1.0
+            Zn = self.solve(E)
+            if k + len(new) > self.ZT.shape[0]:
+                ZT = np.empty((min(max(2 * (k + len(new)), 64), UPDATE_COLUMNS_MAX), self.n))
+                ZT[:k] = self.ZT[:k]
+                self.ZT = ZT
+            self.ZT[k:k + len(new)] = Zn.T
+            self.where[new] = np.arange(k, k + len(new))
+            self.k = k + len(new)
+        return self.ZT[self.where[S]]
+
+
 class DirectSolver:
     """Sparse direct solves of the Newton systems, ordering kept between calls.
 
@@ -311,8 +364,14 @@ class DirectSolver:
         self._pardiso = _Pardiso(lib) if method == "pardiso" else None
         self._K = None  # the last factorised matrix (CSC, own copy)
         self._factor = None  # b -> x with its factors
+        self._cols = None  # _Columns of K^-1 for low-rank updates of those factors
+        # low-rank updates of the kept factors (see _updated): on for the SuperLU methods
+        self.low_rank = method in ("auto", "superlu")
         self.n_factorisations = 0
         self.n_reuses = 0
+        self.n_updates = 0  # solves answered by a low-rank update of the kept factors
+        self.n_update_fallbacks = 0  # updates refused by their checks (then factorised)
+        self._base_ok = False  # the kept factors may be updated (see begin_step)
         self.fill = 0  # entries of L + U of the last SuperLU factorisation
 
     @property
@@ -331,6 +390,16 @@ class DirectSolver:
         and the analysis of "pardiso" are kept)."""
         self._K = None
         self._factor = None
+
+    def begin_step(self) -> None:
+        """A step boundary (where a run can be resumed): from here on, update only factors
+        made (or matched bit for bit) after this call, with columns of their inverse
+        computed after it. The stepper calls it at the first attempt of every step, so that
+        a step's solves, its retries' too, depend on that step's matrices only, as those of
+        a run resumed at its start do (factors matched bit for bit are those a new
+        factorisation would give)."""
+        self._base_ok = False
+        self._cols = None
 
     def release(self) -> None:
         """Drop the kept factorisation, and PARDISO's analysis and memory (also done when
@@ -428,6 +497,70 @@ class DirectSolver:
                 self.forget()
                 raise SingularTangentError(f"singular tangent ({exc})") from exc
 
+    def _updated(self, K):
+        """``b -> x`` for K by a low-rank update of the kept factors of ``K0``, or None
+        (then K is factorised). K - K0 is nonzero only in the rows and columns of a few
+        unknowns S (the contacts that changed state since K0: a median of 12 of 3750
+        unknowns between consecutive tangents of the 1250-disk rigid compression), so that
+        with ``Z = K0^-1 P`` (P: the columns of I on S; kept per unknown while K0 is) and
+        ``D = (K - K0)[S, S]``, ``K x = b`` is ``x = y - Z w`` with ``y = K0^-1 b`` and the
+        capacitance system ``(I + D Z[S]) w = D y[S]`` (Woodbury). Refused, so that K is
+        factorised instead, when S has more than ``UPDATE_MAX`` unknowns, when the kept
+        columns would exceed ``UPDATE_COLUMNS_MAX``, or when the capacitance matrix has a
+        pivot below PIVOT_RATIO_MIN of its largest (det K = det K0 det C: a singular tangent
+        is then caught by the factorisation's own check). Each solve is checked: a relative
+        residual above ``UPDATE_RESIDUAL_MAX`` (an ill-conditioned capacitance matrix near
+        a limit point) factorises K and solves again."""
+        K0 = self._K
+        if _same_pattern(K, K0):  # the usual case: only values changed
+            dv = K.data - K0.data
+            nz = np.nonzero(dv)[0]
+            r, c, dv = K.indices[nz], _columns_of(K)[nz], dv[nz]
+        else:
+            D = (K - K0).tocoo()
+            keep = D.data != 0
+            r, c, dv = D.row[keep], D.col[keep], D.data[keep]
+        if not len(dv):  # the same values (explicit zeros or -0.0 aside)
+            return self._factor
+        S = np.union1d(r, c)
+        if len(S) > UPDATE_MAX:
+            return None
+        if self._cols is None:
+            self._cols = _Columns(self._factor, K.shape[0])
+        ZT = self._cols.get(S)
+        if ZT is None:
+            return None
+        Dss = np.zeros((len(S), len(S)))
+        np.add.at(Dss, (np.searchsorted(S, r), np.searchsorted(S, c)), dv)
+        C = np.eye(len(S)) + Dss @ ZT[:, S].T
+        lu, piv = sla.lu_factor(C, check_finite=False)
+        d = np.abs(np.diag(lu))
+        if not np.all(np.isfinite(d)) or d.min() < PIVOT_RATIO_MIN * d.max():
+            return None
+        ref, Kk = self._factor, K.copy()
+
+        def solve(b):
+            y = ref(b)
+            w = sla.lu_solve((lu, piv), Dss @ y[S], check_finite=False)
+            x = y - ZT.T @ w
+            r = Kk @ x - b
+            rn = np.linalg.norm(r.reshape(len(b), -1), axis=0)
+            bn = np.linalg.norm(b.reshape(len(b), -1), axis=0)
+            if np.all(np.isfinite(x)) and np.all(rn <= UPDATE_RESIDUAL_MAX * bn):
+                return x
+            # the update lost accuracy: factorise K (kept from now on) and solve again
+            self.n_update_fallbacks += 1
+            log.debug("low-rank update: relative residual %.2e; factorising",
+                      float(np.max(rn / np.maximum(bn, 1e-300))))
+            self.forget()
+            self.n_factorisations += 1
+            self._factor = self._factorise(Kk)
+            self._K = Kk
+            self._base_ok = True
+            return self._factor(b)
+
+        return solve
+
     def factors(self, K):
         """A function ``b -> x`` with the factors of K: made now, or the kept ones when K is
         the last factorised matrix bit for bit (counted in ``n_reuses``), with the checks of
@@ -440,15 +573,23 @@ class DirectSolver:
         def ensure():
             if self._factor is not None and _same_matrix(K, self._K):
                 self.n_reuses += 1
-                return
+                self._base_ok = True
+                return self._factor
+            if (self.low_rank and self._base_ok and self._factor is not None
+                    and K.shape == self._K.shape):
+                up = self._updated(K)
+                if up is not None:
+                    self.n_updates += 1
+                    return up
             self.forget()
             Kk = K.copy()  # kept (the caller may change its matrix in place)
             self.n_factorisations += 1
             self._factor = self._factorise(Kk)
             self._K = Kk
+            self._base_ok = True
+            return self._factor
 
-        self._guarded(ensure)
-        factor = self._factor
+        factor = self._guarded(ensure)
 
         def solve(b):
             b = np.asarray(b, dtype=float)

@@ -153,6 +153,11 @@ class TwoLevelSolver:
             self._S_diag = self._S.diagonal()
             self._S_abs = [(idx, np.abs(S)) for idx, S in space.stiffness]
         self._coarse = DirectSolver("auto")
+        # no low-rank updates of the coarse factors: a tangent's ~30 coarse solves (the
+        # GMRES cycles) each pay the update's extra products and residual check, which
+        # cost more than the factorisations saved (measured, 100 path steps of the 1250
+        # condensed disks: linear solve 22.2 -> 29.3 s with them)
+        self._coarse.low_rank = False
         self._coarse_solve = None  # b -> x with the coarse matrix's factors (_prepare)
         self._direct = None  # for the fallback, made on first use
         self._K = None  # the last matrix whose coarse matrix was formed
@@ -181,6 +186,12 @@ class TwoLevelSolver:
         self._Ac = None
         if self._direct is not None:
             self._direct.forget()
+
+    def begin_step(self) -> None:
+        """DirectSolver.begin_step for the coarse factors (and the fallback's)."""
+        self._coarse.begin_step()
+        if self._direct is not None:
+            self._direct.begin_step()
 
     def release(self) -> None:
         self.forget()

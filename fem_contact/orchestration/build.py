@@ -209,7 +209,7 @@ def build(case) -> Built:
             raise CaseError(str(exc), key="solver.linear_solver") from exc
     nopts = NewtonOptions(max_iterations=sv.max_iterations, rtol=sv.rtol, atol=sv.atol,
                           etol=sv.etol, line_search=sv.line_search, ls_stall=sv.ls_stall,
-                          ls_giveup=sv.ls_giveup,
+                          ls_giveup=sv.ls_giveup, low_rank=sv.low_rank_updates,
                           linear_solver=sv.linear_solver)
     bps = sorted({float(tt) for pairs in ld.amplitudes.values() for tt, _ in pairs})
     path = None

@@ -159,12 +159,21 @@ class _Sphere:
         return ((-B + sq) / (2 * A), (-B - sq) / (2 * A))
 
 
-def make_solver(method: str, scene, free):
+def make_solver(method: str, scene, free, low_rank: bool = True):
     """The linear solver of a run: :class:`TwoLevelSolver` for ``"two_level"``, and for
     ``"auto"`` when the smoothed unknowns of condensed disks are at least half of the free
     ones (measured faster at every size of the macro specimen: 98 disks 3 x, 1250 disks
     7 x; docs/linear_solvers.md); else :class:`DirectSolver` (``"auto"``: SuperLU on a
-    nested-dissection ordering; ``"direct"`` names it whatever the bodies)."""
+    nested-dissection ordering; ``"direct"`` names it whatever the bodies). ``low_rank``:
+    a DirectSolver's SuperLU factors may be updated (DirectSolver._updated; not the
+    two-level solver's coarse ones, see there)."""
+    solver = _make_solver(method, scene, free)
+    if isinstance(solver, DirectSolver):
+        solver.low_rank = solver.low_rank and low_rank
+    return solver
+
+
+def _make_solver(method: str, scene, free):
     if method == "direct":
         return DirectSolver("auto")
     if method in ("auto", "two_level"):
@@ -270,7 +279,8 @@ class Stepper:
             fixed[p.dofs] = True
         self.fixed = np.nonzero(fixed)[0]
         self.free = np.nonzero(~fixed)[0]
-        self.solver = make_solver(newton_opts.linear_solver, scene, self.free)
+        self.solver = make_solver(newton_opts.linear_solver, scene, self.free,
+                                  newton_opts.low_rank)
         self._blocks = _Blocks(self.free, self.fixed)
         # the tangent in parts (bodies' stiffness, the rest) for a solver that uses them
         self._parts = bool(getattr(self.solver, "takes_parts", False))
@@ -421,6 +431,7 @@ class Stepper:
         self._ctr = {"step": 0, "it": 0, "cut": 0, "refine": 0, "freeze": 0, "kink": 0,
                      "ref": 0.0, "pmax": 0.0}
         self._frozen = False
+        self._solver_step = None  # the step whose start the solver was told (_begin_attempt)
         self._last_inc = None  # last converged increment of all DOFs
         self._R_last = None
         self._boundary = None
@@ -547,6 +558,18 @@ class Stepper:
         self._res.warnings.append(msg)
         return kink
 
+    def _begin_attempt(self, U):
+        """The start of an attempt at a step from the converged state U: the scene's trial
+        history goes; at a step's first attempt, the linear solver updates only factors
+        made from then on (DirectSolver.begin_step: a run resumed at that step repeats it,
+        retries included, bit for bit)."""
+        self.scene.begin_step(U)
+        if self._solver_step != self._ctr["step"]:
+            self._solver_step = self._ctr["step"]
+            begin = getattr(self.solver, "begin_step", None)
+            if begin is not None:
+                begin()
+
     def _notify_newton(self, nr, step, attempt, t):
         if self.observer is not None and nr is not None and hasattr(self.observer, "on_newton"):
             for row in nr.rows:
@@ -619,7 +642,7 @@ class Stepper:
                 t_new = nxt[0]
             if s.end_time - t_new < 1e-3 * dt:
                 t_new = s.end_time
-            scene.begin_step(U)
+            self._begin_attempt(U)
             Ud = self.prescribed_values(t_new)
             fun = self._fun(Ud, self.external_forces(t_new))
             attempt = consecutive
@@ -766,7 +789,7 @@ class Stepper:
                 res.message = (f"reached solver.path.max_steps = {po.max_steps} at "
                                f"t={t:.6g} before the end of the loading")
                 break
-            scene.begin_step(U)
+            self._begin_attempt(U)
             yield_before = scene.yielding_bonds() if po.max_new_yielding else None
             if method == "indirect":
                 cvec = np.asarray(po.control() if callable(po.control) else po.control,
