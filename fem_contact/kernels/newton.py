@@ -60,9 +60,9 @@ class NewtonOptions:
     # stall at its peak
     ls_giveup: bool = False
     linear_solver: str = "auto"
-    # low-rank updates of kept SuperLU factors (DirectSolver._updated); false: factorise
-    # every new matrix
-    low_rank: bool = True
+    # low-rank updates of kept SuperLU factors (DirectSolver._updated) in a run's solver;
+    # false: factorise every new matrix (solver.low_rank_updates, opt-in)
+    low_rank: bool = False
 
 
 @dataclass
