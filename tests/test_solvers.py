@@ -343,3 +343,44 @@ def test_bench_updates_table():
     row = text.splitlines()[-1].strip("|").split("|")
     assert int(row[0]) == 2 and int(row[1]) > 0  # disks moved, unknowns changed
     assert float(row[7]) < 1e-10 and float(row[8]) < 1e-9  # difference, residual
+
+
+_THREADS_SCRIPT = """
+import hashlib, sys
+import numpy as np, scipy.sparse as sp
+from fem_contact.kernels.newton import DirectSolver
+rng = np.random.default_rng(0)
+n = 2000
+A = sp.random(n, n, density=0.003, random_state=1)
+K = (A @ A.T + 5.0 * sp.identity(n)).tocsr()
+D = sp.lil_matrix((n, n))
+rows = rng.choice(n, 40, replace=False)
+D[rows, rows] = 1.0
+D[rows[:-1], rows[1:]] = 0.5
+K2 = (K + D).tocsr()
+s = DirectSolver("auto")
+B = rng.standard_normal((n, 2))
+s.solve(K, B)
+x = s.solve(K2, B)
+assert s.n_updates == 1, s.n_updates
+print(hashlib.sha256(x.tobytes()).hexdigest())
+"""
+
+
+def test_an_update_does_not_depend_on_the_blas_thread_count():
+    """The same update with OpenBLAS on 1 and on 2 threads gives the same bits: LAPACK's
+    solve of the capacitance system for two columns at once rounded differently with the
+    thread count (1.8e-14), which made a resumed run differ from the uninterrupted one
+    when the thread count differed between them (tests/test_resume.py); it solves one
+    column at a time."""
+    import os
+    import subprocess
+
+    out = []
+    for threads in ("1", "2"):
+        env = dict(os.environ, OPENBLAS_NUM_THREADS=threads, OMP_NUM_THREADS=threads)
+        p = subprocess.run([sys.executable, "-c", _THREADS_SCRIPT], env=env,
+                           capture_output=True, text=True, timeout=120)
+        assert p.returncode == 0, p.stderr
+        out.append(p.stdout.strip())
+    assert out[0] == out[1]

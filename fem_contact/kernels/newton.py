@@ -61,8 +61,8 @@ class NewtonOptions:
     ls_giveup: bool = False
     linear_solver: str = "auto"
     # low-rank updates of kept SuperLU factors (DirectSolver._updated) in a run's solver;
-    # false: factorise every new matrix (solver.low_rank_updates, opt-in)
-    low_rank: bool = False
+    # false: factorise every new matrix (solver.low_rank_updates)
+    low_rank: bool = True
 
 
 @dataclass
@@ -541,7 +541,13 @@ class DirectSolver:
 
         def solve(b):
             y = ref(b)
-            w = sla.lu_solve((lu, piv), Dss @ y[S], check_finite=False)
+            r = Dss @ y[S]
+            # the capacitance system column by column: LAPACK's solve of several columns at
+            # once rounds differently with OpenBLAS's thread count (1.8e-14 measured), which
+            # made a resumed run differ from the uninterrupted one; one column does not
+            w = (np.column_stack([sla.lu_solve((lu, piv), r[:, j], check_finite=False)
+                                  for j in range(r.shape[1])]).reshape(r.shape)
+                 if r.ndim == 2 else sla.lu_solve((lu, piv), r, check_finite=False))
             x = y - ZT.T @ w
             r = Kk @ x - b
             rn = np.linalg.norm(r.reshape(len(b), -1), axis=0)
