@@ -61,8 +61,8 @@ class NewtonOptions:
     ls_giveup: bool = False
     linear_solver: str = "auto"
     # low-rank updates of kept SuperLU factors (DirectSolver._updated) in a run's solver;
-    # false: factorise every new matrix (solver.low_rank_updates)
-    low_rank: bool = True
+    # false: factorise every new matrix (solver.low_rank_updates, opt-in)
+    low_rank: bool = False
 
 
 @dataclass
