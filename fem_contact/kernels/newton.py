@@ -497,6 +497,16 @@ class DirectSolver:
                 self.forget()
                 raise SingularTangentError(f"singular tangent ({exc})") from exc
 
+    def _keep_factors(self, Kk):
+        """Factorise ``Kk`` (CSC, kept unchanged) and keep its factors as the ones later
+        matrices reuse or update; returns them (b -> x)."""
+        self.forget()
+        self.n_factorisations += 1
+        self._factor = self._factorise(Kk)
+        self._K = Kk
+        self._base_ok = True
+        return self._factor
+
     def _updated(self, K):
         """``b -> x`` for K by a low-rank update of the kept factors of ``K0``, or None
         (then K is factorised). K - K0 is nonzero only in the rows and columns of a few
@@ -558,12 +568,7 @@ class DirectSolver:
             self.n_update_fallbacks += 1
             log.debug("low-rank update: relative residual %.2e; factorising",
                       float(np.max(rn / np.maximum(bn, 1e-300))))
-            self.forget()
-            self.n_factorisations += 1
-            self._factor = self._factorise(Kk)
-            self._K = Kk
-            self._base_ok = True
-            return self._factor(b)
+            return self._keep_factors(Kk)(b)
 
         return solve
 
@@ -587,13 +592,7 @@ class DirectSolver:
                 if up is not None:
                     self.n_updates += 1
                     return up
-            self.forget()
-            Kk = K.copy()  # kept (the caller may change its matrix in place)
-            self.n_factorisations += 1
-            self._factor = self._factorise(Kk)
-            self._K = Kk
-            self._base_ok = True
-            return self._factor
+            return self._keep_factors(K.copy())  # a copy: the caller may change K
 
         factor = self._guarded(ensure)
 
@@ -619,19 +618,19 @@ def _kink_reason(R) -> str:
             f"iterate within the residual tolerance taken (|R| = {np.linalg.norm(R):.3e})")
 
 
+CYCLE = 4  # iterates an A B A B cycle spans
+
+
 def _cycling(sigs, hist, changes) -> str | None:
     """Active-set cycling: the contact states alternate A B A B over the last four
     iterations while the residual does not fall (a plain Newton would go on forever)."""
-    if len(sigs) < 4 or None in sigs[-4:]:
+    if len(sigs) < CYCLE or None in sigs[-CYCLE:]:
         return None
-    a, b, c, d = sigs[-4:]
+    a, b, c, d = sigs[-CYCLE:]
     if a == c and b == d and a != b and hist[-1] > 0.5 * hist[-3]:
         return (f"active-set cycling: the contact states alternate between two sets "
                 f"while |R| stays at {hist[-1]:.3e}")
     return None
-
-
-CYCLE = 4  # iterates an A B A B cycle spans (_cycling)
 
 
 def _kink_point(recent):
