@@ -23,6 +23,7 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
+from fem_contact.kernels import elastoplastic_jit as _jit
 from fem_contact.kernels.elastoplastic import (
     PAPER_SETS,
     ElastoPlastic,
@@ -753,6 +754,56 @@ def test_elastic_shortcut_is_the_full_return_mapping(data):
             np.testing.assert_array_equal(a, b)
         for k in full.state:
             np.testing.assert_array_equal(fast.state[k], full.state[k], err_msg=k)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_compiled_kernel_is_the_numpy_kernel_bit_for_bit(data):
+    """The compiled kernel (kernels/elastoplastic_jit.py, used for quadratic hardening and a
+    constant G) returns every output of the numpy one (its elastic shortcut and return
+    mappings) bit for bit, on batches that mix every branch, with both apex readings, with
+    and without residual strengths, and on non-finite strains (failed points)."""
+    names = data.draw(st.lists(st.sampled_from(
+        [n for n in BRANCH_SCENARIOS if not n.startswith(("fn", "generic"))]),
+        min_size=1, max_size=16))
+    names += ["comp_elastic", "bond_slip", "break_tension", "break_shear_slip", "open"]
+    cases = [scenario(n, data) for n in names]
+    en = np.array([c.en for c in cases])
+    et = np.array([c.et for c in cases])
+    if data.draw(st.booleans()):
+        en[0], et[-1] = np.nan, np.inf
+    state = {k: np.concatenate([c.state[k] for c in cases]) for k in LAW.state_fields}
+    for law in (LAW, LAW_RES, dataclasses.replace(LAW, apex="slip"), LAW_SLIP, MICRO):
+        assert law._jit_params is not None  # the compiled path applies
+        prev = _jit.ENABLED
+        try:
+            _jit.ENABLED = True
+            fast, fi = law.evaluate(en, et, state)
+            _jit.ENABLED = False
+            ref, ri = law.evaluate(en, et, state)
+        finally:
+            _jit.ENABLED = prev
+        pairs = {"sigma_n": (fast.sigma_n, ref.sigma_n), "tau": (fast.tau, ref.tau),
+                 "D": (fast.D, ref.D), "flags": (fast.flags, ref.flags),
+                 "failed": (fast.failed, ref.failed), "normal": (fi.normal, ri.normal),
+                 "tangential": (fi.tangential, ri.tangential), "G": (fi.G, ri.G),
+                 "G_floored": (fi.G_floored, ri.G_floored)}
+        for what, (a, b) in pairs.items():
+            assert a.dtype == b.dtype, what
+            np.testing.assert_array_equal(a.view(np.uint8), b.view(np.uint8),
+                                          err_msg=f"{what} ({law.apex}, {names})")
+        assert list(fast.state) == list(ref.state)
+        for k in ref.state:
+            np.testing.assert_array_equal(fast.state[k].view(np.uint64),
+                                          ref.state[k].view(np.uint64), err_msg=k)
+
+
+def test_compiled_kernel_applies_only_to_quadratic_hardening_and_constant_G():
+    assert _jit.AVAILABLE  # numba is a dependency
+    for law in (LAW, LAW_RES, MICRO, ElastoPlastic.from_paper("macro")):
+        assert law._jit_params is not None
+    for law in (LAW_FN, LAW_GENERIC, LAW_EXP):
+        assert law._jit_params is None
 
 
 # ---------------------------------------------------------------------------------------------

@@ -44,11 +44,13 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from fem_contact.kernels import elastoplastic_jit as _jit
 from fem_contact.kernels.laws import (
     FLAG_BONDED,
     FLAG_BROKEN,
@@ -454,6 +456,11 @@ class _Codes:
 
 
 _NB, _TB = _Codes(NormalBranch), _Codes(TangentialBranch)
+# the compiled kernel's copies of the codes and flags
+assert all(getattr(_jit, f"NB_{m.name}") == int(m) for m in NormalBranch)
+assert all(getattr(_jit, f"TB_{m.name}") == int(m) for m in TangentialBranch)
+assert (_jit.F_CLOSED, _jit.F_SLIP, _jit.F_YIELD_N, _jit.F_BONDED, _jit.F_BROKEN) == (
+    FLAG_CLOSED, FLAG_SLIP, FLAG_YIELD_N, FLAG_BONDED, FLAG_BROKEN)
 
 
 @dataclass(frozen=True)
@@ -678,11 +685,63 @@ class ElastoPlastic(ContactLaw):
             if v.shape != (n,):
                 old[k] = np.broadcast_to(v, (n,))
         A = self._area(area, n)
+        if self._jit_params is not None and _jit.ENABLED and _jit.AVAILABLE:
+            return self._compiled(eps_n, eps_t, old, state_old)
         sig_tr = self.E_n * (eps_n - old["eps_n_p"])  # the trial normal stress
         easy = self._elastic_bonds(eps_n, eps_t, old, sig_tr)
         if easy is None or not easy.any():
             return self._kernel(eps_n, eps_t, old, state_old, A)
         return self._merge_elastic(eps_n, eps_t, old, state_old, A, easy, sig_tr)
+
+    @functools.cached_property
+    def _jit_params(self):
+        """The parameters of the compiled kernel (:mod:`.elastoplastic_jit`), or None when
+        it does not apply: a hardening function other than :class:`Quadratic` (exactly that
+        class) or a force-dependent ``G``."""
+        branches = (self.compression.H, self.tension.H, self.shear_H)
+        if self.depends_on_force or any(type(h) is not Quadratic for h in branches):
+            return None
+        cb, tb, hs = self.compression, self.tension, self.shear_H
+        return np.array([
+            self.E_n, float(self.G), self.eta, self.c, self.mu_broken,
+            _YIELD_RTOL * self._stress_scale,
+            cb.sigma_y, cb.H.b1, cb.H.b2, cb.H.b3, cb.residual,
+            tb.sigma_y, tb.H.b1, tb.H.b2, tb.H.b3, tb.residual,
+            hs.b1, hs.b2, hs.b3, self.shear_residual], dtype=float)
+
+    def _compiled(self, eps_n, eps_t, old, state_old):
+        """:meth:`_kernel` compiled (:func:`.elastoplastic_jit.kernel`): the same results
+        bit for bit, in one loop over the points."""
+        n = eps_n.shape[0]
+
+        def arr(k):
+            return np.ascontiguousarray(old[k], dtype=float)
+
+        sigma_n, tau, D = np.empty(n), np.empty(n), np.empty((n, 2, 2))
+        out = {k: np.empty(n) for k in ("eps_t_p", "eps_n_p", "alpha_c", "alpha_tn",
+                                         "alpha_s", "broken")}
+        flags = np.empty(n, dtype=np.uint8)
+        failed = np.empty(n, dtype=bool)
+        nb, tb = np.empty(n, dtype=np.int8), np.empty(n, dtype=np.int8)
+        bonded = arr("bonded")
+        _jit.kernel(np.ascontiguousarray(eps_n), np.ascontiguousarray(eps_t),
+                    arr("eps_n_p"), arr("eps_t_p"), arr("alpha_c"), arr("alpha_tn"),
+                    arr("alpha_s"), bonded, arr("broken"), self._jit_params,
+                    self.apex == "break", sigma_n, tau, D, out["eps_t_p"], out["eps_n_p"],
+                    out["alpha_c"], out["alpha_tn"], out["alpha_s"], out["broken"], flags,
+                    failed, nb, tb)
+        state = {}
+        for k, v in state_old.items():  # the numpy kernel's keys, in its order
+            if k in out:
+                state[k] = out[k]
+            elif k == "eps_t":
+                state[k] = eps_t.copy()
+            elif k == "bonded":
+                state[k] = bonded.copy() if bonded is old["bonded"] else bonded
+            else:
+                state[k] = np.array(np.broadcast_to(np.asarray(v, dtype=float), (n,)))
+        info = LawInfo(nb, tb, np.zeros(n, dtype=bool), np.full(n, float(self.G)))
+        return LawResult(sigma_n, tau, D, state, flags, failed), info
 
     def _elastic_bonds(self, eps_n, eps_t, old, sig_tr=None):
         """Which points are intact bonds whose trial state is elastic in both directions

@@ -1,0 +1,381 @@
+"""The return mappings of :class:`~fem_contact.kernels.elastoplastic.ElastoPlastic`
+compiled point by point with numba, for the laws whose three hardening functions are
+:class:`~fem_contact.kernels.elastoplastic.Quadratic` (the paper's, and every law a case
+file builds) and whose shear modulus is constant.
+
+Why: the numpy kernel is vectorised over points, but a bonded assembly asks it for a few
+dozen yielding points at a time among ~16,000 elastic ones, and on such small arrays its
+~150 array operations cost ~1.2 ms per evaluation whatever their size (the 1250-disk rigid
+compression: 4114 evaluations, 6.6 s of its 41 s in the law). Compiled, one loop over the
+points does the same arithmetic in microseconds.
+
+The same results, bit for bit: every expression is the numpy kernel's (``_kernel``,
+``_return_1d``, ``_first_positive_root``, ``_exhaustion``), written in the same order with
+the same operations (IEEE float64, no fast-math, no contraction into fused multiply-adds),
+and ``np.maximum``/``np.minimum``'s propagation of NaN is kept (:func:`_fmax`). A test
+draws points on every branch and compares both kernels' every output bit for bit
+(``tests/test_law_elastoplastic.py``), and the tangent tests run on this kernel.
+
+``AVAILABLE`` is False when numba cannot be imported: the numpy kernel is then used
+(``FEM_CONTACT_JIT=0`` in the environment does the same, e.g. to compare). The compiled code
+is cached next to this file (numba's ``cache=True``): the first run on a machine compiles
+it (a few seconds, once), later ones load it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+try:  # pragma: no cover - numba is a dependency; the numpy kernel remains if it is missing
+    import numba
+except ImportError:  # pragma: no cover
+    numba = None
+
+ENABLED = os.environ.get("FEM_CONTACT_JIT", "1").strip().lower() not in ("0", "false", "no")
+AVAILABLE = numba is not None
+
+# branch codes: the values of elastoplastic.NormalBranch / TangentialBranch (checked there)
+NB_OPEN, NB_COMP_ELASTIC, NB_COMP_PLASTIC, NB_COMP_FLOOR = 0, 1, 2, 3
+NB_TENS_ELASTIC, NB_TENS_PLASTIC, NB_TENS_FLOOR, NB_TENS_BREAK = 4, 5, 6, 7
+TB_OPEN, TB_STICK, TB_SLIP, TB_SLIP_FLOOR = 0, 1, 2, 3
+TB_BREAK_STICK, TB_BREAK_SLIP, TB_BREAK_OPEN, TB_COULOMB_STICK, TB_COULOMB_SLIP = 4, 5, 6, 7, 8
+# state flags: laws.FLAG_* (checked there)
+F_CLOSED, F_SLIP, F_YIELD_N, F_BONDED, F_BROKEN = 1, 2, 4, 8, 16
+
+
+def _jit(f):
+    if numba is None:  # pragma: no cover
+        return f
+    return numba.njit(cache=True, error_model="numpy", inline="always")(f)
+
+
+def _jit_entry(f):
+    if numba is None:  # pragma: no cover
+        return f
+    return numba.njit(cache=True, error_model="numpy")(f)
+
+
+@_jit
+def _fmax(a, b):
+    """``np.maximum`` of two floats: NaN if either is NaN."""
+    if a != a or b != b:
+        return np.nan
+    return a if a >= b else b
+
+
+@_jit
+def _fmin(a, b):
+    """``np.minimum`` of two floats: NaN if either is NaN."""
+    if a != a or b != b:
+        return np.nan
+    return a if a <= b else b
+
+
+@_jit
+def _finite(x):
+    return math.isfinite(x)
+
+
+@_jit
+def _first_positive_root(A, B, C):
+    """``elastoplastic._first_positive_root`` for one point."""
+    x_lin = -C / B if B < 0 else np.inf
+    disc = B * B - 4.0 * A * C
+    sq = np.sqrt(_fmax(disc, 0.0))
+    qq = -0.5 * (B + np.copysign(sq, B))
+    r1 = qq / A
+    r2 = C / qq
+    r1 = r1 if r1 > 0 else np.inf
+    r2 = r2 if r2 > 0 else np.inf
+    x_q = _fmin(r1, r2) if disc >= 0 else np.inf
+    return x_lin if A == 0 else x_q
+
+
+@_jit
+def _return_1d(q, E, a0, sy, b1, b2, b3, res, tol):
+    """``elastoplastic._return_1d`` for one point with quadratic ``H``:
+    ``(dgamma, plastic, floored, slope, tangent, failed)``."""
+    S0 = _fmax(sy + ((b1 * a0 + b2) * a0 + b3), res)
+    plastic = q > S0 + tol
+    failed = not (_finite(q) and _finite(S0))
+    plastic = plastic and not failed
+    dgamma = 0.0
+    floored = False
+    slope = 0.0
+    if plastic:
+        x_floor = (q - res) / E
+        C = q - sy - ((b1 * a0 + b2) * a0 + b3)
+        x_slope = _first_positive_root(-b1, -(E + (2.0 * b1 * a0 + b2)), C)
+        fail = not _finite(C)
+        on_floor = not (x_slope < x_floor)
+        x = x_floor if on_floor else x_slope
+        dgamma = x
+        floored = on_floor
+        ax = a0 + x
+        slope = 0.0 if on_floor else 2.0 * b1 * ax + b2
+        failed = failed or fail
+    if not plastic:
+        tangent = E
+    elif floored:
+        tangent = 0.0
+    else:
+        tangent = E * slope / (E + slope)
+    return dgamma, plastic, floored, slope, tangent, failed
+
+
+@_jit
+def _exhaustion(a0, sy, b1, b2, b3, x_max):
+    """``elastoplastic._exhaustion`` for one point with quadratic ``H``:
+    ``(x_star, exhausted, dx_dsy, failed)``."""
+    R0 = sy + ((b1 * a0 + b2) * a0 + b3)
+    already = R0 <= 0
+    x = _first_positive_root(b1, 2.0 * b1 * a0 + b2, 1.0 if already else R0)
+    failed = not _finite(R0)
+    if already:
+        x = 0.0
+    am = a0 + x_max
+    end = sy + ((b1 * am + b2) * am + b3)
+    exhausted = already or (x <= x_max) or (end <= 0)
+    x = _fmin(x, x_max) if exhausted else 0.0
+    if already or not exhausted:
+        dx = 0.0
+    else:
+        ax = a0 + x
+        dx = -1.0 / (2.0 * b1 * ax + b2)
+    if not _finite(dx):
+        dx = 0.0
+    return x, exhausted, dx, failed
+
+
+@_jit
+def _easy(sig_tr, ae, ac, atn, a_s, prm):
+    """``ElastoPlastic._elastic_bonds`` for an intact bond with finite strains: its trial
+    state elastic in both directions and far from a break (the same arithmetic)."""
+    G, eta, c, tol = prm[1], prm[2], prm[3], prm[5]
+    if sig_tr > 0:
+        S_n = _fmax(prm[6] + ((prm[7] * ac + prm[8]) * ac + prm[9]), prm[10])
+    else:
+        S_n = _fmax(prm[11] + ((prm[12] * atn + prm[13]) * atn + prm[14]), prm[15])
+    normal_ok = _finite(S_n) and (abs(sig_tr) <= S_n + tol)
+    R_s = eta * (c + sig_tr) + ((prm[16] * a_s + prm[17]) * a_s + prm[18])
+    S_s = _fmax(R_s, prm[19])
+    q_t = G * ae
+    return normal_ok and _finite(S_s) and (R_s > 0) and (q_t <= S_s + tol)
+
+
+@_jit_entry
+def kernel(eps_n, eps_t, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm, apex_break,
+           sigma_n, tau, D, etp, epsnp, a_c, a_tn, a_s, broken, flags, failed, nb, tb):
+    """Every point's return mappings (``ElastoPlastic._kernel`` with a constant ``G``),
+    into the output arrays (n,) and ``D`` (n, 2, 2). ``prm``: E, G, eta, c, mu, tol,
+    sy_c, b1_c, b2_c, b3_c, res_c, sy_t, b1_t, b2_t, b3_t, res_t, b1_s, b2_s, b3_s, res_s."""
+    E, G, eta, c, mu, tol = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5]
+    syc, b1c, b2c, b3c, resc = prm[6], prm[7], prm[8], prm[9], prm[10]
+    syt, b1t, b2t, b3t, rest = prm[11], prm[12], prm[13], prm[14], prm[15]
+    b1s, b2s, b3s, ress = prm[16], prm[17], prm[18], prm[19]
+    dG = 0.0  # a constant G
+    for i in range(eps_n.shape[0]):
+        en, et = eps_n[i], eps_t[i]
+        intact0 = (bonded[i] > 0.5) and (broken0[i] < 0.5)
+        brk_i = broken0[i]
+        fail = not (_finite(en) and _finite(et))
+        # ---------------- normal law
+        sig_tr = E * (en - epsnp0[i])
+        if intact0 and not fail:
+            e_tr = et - etp0[i]
+            if _easy(sig_tr, abs(e_tr), ac0[i], atn0[i], as0[i], prm):
+                # the numpy kernel's elastic shortcut (ElastoPlastic._merge_elastic), whose
+                # answer is the return mappings' up to the sign of zeros: the history as it
+                # was, D = diag(E_n, G) with +0.0 off the diagonal
+                sigma_n[i] = sig_tr
+                tau[i] = (-1.0 if e_tr < 0 else 1.0) * (G * abs(e_tr))
+                D[i, 0, 0] = E
+                D[i, 0, 1] = 0.0
+                D[i, 1, 0] = 0.0
+                D[i, 1, 1] = G
+                etp[i] = etp0[i]
+                epsnp[i] = epsnp0[i]
+                a_c[i] = ac0[i]
+                a_tn[i] = atn0[i]
+                a_s[i] = as0[i]
+                broken[i] = broken0[i]
+                flags[i] = F_CLOSED | F_BONDED
+                failed[i] = False
+                nb[i] = NB_COMP_ELASTIC if sig_tr > 0 else NB_TENS_ELASTIC
+                tb[i] = TB_STICK
+                continue
+        sn = 0.0
+        Dnn = 0.0
+        enp = epsnp0[i]
+        ac = ac0[i]
+        atn = atn0[i]
+        dg_n = 0.0
+        code_n = NB_OPEN
+        if sig_tr > 0:
+            dgam, pl, fl, _, tg, rf = _return_1d(sig_tr, E, ac, syc, b1c, b2c, b3c, resc, tol)
+            sn = sig_tr - E * dgam
+            enp += dgam
+            ac += dgam
+            dg_n = dgam
+            Dnn = tg
+            if not pl:
+                code_n = NB_COMP_ELASTIC
+            elif fl:
+                code_n = NB_COMP_FLOOR
+            else:
+                code_n = NB_COMP_PLASTIC
+            fail = fail or rf
+        elif intact0:
+            q = -sig_tr
+            dgam, pl, fl, _, tg, rf = _return_1d(q, E, atn, syt, b1t, b2t, b3t, rest, tol)
+            xs, exh, _, xf = _exhaustion(atn, syt, b1t, b2t, b3t, dgam)
+            brk = pl and exh
+            dg = xs if brk else dgam
+            sn = 0.0 if brk else -(q - E * dgam)
+            enp -= dg
+            atn += dg
+            dg_n = dg
+            Dnn = 0.0 if brk else tg
+            if brk:
+                code_n = NB_TENS_BREAK
+            elif not pl:
+                code_n = NB_TENS_ELASTIC
+            elif fl:
+                code_n = NB_TENS_FLOOR
+            else:
+                code_n = NB_TENS_PLASTIC
+            if brk:
+                brk_i = 1.0
+            fail = fail or rf or (pl and xf)
+        # ---------------- tangential law (sees the new sigma_n)
+        closed = (code_n != NB_OPEN) and (code_n != NB_TENS_BREAK)
+        intact = intact0 and (brk_i < 0.5)
+        e_tr = et - etp0[i]
+        s = -1.0 if e_tr < 0 else 1.0
+        ae = abs(e_tr)
+        qt = G * ae
+        t_i = 0.0
+        Dtt = 0.0
+        Dtn = 0.0
+        etp_i = et
+        a_si = as0[i]
+        dg_t = 0.0
+        code_t = TB_OPEN
+        if closed and intact:
+            rr = eta * (c + sn)
+            dgam, pl, fl, Sp, tg, rf = _return_1d(qt, G, a_si, rr, b1s, b2s, b3s, ress, tol)
+            xs, exh, dxdr, xf = _exhaustion(a_si, rr, b1s, b2s, b3s, dgam)
+            if apex_break:
+                brk = exh and (pl or (sn < 0))
+            else:
+                brk = exh and pl and (sn > 0)
+            dg = dgam
+            dtn_slip = (eta * G + Sp * dG * (ae - dg)) / (G + Sp)
+            t_b = s * (qt - G * dg)
+            etp_b = etp0[i] + s * dg
+            Dtt_b = tg
+            if not pl:
+                Dtn_b = s * Dnn * (dG * ae)
+                code = TB_STICK
+            elif fl:
+                Dtn_b = s * Dnn * 0.0
+                code = TB_SLIP_FLOOR
+            else:
+                Dtn_b = s * Dnn * dtn_slip
+                code = TB_SLIP
+            dgt = dg
+            rem = _fmax(ae - xs, 0.0)
+            Yb = mu * sn
+            qrem = G * rem
+            bstick = qrem <= Yb + tol
+            bopen = brk and not (sn > 0)
+            bs = brk and (not bopen) and bstick
+            bl = brk and (not bopen) and (not bstick)
+            if bs:
+                t_b = s * qrem
+                etp_b = etp0[i] + s * xs
+                Dtt_b = G
+                Dtn_b = s * Dnn * (dG * rem - G * eta * dxdr)
+                dgt = xs
+                code = TB_BREAK_STICK
+            elif bl:
+                t_b = s * Yb
+                etp_b = et - s * Yb / G
+                Dtt_b = 0.0
+                Dtn_b = s * mu * Dnn
+                dgt = ae - Yb / G
+                code = TB_BREAK_SLIP
+            if bopen:
+                dgt = xs
+                code = TB_BREAK_OPEN
+                t_b = 0.0
+                etp_b = et
+                Dtt_b = 0.0
+                Dtn_b = 0.0
+            t_i, etp_i, Dtt, Dtn, dg_t, code_t = t_b, etp_b, Dtt_b, Dtn_b, dgt, code
+            a_si += dgt
+            if brk:
+                brk_i = 1.0
+            if bopen:
+                sn = 0.0
+                Dnn = 0.0
+                closed = False
+            fail = fail or rf or (pl and xf)
+        elif closed and not intact0:
+            Y = mu * sn
+            slip = qt > Y + tol
+            if slip:
+                t_i = s * Y
+                etp_i = et - s * Y / G
+                Dtt = 0.0
+                Dtn = s * Dnn * mu
+                dg_t = ae - Y / G
+                code_t = TB_COULOMB_SLIP
+            else:
+                t_i = s * qt
+                etp_i = etp0[i]
+                Dtt = G
+                Dtn = s * Dnn * (dG * ae)
+                dg_t = 0.0
+                code_t = TB_COULOMB_STICK
+            a_si += dg_t
+        # ---------------- outputs
+        intact_new = intact0 and (brk_i < 0.5)
+        fl_i = 0
+        if closed:
+            fl_i |= F_CLOSED
+            if dg_t > 0:
+                fl_i |= F_SLIP
+        if dg_n > 0:
+            fl_i |= F_YIELD_N
+        if intact_new:
+            fl_i |= F_BONDED
+        if brk_i > 0.5:
+            fl_i |= F_BROKEN
+        bad = not (_finite(sn) and _finite(t_i) and _finite(Dnn) and _finite(Dtn)
+                   and _finite(Dtt))
+        fail = fail or bad
+        if fail:
+            sn, t_i, Dnn, Dtn, Dtt = 0.0, 0.0, 0.0, 0.0, 0.0
+        sigma_n[i] = sn
+        tau[i] = t_i
+        D[i, 0, 0] = Dnn
+        D[i, 0, 1] = 0.0
+        D[i, 1, 0] = Dtn
+        D[i, 1, 1] = Dtt
+        etp[i] = etp_i
+        epsnp[i] = enp
+        a_c[i] = ac
+        a_tn[i] = atn
+        a_s[i] = a_si
+        broken[i] = brk_i
+        flags[i] = fl_i
+        failed[i] = fail
+        nb[i] = code_n
+        tb[i] = code_t
