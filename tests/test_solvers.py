@@ -196,10 +196,14 @@ def _changed(K, rows, seed=3):
 
 @pytest.mark.parametrize("m", ["auto", "superlu"])
 @pytest.mark.parametrize("make", [_spd, _nonsymmetric], ids=["spd", "nonsymmetric"])
-def test_a_low_rank_change_is_solved_by_an_update_to_round_off(m, make):
+def test_a_low_rank_change_is_solved_by_an_update_to_round_off(m, make, monkeypatch):
     """A few rows and columns changed (a few contacts' states): the kept factors are
     updated, not made again, and the answer is that of a new factorisation to round-off,
-    for one and two right-hand sides; the columns of K0^-1 are computed once each."""
+    for one and two right-hand sides; the columns of K0^-1 are computed once each. (The
+    columns' budget, tested below, is lifted: these factors are cheap.)"""
+    import fem_contact.kernels.newton as nw
+
+    monkeypatch.setattr(nw, "UPDATE_BUDGET", 1e9)
     K = make()
     rng = np.random.default_rng(4)
     B = rng.normal(size=(K.shape[0], 2))
@@ -215,6 +219,59 @@ def test_a_low_rank_change_is_solved_by_an_update_to_round_off(m, make):
     # the second change asked only for the columns of the unknowns not asked before
     r, c, _ = sp.find(K2 - K)
     assert s._cols.k == len(np.union1d(r, c))
+
+
+def test_an_update_whose_columns_cost_more_than_it_saves_factorises(monkeypatch):
+    """The columns of K0^-1 an update needs may cost at most UPDATE_BUDGET factorisations
+    (DirectSolver._factor_cost solves each) per matrix the updates answer: the micro
+    compression's updates each needed 164 new columns (210 ms) against a 23 ms
+    factorisation. Here a factorisation costs a few solves (a sparse 120 x 120 matrix),
+    and an update of 68 unknowns is taken only with a budget that pays for their
+    columns."""
+    import fem_contact.kernels.newton as nw
+
+    K = _nonsymmetric()
+    b = np.ones(K.shape[0])
+    s = DirectSolver("auto")
+    s.solve(K, b)
+    cost = s._factor_cost
+    assert 1.0 <= cost < 20.0
+    K2 = _changed(K, list(range(0, 120, 10)))
+    r, c, _ = sp.find(K2 - K)
+    need = len(np.union1d(r, c))
+    assert need > cost
+    x = s.solve(K2, b)
+    assert (s.n_factorisations, s.n_updates) == (2, 0)
+    assert np.array_equal(x, DirectSolver("auto").solve(K2, b))
+    monkeypatch.setattr(nw, "UPDATE_BUDGET", need / cost)
+    s = DirectSolver("auto")
+    s.solve(K, b)
+    s.solve(K2, b)
+    assert (s.n_factorisations, s.n_updates) == (1, 1)
+
+
+def test_columns_of_replaced_factors_are_not_used(monkeypatch):
+    """A factorisation made in the middle of a step (an update refused) starts a new set
+    of columns: those kept were columns of the previous factors' inverse (with them, the
+    next update missed its residual check and factorised again)."""
+    import fem_contact.kernels.newton as nw
+
+    monkeypatch.setattr(nw, "UPDATE_BUDGET", 1e9)
+    monkeypatch.setattr(nw, "UPDATE_MAX", 12)
+    K = _nonsymmetric()
+    rng = np.random.default_rng(5)
+    B = rng.normal(size=(K.shape[0], 2))
+    s = DirectSolver("auto")
+    s.solve(K, B)
+    s.solve(_changed(K, [3]), B)  # an update: columns of K^-1
+    K3 = _changed(K, list(range(60, 100)))  # too many unknowns: factorised
+    s.solve(K3, B)
+    assert (s.n_factorisations, s.n_updates) == (2, 1)
+    K4 = _changed(K3, [3, 50])
+    X = s.solve(K4, B)
+    assert (s.n_factorisations, s.n_updates, s.n_update_fallbacks) == (2, 2, 0)
+    fresh = DirectSolver("auto").solve(K4, B)
+    assert np.abs(X - fresh).max() <= 1e-12 * np.abs(fresh).max()
 
 
 def test_an_update_is_refused_above_update_max(monkeypatch):
@@ -354,7 +411,7 @@ n = 2000
 A = sp.random(n, n, density=0.003, random_state=1)
 K = (A @ A.T + 5.0 * sp.identity(n)).tocsr()
 D = sp.lil_matrix((n, n))
-rows = rng.choice(n, 40, replace=False)
+rows = rng.choice(n, 190, replace=False)  # |S| = 190: BLAS would go multi-threaded
 D[rows, rows] = 1.0
 D[rows[:-1], rows[1:]] = 0.5
 K2 = (K + D).tocsr()
@@ -368,11 +425,13 @@ print(hashlib.sha256(x.tobytes()).hexdigest())
 
 
 def test_an_update_does_not_depend_on_the_blas_thread_count():
-    """The same update with OpenBLAS on 1 and on 2 threads gives the same bits: LAPACK's
-    solve of the capacitance system for two columns at once rounded differently with the
-    thread count (1.8e-14), which made a resumed run differ from the uninterrupted one
-    when the thread count differed between them (tests/test_resume.py); it solves one
-    column at a time."""
+    """The same update with OpenBLAS on 1 and on 2 threads gives the same bits. LAPACK's
+    and SuperLU's BLAS calls split their work between threads above a size (here: the
+    LU of the 190 x 190 capacitance matrix, Z's 190 columns solved at once, Z w), and the
+    last bits depend on the split, which made a resumed run (a fresh process) differ from
+    the uninterrupted one (tests/test_resume.py, the micro compression from step 14). The
+    update's dense part is done by kernels/dense_jit.py, and Z one column per solve;
+    with the BLAS calls this test fails."""
     import os
     import subprocess
 

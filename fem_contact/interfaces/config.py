@@ -612,9 +612,8 @@ class Solver(_Model):
     linear_solver: Literal["auto", "direct", "superlu", "umfpack", "pardiso",
                            "two_level"] = "auto"
     # a tangent that differs from the last factorised one in a few unknowns is solved by a
-    # low-rank update of its factors (SuperLU methods; opt-in: a resumed run may differ
-    # from the uninterrupted one at round-off, docs/linear_solvers.md)
-    low_rank_updates: StrictBool = False
+    # low-rank update of its factors (SuperLU methods; docs/linear_solvers.md)
+    low_rank_updates: StrictBool = True
     path: PathControl | None = None
     # the first iterate of a load-controlled step (see docs/solver.md)
     predictor: Literal["auto", "tangent", "secant", "none"] = "auto"

@@ -25,11 +25,11 @@ import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from fem_contact.errors import SingularTangentError
+from fem_contact.kernels import dense_jit
 
 log = logging.getLogger(__name__)
 
@@ -61,8 +61,8 @@ class NewtonOptions:
     ls_giveup: bool = False
     linear_solver: str = "auto"
     # low-rank updates of kept SuperLU factors (DirectSolver._updated) in a run's solver;
-    # false: factorise every new matrix (solver.low_rank_updates, opt-in)
-    low_rank: bool = False
+    # false: factorise every new matrix (solver.low_rank_updates)
+    low_rank: bool = True
 
 
 @dataclass
@@ -158,7 +158,7 @@ class LinearSolverUnavailable(ImportError):
     """An optional linear solver was asked for but its package cannot be imported."""
 
 
-def _check_pivots(lu):
+def _check_pivots(lu, U=None):
     """SuperLU factorises an exactly singular matrix without complaint once round-off has
     touched it (a free rigid-body mode gives a pivot of eps |K|), and the solve returns a
     huge, meaningless correction. A pivot below PIVOT_RATIO_MIN of the largest is taken as
@@ -167,7 +167,7 @@ def _check_pivots(lu):
     smallest legitimate ratio is 9e-7 (the same disk with 1e-8 stabilising springs against
     a 1e13 Pa/m penalty), the 1e21 Pa/m penalty 5e-6. (Unscaled, as "superlu" factorises,
     they were 1e-20 and 1e-12.)"""
-    d = np.abs(lu.U.diagonal())
+    d = np.abs((lu.U if U is None else U).diagonal())
     if d.size and d.min() < PIVOT_RATIO_MIN * d.max():
         raise SingularTangentError(
             f"singular tangent (smallest pivot {d.min():.2e} of the largest {d.max():.2e}): "
@@ -296,6 +296,14 @@ class _Pardiso:
 UPDATE_MAX = 200
 UPDATE_COLUMNS_MAX = 600
 UPDATE_RESIDUAL_MAX = 1e-9
+# the columns of K0^-1 computed for one kept factorisation may cost at most this many
+# factorisations (DirectSolver._factor_cost single solves each) per matrix its updates
+# answer, this one included: an update must pay for its columns with the factorisations
+# saved (the micro compression's updates each needed the 164 columns of a new step: 210 ms
+# against a 23 ms factorisation). Measured on the 1250-disk rigid compression, one run
+# each: budget 1: 940 factorisations and 538 updates, linear solve 13.7 s; 4: 265 and 1207,
+# 9.6 s; none: 252 and 1219, 10.8 s; no updates: 1453 factorisations, 16.5 s
+UPDATE_BUDGET = 4.0
 
 
 class _Columns:
@@ -316,14 +324,17 @@ class _Columns:
             k = self.k
             if k + len(new) > UPDATE_COLUMNS_MAX:
                 return None
-            E = np.zeros((self.n, len(new)))
-            E[new, np.arange(len(new))] = 1.0
-            Zn = self.solve(E)
             if k + len(new) > self.ZT.shape[0]:
                 ZT = np.empty((min(max(2 * (k + len(new)), 64), UPDATE_COLUMNS_MAX), self.n))
                 ZT[:k] = self.ZT[:k]
                 self.ZT = ZT
-            self.ZT[k:k + len(new)] = Zn.T
+            # one right-hand side per solve: SuperLU's solve of many at once goes through
+            # BLAS-3 calls whose rounding depends on the thread count (kernels/dense_jit.py)
+            e = np.zeros(self.n)
+            for j, i in enumerate(new):
+                e[i] = 1.0
+                self.ZT[k + j] = self.solve(e)
+                e[i] = 0.0
             self.where[new] = np.arange(k, k + len(new))
             self.k = k + len(new)
         return self.ZT[self.where[S]]
@@ -372,6 +383,8 @@ class DirectSolver:
         self.n_updates = 0  # solves answered by a low-rank update of the kept factors
         self.n_update_fallbacks = 0  # updates refused by their checks (then factorised)
         self._base_ok = False  # the kept factors may be updated (see begin_step)
+        self._answered = 0  # matrices answered by updates of the kept factors
+        self._factor_cost = 1.0  # a factorisation's cost in solves (see _superlu)
         self.fill = 0  # entries of L + U of the last SuperLU factorisation
 
     @property
@@ -400,6 +413,7 @@ class DirectSolver:
         factorisation would give)."""
         self._base_ok = False
         self._cols = None
+        self._answered = 0
 
     def release(self) -> None:
         """Drop the kept factorisation, and PARDISO's analysis and memory (also done when
@@ -420,8 +434,19 @@ class DirectSolver:
         function b -> x. Records the factors' size in ``self.fill`` (entries of L + U)."""
         As, s = _equilibrated(A)
         lu = spla.splu(As, **options)
-        _check_pivots(lu)
-        self.fill = int(lu.L.nnz + lu.U.nnz)
+        L, U = lu.L, lu.U  # each a copy of SuperLU's factors: made once here
+        _check_pivots(lu, U)
+        self.fill = int(L.nnz + U.nnz)
+        # the factorisation's cost in single solves with its factors, for the budget of
+        # the low-rank updates' columns (_updated): its multiply-adds (sum over pivots of
+        # the entries below the pivot in L times those right of it in U) over twice the
+        # entries of L + U. Measured, factorisation / solve times: 18.7 on the 1250-disk
+        # rigid tangent (this estimate 15.8), 18.1 on the two FE disks of the micro
+        # compression (19.2)
+        below = np.diff(L.indptr) - 1
+        right = np.bincount(U.indices, minlength=U.shape[0]) - 1
+        ops = float(np.dot(below.astype(float), right.astype(float)))
+        self._factor_cost = max(ops / (2.0 * max(self.fill, 1)), 1.0)
 
         def solve(b):
             w = s if b.ndim == 1 else s[:, None]
@@ -505,6 +530,8 @@ class DirectSolver:
         self._factor = self._factorise(Kk)
         self._K = Kk
         self._base_ok = True
+        self._cols = None  # columns of the previous factors' inverse: not these
+        self._answered = 0
         return self._factor
 
     def _updated(self, K):
@@ -537,13 +564,22 @@ class DirectSolver:
             return None
         if self._cols is None:
             self._cols = _Columns(self._factor, K.shape[0])
-        ZT = self._cols.get(S)
+        cols = self._cols
+        n_new = int(np.count_nonzero(cols.where[S] < 0))
+        if cols.k + n_new > UPDATE_BUDGET * self._factor_cost * (1 + self._answered):
+            # the columns would cost more than the factorisations the updates of these
+            # factors have saved (and this one would): factorise
+            return None
+        ZT = cols.get(S)
         if ZT is None:
             return None
-        Dss = np.zeros((len(S), len(S)))
-        np.add.at(Dss, (np.searchsorted(S, r), np.searchsorted(S, c)), dv)
-        C = np.eye(len(S)) + Dss @ ZT[:, S].T
-        lu, piv = sla.lu_factor(C, check_finite=False)
+        # the dense part without BLAS: its rounding would depend on the thread count
+        # (kernels/dense_jit.py); D as a sparse matrix (scipy's own loops)
+        k = len(S)
+        Dss = sp.csr_matrix((dv, (np.searchsorted(S, r), np.searchsorted(S, c))),
+                            shape=(k, k))
+        C = np.eye(k) + Dss @ np.ascontiguousarray(ZT[:, S].T)
+        lu, piv = dense_jit.lu_factor(C)
         d = np.abs(np.diag(lu))
         if not np.all(np.isfinite(d)) or d.min() < PIVOT_RATIO_MIN * d.max():
             return None
@@ -551,14 +587,14 @@ class DirectSolver:
 
         def solve(b):
             y = ref(b)
-            r = Dss @ y[S]
-            # the capacitance system column by column: LAPACK's solve of several columns at
-            # once rounds differently with OpenBLAS's thread count (1.8e-14 measured), which
-            # made a resumed run differ from the uninterrupted one; one column does not
-            w = (np.column_stack([sla.lu_solve((lu, piv), r[:, j], check_finite=False)
-                                  for j in range(r.shape[1])]).reshape(r.shape)
-                 if r.ndim == 2 else sla.lu_solve((lu, piv), r, check_finite=False))
-            x = y - ZT.T @ w
+            if y.ndim == 1:
+                x = dense_jit.minus_rows(y, ZT, dense_jit.lu_solve(lu, piv, Dss @ y[S]))
+            else:
+                x = np.empty_like(y)
+                for j in range(y.shape[1]):
+                    yj = np.ascontiguousarray(y[:, j])
+                    x[:, j] = dense_jit.minus_rows(
+                        yj, ZT, dense_jit.lu_solve(lu, piv, Dss @ yj[S]))
             r = Kk @ x - b
             rn = np.linalg.norm(r.reshape(len(b), -1), axis=0)
             bn = np.linalg.norm(b.reshape(len(b), -1), axis=0)
@@ -591,6 +627,7 @@ class DirectSolver:
                 up = self._updated(K)
                 if up is not None:
                     self.n_updates += 1
+                    self._answered += 1
                     return up
             return self._keep_factors(K.copy())  # a copy: the caller may change K
 

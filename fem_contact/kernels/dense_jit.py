@@ -1,0 +1,98 @@
+"""Small dense kernels whose rounding does not depend on the BLAS thread count, compiled
+with numba: the dense part of the low-rank updates of :class:`~fem_contact.kernels.newton.
+DirectSolver` (the capacitance system's LU and solves, and ``y - Z w``).
+
+Why not BLAS/LAPACK: OpenBLAS splits its work between threads above a size threshold, and
+the result's last bits depend on the split. Measured (OpenBLAS of numpy 2.4 and scipy, 2
+cores, ``OPENBLAS_NUM_THREADS`` 1 against 2): the LU of a 150 x 150 matrix, a product of
+4000 x 150 by 150, and SuperLU's solve of 150 right-hand sides at once differ in the last
+bits; 100 x 100 and single right-hand sides do not. A run resumed in a fresh process (its
+own thread count) then parts from the uninterrupted one at round-off, and a softening
+specimen's path can follow it (``tests/test_resume.py``). These loops run in one fixed
+order whatever the machine.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:  # pragma: no cover - numba is a dependency
+    import numba
+except ImportError:  # pragma: no cover
+    numba = None
+
+
+def _jit(f):
+    if numba is None:  # pragma: no cover - plain Python: slow, the same answers
+        return f
+    return numba.njit(cache=True, error_model="numpy")(f)
+
+
+@_jit
+def lu_factor(C):
+    """LU with partial pivoting of a square C (not changed): ``(LU, piv)``, LAPACK's
+    ``getf2`` layout (unit lower factor below the diagonal, row ``j`` swapped with
+    ``piv[j]`` at step ``j``)."""
+    k = C.shape[0]
+    A = C.copy()
+    piv = np.empty(k, dtype=np.int64)
+    for j in range(k):
+        p = j
+        m = abs(A[j, j])
+        for i in range(j + 1, k):
+            v = abs(A[i, j])
+            if v > m:
+                m = v
+                p = i
+        piv[j] = p
+        if p != j:
+            for c in range(k):
+                t = A[j, c]
+                A[j, c] = A[p, c]
+                A[p, c] = t
+        d = A[j, j]
+        if d != 0.0:
+            for i in range(j + 1, k):
+                A[i, j] = A[i, j] / d
+            for i in range(j + 1, k):
+                lij = A[i, j]
+                if lij != 0.0:
+                    for c in range(j + 1, k):
+                        A[i, c] = A[i, c] - lij * A[j, c]
+    return A, piv
+
+
+@_jit
+def lu_solve(LU, piv, b):
+    """``C^-1 b`` for one right-hand side b (k,) with :func:`lu_factor`'s factors."""
+    k = LU.shape[0]
+    x = b.copy()
+    for j in range(k):
+        p = piv[j]
+        if p != j:
+            t = x[j]
+            x[j] = x[p]
+            x[p] = t
+    for i in range(k):
+        s = x[i]
+        for c in range(i):
+            s = s - LU[i, c] * x[c]
+        x[i] = s
+    for i in range(k - 1, -1, -1):
+        s = x[i]
+        for c in range(i + 1, k):
+            s = s - LU[i, c] * x[c]
+        x[i] = s / LU[i, i]
+    return x
+
+
+@_jit
+def minus_rows(y, ZT, w):
+    """``y - ZT^T w`` for y (n,), ZT (k, n) and w (k,), summed over the rows in order."""
+    x = y.copy()
+    n = y.shape[0]
+    for j in range(ZT.shape[0]):
+        wj = w[j]
+        for i in range(n):
+            x[i] = x[i] - wj * ZT[j, i]
+    return x
