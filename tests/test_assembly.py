@@ -657,3 +657,76 @@ def test_bonded_platen_contact_must_touch(tmp_path, capsys):
     summary = tmp_path / "out" / "summary.json"
     if summary.exists():  # if a summary is written, it says the run did not complete
         assert json.loads(summary.read_text())["status"] != "completed"
+
+
+# ------------------------------------------------------------------ compiled bonds
+def test_the_bonds_compiled_pass_is_the_numpy_evaluation_bit_for_bit():
+    """6 x 12 rigid disks of the macro specimen: the bonds evaluated in one compiled pass
+    (``ContactInterface._bonds_fused``: the law, its trial history written in place, the
+    residual vectors) give the residual, the tangent, the state flags and every trial
+    history field of the numpy evaluation (``FEM_CONTACT_JIT=0``) bit for bit: at an
+    elastic state, at random motions that make bonds yield, soften and break (every branch),
+    after committing such a history, and with breakage frozen."""
+    from fem_contact.interfaces.bench_specimen import MACRO, elastic_state, specimen_overrides
+    from fem_contact.kernels import elastoplastic_jit as jit
+
+    case = load_case(MACRO, specimen_overrides(6, 12) + ["output.vtk=false"])
+    sc, free, U_el, _ = elastic_state(case)
+    spec = [i for i in sc.interfaces if i.name == "specimen.contacts"][0]
+    assert spec._fused(spec.law)
+    rng = np.random.default_rng(3)
+
+    def evaluate(U, compiled):
+        prev = jit.ENABLED
+        try:
+            jit.ENABLED = compiled
+            R, K, info = sc.residual(U)
+        finally:
+            jit.ENABLED = prev
+        K = K.tocsr().copy()
+        return (R, K, info["changes"], info["signature"],
+                [i._last_flags.copy() for i in sc.interfaces],
+                [{k: v.copy() for k, v in i._trial_state.items()} for i in sc.interfaces],
+                [(i.last.law.sigma_n.copy(), i.last.law.D.copy(), i.last.res.copy())
+                 for i in sc.interfaces])
+
+    def same(a, b):
+        (Ra, Ka, ca, sa, fa, ta, la), (Rb, Kb, cb, sb, fb, tb, lb) = a, b
+        assert Ra.view(np.uint64).tolist() == Rb.view(np.uint64).tolist()
+        assert np.array_equal(Ka.indptr, Kb.indptr) and np.array_equal(Ka.indices, Kb.indices)
+        assert np.array_equal(Ka.data.view(np.uint64), Kb.data.view(np.uint64))
+        assert (ca, sa) == (cb, sb)
+        for x, y in zip(fa, fb, strict=True):
+            assert np.array_equal(x, y)
+        for x, y in zip(ta, tb, strict=True):
+            assert list(x) == list(y)
+            for k in x:
+                assert np.array_equal(x[k].view(np.uint64), y[k].view(np.uint64)), k
+        for x, y in zip(la, lb, strict=True):
+            for u, v in zip(x, y, strict=True):
+                assert np.array_equal(u.view(np.uint64), v.view(np.uint64))
+
+    kinds = set()
+    for amp, commit, frozen in ((0.0, False, False), (1e-10, True, False), (3e-10, False, True),
+                                (2e-9, True, False), (2e-9, False, False)):
+        U = U_el.copy()
+        U[free] += amp * rng.standard_normal(len(free))
+        sc.freeze_breakage(frozen)
+        flags0 = sc.last_flags()
+        broke0 = [i.broke_in_step.copy() for i in sc.interfaces]
+        a = evaluate(U, False)
+        sc.set_last_flags(flags0)  # the second counts its changes from the same flags
+        for i, bb in zip(sc.interfaces, broke0, strict=True):
+            i.broke_in_step[:] = bb
+        b = evaluate(U, True)
+        same(a, b)
+        kinds |= set(np.unique(spec.last.law.flags).tolist())
+        if commit:
+            sc.commit()
+            sc.begin_step(U)
+    sc.freeze_breakage(False)
+    # the branches were there: yielding in the normal direction, slip, broken bonds
+    from fem_contact.kernels.laws import FLAG_BROKEN, FLAG_SLIP, FLAG_YIELD_N
+
+    flags = np.bitwise_or.reduce(np.array(sorted(kinds), dtype=np.uint8))
+    assert flags & FLAG_YIELD_N and flags & FLAG_SLIP and flags & FLAG_BROKEN

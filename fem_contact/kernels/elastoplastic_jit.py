@@ -52,6 +52,15 @@ F_CLOSED, F_SLIP, F_YIELD_N, F_BONDED, F_BROKEN = 1, 2, 4, 8, 16
 def _jit(f):
     if numba is None:  # pragma: no cover
         return f
+    return numba.njit(cache=True, error_model="numpy")(f)
+
+
+def _jit_inline(f):
+    """A tiny helper, inlined where it is called (numba's own inlining: each call of a
+    compiled function costs a few ns, ~7 of them per elastic point otherwise; inlining the
+    return mappings too made the first compilation take 10 s instead of 2.5 s)."""
+    if numba is None:  # pragma: no cover
+        return f
     return numba.njit(cache=True, error_model="numpy", inline="always")(f)
 
 
@@ -61,7 +70,7 @@ def _jit_entry(f):
     return numba.njit(cache=True, error_model="numpy")(f)
 
 
-@_jit
+@_jit_inline
 def _fmax(a, b):
     """``np.maximum`` of two floats: NaN if either is NaN."""
     if a != a or b != b:
@@ -69,7 +78,7 @@ def _fmax(a, b):
     return a if a >= b else b
 
 
-@_jit
+@_jit_inline
 def _fmin(a, b):
     """``np.minimum`` of two floats: NaN if either is NaN."""
     if a != a or b != b:
@@ -77,7 +86,7 @@ def _fmin(a, b):
     return a if a <= b else b
 
 
-@_jit
+@_jit_inline
 def _finite(x):
     return math.isfinite(x)
 
@@ -153,7 +162,7 @@ def _exhaustion(a0, sy, b1, b2, b3, x_max):
     return x, exhausted, dx, failed
 
 
-@_jit
+@_jit_inline
 def _easy(sig_tr, ae, ac, atn, a_s, prm):
     """``ElastoPlastic._elastic_bonds`` for an intact bond with finite strains: its trial
     state elastic in both directions and far from a break (the same arithmetic)."""
@@ -169,213 +178,232 @@ def _easy(sig_tr, ae, ac, atn, a_s, prm):
     return normal_ok and _finite(S_s) and (R_s > 0) and (q_t <= S_s + tol)
 
 
-@_jit_entry
-def kernel(eps_n, eps_t, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm, apex_break,
-           sigma_n, tau, D, etp, epsnp, a_c, a_tn, a_s, broken, flags, failed, nb, tb):
-    """Every point's return mappings (``ElastoPlastic._kernel`` with a constant ``G``),
-    into the output arrays (n,) and ``D`` (n, 2, 2). ``prm``: E, G, eta, c, mu, tol,
+@_jit_inline
+def _point(en, et, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm, apex_break):
+    """One point's return mappings (``ElastoPlastic._kernel`` with a constant ``G``):
+    ``(sigma_n, tau, D_nn, D_tn, D_tt, eps_t_p, eps_n_p, alpha_c, alpha_tn, alpha_s,
+    broken, flags, failed, normal code, tangential code)``. ``prm``: E, G, eta, c, mu, tol,
     sy_c, b1_c, b2_c, b3_c, res_c, sy_t, b1_t, b2_t, b3_t, res_t, b1_s, b2_s, b3_s, res_s."""
     E, G, eta, c, mu, tol = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5]
     syc, b1c, b2c, b3c, resc = prm[6], prm[7], prm[8], prm[9], prm[10]
     syt, b1t, b2t, b3t, rest = prm[11], prm[12], prm[13], prm[14], prm[15]
     b1s, b2s, b3s, ress = prm[16], prm[17], prm[18], prm[19]
     dG = 0.0  # a constant G
+    intact0 = (bonded > 0.5) and (broken0 < 0.5)
+    brk_i = broken0
+    fail = not (_finite(en) and _finite(et))
+    # ---------------- normal law
+    sig_tr = E * (en - epsnp0)
+    if intact0 and not fail:
+        e_tr = et - etp0
+        if _easy(sig_tr, abs(e_tr), ac0, atn0, as0, prm):
+            # the numpy kernel's elastic shortcut (ElastoPlastic._merge_elastic), whose
+            # answer is the return mappings' up to the sign of zeros: the history as it
+            # was, D = diag(E_n, G) with +0.0 off the diagonal
+            return (sig_tr, (-1.0 if e_tr < 0 else 1.0) * (G * abs(e_tr)), E, 0.0, G, etp0,
+                    epsnp0, ac0, atn0, as0, broken0, F_CLOSED | F_BONDED, False,
+                    NB_COMP_ELASTIC if sig_tr > 0 else NB_TENS_ELASTIC, TB_STICK)
+    sn = 0.0
+    Dnn = 0.0
+    enp = epsnp0
+    ac = ac0
+    atn = atn0
+    dg_n = 0.0
+    code_n = NB_OPEN
+    if sig_tr > 0:
+        dgam, pl, fl, _, tg, rf = _return_1d(sig_tr, E, ac, syc, b1c, b2c, b3c, resc, tol)
+        sn = sig_tr - E * dgam
+        enp += dgam
+        ac += dgam
+        dg_n = dgam
+        Dnn = tg
+        if not pl:
+            code_n = NB_COMP_ELASTIC
+        elif fl:
+            code_n = NB_COMP_FLOOR
+        else:
+            code_n = NB_COMP_PLASTIC
+        fail = fail or rf
+    elif intact0:
+        q = -sig_tr
+        dgam, pl, fl, _, tg, rf = _return_1d(q, E, atn, syt, b1t, b2t, b3t, rest, tol)
+        xs, exh, _, xf = _exhaustion(atn, syt, b1t, b2t, b3t, dgam)
+        brk = pl and exh
+        dg = xs if brk else dgam
+        sn = 0.0 if brk else -(q - E * dgam)
+        enp -= dg
+        atn += dg
+        dg_n = dg
+        Dnn = 0.0 if brk else tg
+        if brk:
+            code_n = NB_TENS_BREAK
+        elif not pl:
+            code_n = NB_TENS_ELASTIC
+        elif fl:
+            code_n = NB_TENS_FLOOR
+        else:
+            code_n = NB_TENS_PLASTIC
+        if brk:
+            brk_i = 1.0
+        fail = fail or rf or (pl and xf)
+    # ---------------- tangential law (sees the new sigma_n)
+    closed = (code_n != NB_OPEN) and (code_n != NB_TENS_BREAK)
+    intact = intact0 and (brk_i < 0.5)
+    e_tr = et - etp0
+    s = -1.0 if e_tr < 0 else 1.0
+    ae = abs(e_tr)
+    qt = G * ae
+    t_i = 0.0
+    Dtt = 0.0
+    Dtn = 0.0
+    etp_i = et
+    a_si = as0
+    dg_t = 0.0
+    code_t = TB_OPEN
+    if closed and intact:
+        rr = eta * (c + sn)
+        dgam, pl, fl, Sp, tg, rf = _return_1d(qt, G, a_si, rr, b1s, b2s, b3s, ress, tol)
+        xs, exh, dxdr, xf = _exhaustion(a_si, rr, b1s, b2s, b3s, dgam)
+        if apex_break:
+            brk = exh and (pl or (sn < 0))
+        else:
+            brk = exh and pl and (sn > 0)
+        dg = dgam
+        dtn_slip = (eta * G + Sp * dG * (ae - dg)) / (G + Sp)
+        t_b = s * (qt - G * dg)
+        etp_b = etp0 + s * dg
+        Dtt_b = tg
+        if not pl:
+            Dtn_b = s * Dnn * (dG * ae)
+            code = TB_STICK
+        elif fl:
+            Dtn_b = s * Dnn * 0.0
+            code = TB_SLIP_FLOOR
+        else:
+            Dtn_b = s * Dnn * dtn_slip
+            code = TB_SLIP
+        dgt = dg
+        rem = _fmax(ae - xs, 0.0)
+        Yb = mu * sn
+        qrem = G * rem
+        bstick = qrem <= Yb + tol
+        bopen = brk and not (sn > 0)
+        bs = brk and (not bopen) and bstick
+        bl = brk and (not bopen) and (not bstick)
+        if bs:
+            t_b = s * qrem
+            etp_b = etp0 + s * xs
+            Dtt_b = G
+            Dtn_b = s * Dnn * (dG * rem - G * eta * dxdr)
+            dgt = xs
+            code = TB_BREAK_STICK
+        elif bl:
+            t_b = s * Yb
+            etp_b = et - s * Yb / G
+            Dtt_b = 0.0
+            Dtn_b = s * mu * Dnn
+            dgt = ae - Yb / G
+            code = TB_BREAK_SLIP
+        if bopen:
+            dgt = xs
+            code = TB_BREAK_OPEN
+            t_b = 0.0
+            etp_b = et
+            Dtt_b = 0.0
+            Dtn_b = 0.0
+        t_i, etp_i, Dtt, Dtn, dg_t, code_t = t_b, etp_b, Dtt_b, Dtn_b, dgt, code
+        a_si += dgt
+        if brk:
+            brk_i = 1.0
+        if bopen:
+            sn = 0.0
+            Dnn = 0.0
+            closed = False
+        fail = fail or rf or (pl and xf)
+    elif closed and not intact0:
+        Y = mu * sn
+        slip = qt > Y + tol
+        if slip:
+            t_i = s * Y
+            etp_i = et - s * Y / G
+            Dtt = 0.0
+            Dtn = s * Dnn * mu
+            dg_t = ae - Y / G
+            code_t = TB_COULOMB_SLIP
+        else:
+            t_i = s * qt
+            etp_i = etp0
+            Dtt = G
+            Dtn = s * Dnn * (dG * ae)
+            dg_t = 0.0
+            code_t = TB_COULOMB_STICK
+        a_si += dg_t
+    # ---------------- outputs
+    intact_new = intact0 and (brk_i < 0.5)
+    fl_i = 0
+    if closed:
+        fl_i |= F_CLOSED
+        if dg_t > 0:
+            fl_i |= F_SLIP
+    if dg_n > 0:
+        fl_i |= F_YIELD_N
+    if intact_new:
+        fl_i |= F_BONDED
+    if brk_i > 0.5:
+        fl_i |= F_BROKEN
+    bad = not (_finite(sn) and _finite(t_i) and _finite(Dnn) and _finite(Dtn)
+               and _finite(Dtt))
+    fail = fail or bad
+    if fail:
+        sn, t_i, Dnn, Dtn, Dtt = 0.0, 0.0, 0.0, 0.0, 0.0
+    return (sn, t_i, Dnn, Dtn, Dtt, etp_i, enp, ac, atn, a_si, brk_i, fl_i, fail, code_n,
+            code_t)
+
+
+@_jit_entry
+def kernel(eps_n, eps_t, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm, apex_break,
+           sigma_n, tau, D, etp, epsnp, a_c, a_tn, a_s, broken, flags, failed, nb, tb):
+    """Every point's return mappings (:func:`_point`) into the output arrays (n,) and
+    ``D`` (n, 2, 2)."""
     for i in range(eps_n.shape[0]):
-        en, et = eps_n[i], eps_t[i]
-        intact0 = (bonded[i] > 0.5) and (broken0[i] < 0.5)
-        brk_i = broken0[i]
-        fail = not (_finite(en) and _finite(et))
-        # ---------------- normal law
-        sig_tr = E * (en - epsnp0[i])
-        if intact0 and not fail:
-            e_tr = et - etp0[i]
-            if _easy(sig_tr, abs(e_tr), ac0[i], atn0[i], as0[i], prm):
-                # the numpy kernel's elastic shortcut (ElastoPlastic._merge_elastic), whose
-                # answer is the return mappings' up to the sign of zeros: the history as it
-                # was, D = diag(E_n, G) with +0.0 off the diagonal
-                sigma_n[i] = sig_tr
-                tau[i] = (-1.0 if e_tr < 0 else 1.0) * (G * abs(e_tr))
-                D[i, 0, 0] = E
-                D[i, 0, 1] = 0.0
-                D[i, 1, 0] = 0.0
-                D[i, 1, 1] = G
-                etp[i] = etp0[i]
-                epsnp[i] = epsnp0[i]
-                a_c[i] = ac0[i]
-                a_tn[i] = atn0[i]
-                a_s[i] = as0[i]
-                broken[i] = broken0[i]
-                flags[i] = F_CLOSED | F_BONDED
-                failed[i] = False
-                nb[i] = NB_COMP_ELASTIC if sig_tr > 0 else NB_TENS_ELASTIC
-                tb[i] = TB_STICK
-                continue
-        sn = 0.0
-        Dnn = 0.0
-        enp = epsnp0[i]
-        ac = ac0[i]
-        atn = atn0[i]
-        dg_n = 0.0
-        code_n = NB_OPEN
-        if sig_tr > 0:
-            dgam, pl, fl, _, tg, rf = _return_1d(sig_tr, E, ac, syc, b1c, b2c, b3c, resc, tol)
-            sn = sig_tr - E * dgam
-            enp += dgam
-            ac += dgam
-            dg_n = dgam
-            Dnn = tg
-            if not pl:
-                code_n = NB_COMP_ELASTIC
-            elif fl:
-                code_n = NB_COMP_FLOOR
-            else:
-                code_n = NB_COMP_PLASTIC
-            fail = fail or rf
-        elif intact0:
-            q = -sig_tr
-            dgam, pl, fl, _, tg, rf = _return_1d(q, E, atn, syt, b1t, b2t, b3t, rest, tol)
-            xs, exh, _, xf = _exhaustion(atn, syt, b1t, b2t, b3t, dgam)
-            brk = pl and exh
-            dg = xs if brk else dgam
-            sn = 0.0 if brk else -(q - E * dgam)
-            enp -= dg
-            atn += dg
-            dg_n = dg
-            Dnn = 0.0 if brk else tg
-            if brk:
-                code_n = NB_TENS_BREAK
-            elif not pl:
-                code_n = NB_TENS_ELASTIC
-            elif fl:
-                code_n = NB_TENS_FLOOR
-            else:
-                code_n = NB_TENS_PLASTIC
-            if brk:
-                brk_i = 1.0
-            fail = fail or rf or (pl and xf)
-        # ---------------- tangential law (sees the new sigma_n)
-        closed = (code_n != NB_OPEN) and (code_n != NB_TENS_BREAK)
-        intact = intact0 and (brk_i < 0.5)
-        e_tr = et - etp0[i]
-        s = -1.0 if e_tr < 0 else 1.0
-        ae = abs(e_tr)
-        qt = G * ae
-        t_i = 0.0
-        Dtt = 0.0
-        Dtn = 0.0
-        etp_i = et
-        a_si = as0[i]
-        dg_t = 0.0
-        code_t = TB_OPEN
-        if closed and intact:
-            rr = eta * (c + sn)
-            dgam, pl, fl, Sp, tg, rf = _return_1d(qt, G, a_si, rr, b1s, b2s, b3s, ress, tol)
-            xs, exh, dxdr, xf = _exhaustion(a_si, rr, b1s, b2s, b3s, dgam)
-            if apex_break:
-                brk = exh and (pl or (sn < 0))
-            else:
-                brk = exh and pl and (sn > 0)
-            dg = dgam
-            dtn_slip = (eta * G + Sp * dG * (ae - dg)) / (G + Sp)
-            t_b = s * (qt - G * dg)
-            etp_b = etp0[i] + s * dg
-            Dtt_b = tg
-            if not pl:
-                Dtn_b = s * Dnn * (dG * ae)
-                code = TB_STICK
-            elif fl:
-                Dtn_b = s * Dnn * 0.0
-                code = TB_SLIP_FLOOR
-            else:
-                Dtn_b = s * Dnn * dtn_slip
-                code = TB_SLIP
-            dgt = dg
-            rem = _fmax(ae - xs, 0.0)
-            Yb = mu * sn
-            qrem = G * rem
-            bstick = qrem <= Yb + tol
-            bopen = brk and not (sn > 0)
-            bs = brk and (not bopen) and bstick
-            bl = brk and (not bopen) and (not bstick)
-            if bs:
-                t_b = s * qrem
-                etp_b = etp0[i] + s * xs
-                Dtt_b = G
-                Dtn_b = s * Dnn * (dG * rem - G * eta * dxdr)
-                dgt = xs
-                code = TB_BREAK_STICK
-            elif bl:
-                t_b = s * Yb
-                etp_b = et - s * Yb / G
-                Dtt_b = 0.0
-                Dtn_b = s * mu * Dnn
-                dgt = ae - Yb / G
-                code = TB_BREAK_SLIP
-            if bopen:
-                dgt = xs
-                code = TB_BREAK_OPEN
-                t_b = 0.0
-                etp_b = et
-                Dtt_b = 0.0
-                Dtn_b = 0.0
-            t_i, etp_i, Dtt, Dtn, dg_t, code_t = t_b, etp_b, Dtt_b, Dtn_b, dgt, code
-            a_si += dgt
-            if brk:
-                brk_i = 1.0
-            if bopen:
-                sn = 0.0
-                Dnn = 0.0
-                closed = False
-            fail = fail or rf or (pl and xf)
-        elif closed and not intact0:
-            Y = mu * sn
-            slip = qt > Y + tol
-            if slip:
-                t_i = s * Y
-                etp_i = et - s * Y / G
-                Dtt = 0.0
-                Dtn = s * Dnn * mu
-                dg_t = ae - Y / G
-                code_t = TB_COULOMB_SLIP
-            else:
-                t_i = s * qt
-                etp_i = etp0[i]
-                Dtt = G
-                Dtn = s * Dnn * (dG * ae)
-                dg_t = 0.0
-                code_t = TB_COULOMB_STICK
-            a_si += dg_t
-        # ---------------- outputs
-        intact_new = intact0 and (brk_i < 0.5)
-        fl_i = 0
-        if closed:
-            fl_i |= F_CLOSED
-            if dg_t > 0:
-                fl_i |= F_SLIP
-        if dg_n > 0:
-            fl_i |= F_YIELD_N
-        if intact_new:
-            fl_i |= F_BONDED
-        if brk_i > 0.5:
-            fl_i |= F_BROKEN
-        bad = not (_finite(sn) and _finite(t_i) and _finite(Dnn) and _finite(Dtn)
-                   and _finite(Dtt))
-        fail = fail or bad
-        if fail:
-            sn, t_i, Dnn, Dtn, Dtt = 0.0, 0.0, 0.0, 0.0, 0.0
-        sigma_n[i] = sn
-        tau[i] = t_i
-        D[i, 0, 0] = Dnn
+        (sigma_n[i], tau[i], D[i, 0, 0], D[i, 1, 0], D[i, 1, 1], etp[i], epsnp[i], a_c[i],
+         a_tn[i], a_s[i], broken[i], flags[i], failed[i], nb[i], tb[i]) = _point(
+            eps_n[i], eps_t[i], epsnp0[i], etp0[i], ac0[i], atn0[i], as0[i], bonded[i],
+            broken0[i], prm, apex_break)
         D[i, 0, 1] = 0.0
-        D[i, 1, 0] = Dtn
-        D[i, 1, 1] = Dtt
-        etp[i] = etp_i
-        epsnp[i] = enp
-        a_c[i] = ac
-        a_tn[i] = atn
-        a_s[i] = a_si
-        broken[i] = brk_i
-        flags[i] = fl_i
-        failed[i] = fail
-        nb[i] = code_n
-        tb[i] = code_t
+
+
+@_jit_entry
+def bonds(eps_n, eps_t, idx, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm,
+          apex_break, weights, dg, ds, sigma_n, tau, D, flags, failed, nb, tb, res, t_etp,
+          t_epsnp, t_ac, t_atn, t_as, t_broken, t_eps_t):
+    """The bonded pairs of a contact interface in one pass: pair ``p`` (slave ``i =
+    idx[p]``, history read from the interface's arrays at ``i``) through :func:`_point`,
+    its trial history written into the ``t_*`` arrays at ``i``, and its residual vector
+    ``res[p] = w (-sigma_n dg + tau ds)`` (``nts.element_vectors``' expression)."""
+    for p in range(eps_n.shape[0]):
+        i = idx[p]
+        en, et = eps_n[p], eps_t[p]
+        (sn, t, Dnn, Dtn, Dtt, etp, enp, ac, atn, a_s, brk, fl, fail, cn, ct) = _point(
+            en, et, epsnp0[i], etp0[i], ac0[i], atn0[i], as0[i], bonded[i], broken0[i],
+            prm, apex_break)
+        sigma_n[p] = sn
+        tau[p] = t
+        D[p, 0, 0] = Dnn
+        D[p, 0, 1] = 0.0
+        D[p, 1, 0] = Dtn
+        D[p, 1, 1] = Dtt
+        flags[p] = fl
+        failed[p] = fail
+        nb[p] = cn
+        tb[p] = ct
+        t_etp[i] = etp
+        t_epsnp[i] = enp
+        t_ac[i] = ac
+        t_atn[i] = atn
+        t_as[i] = a_s
+        t_broken[i] = brk
+        t_eps_t[i] = et
+        w = weights[p]
+        for j in range(6):
+            res[p, j] = w * (-sn * dg[p, j] + t * ds[p, j])

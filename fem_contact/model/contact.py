@@ -35,12 +35,13 @@ Variants (``algorithm``):
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from fem_contact.kernels import nts
+from fem_contact.kernels import elastoplastic_jit, nts
 from fem_contact.kernels.laws import ContactLaw, LawResult
 
 log = logging.getLogger(__name__)
@@ -66,6 +67,23 @@ class ContactEvaluation:
     # the bonds hold); None: K_vals holds every pair's
     K_pairs: np.ndarray | None = None
     K_lin: np.ndarray | None = None
+
+
+class _PairState(Mapping):
+    """The trial history of the pairs, ``trial[k][pairs]`` gathered when asked for (the
+    fused evaluation of the bonds writes the interface's trial arrays directly)."""
+
+    def __init__(self, trial, pairs):
+        self._trial, self._pairs = trial, pairs
+
+    def __getitem__(self, k):
+        return self._trial[k][self._pairs]
+
+    def __iter__(self):
+        return iter(self._trial)
+
+    def __len__(self):
+        return len(self._trial)
 
 
 #: the most segments per contact group for which every segment of a slave node's group is a
@@ -729,20 +747,24 @@ class ContactInterface:
                                  tp.dg, tp.ds, kf.d2g, kf.d2s, fixed=tp.fixed)
             eps_n = -gd / law.l_n
             weights = tp.weights
-        old = {k: v[p_sl] for k, v in self.state.items()}
-        if self.freeze_breakage and "broken" in old and self.broke_in_step[p_sl].any():
-            # remedy for active-set cycling: a bond that broke in an earlier iteration of
-            # this attempt stays broken (breakage is irreversible within the step too)
-            old["broken"] = np.where(self.broke_in_step[p_sl], 1.0, old["broken"])
-        # bonds: the strains from the stress-free state (no round-off of g_0 + gd - g_0);
-        # kf.s is the slip of this step (an increment), sd the bond's total slip
-        eps_t = (np.concatenate([sd / law.l_t, old["eps_t"][nt:] + kf.s / law.l_t])
-                 if len(f_sl) else sd / law.l_t)
-        out = law.update(eps_n, eps_t, old, area=weights)
-        for k, v in out.state.items():
-            trial[k][p_sl] = v
-        if self.freeze_breakage and "broken" in out.state:
-            self.broke_in_step[p_sl] |= np.asarray(out.state["broken"]) > 0
+        res_fused = None
+        if not len(f_sl) and self._fused(law):
+            out, res_fused = self._bonds_fused(tp, eps_n, sd / law.l_t, trial)
+        else:
+            old = {k: v[p_sl] for k, v in self.state.items()}
+            if self.freeze_breakage and "broken" in old and self.broke_in_step[p_sl].any():
+                # remedy for active-set cycling: a bond that broke in an earlier iteration
+                # of this attempt stays broken (breakage is irreversible within the step)
+                old["broken"] = np.where(self.broke_in_step[p_sl], 1.0, old["broken"])
+            # bonds: the strains from the stress-free state (no round-off of g_0 + gd -
+            # g_0); kf.s is the slip of this step (an increment), sd the bond's total slip
+            eps_t = (np.concatenate([sd / law.l_t, old["eps_t"][nt:] + kf.s / law.l_t])
+                     if len(f_sl) else sd / law.l_t)
+            out = law.update(eps_n, eps_t, old, area=weights)
+            for k, v in out.state.items():
+                trial[k][p_sl] = v
+            if self.freeze_breakage and "broken" in out.state:
+                self.broke_in_step[p_sl] |= np.asarray(out.state["broken"]) > 0
         flags = np.zeros(len(self.slaves), dtype=np.uint8)
         flags[p_sl] = out.flags
         self.changes = int(np.count_nonzero(flags != self._last_flags))
@@ -752,8 +774,11 @@ class ContactInterface:
         K_pairs = K_lin = None
         if self.algorithm == "one_pass" or self._pieces is None:
             apart = linear_apart and tangent and tp.lin is not None
-            res, Ke = nts.element_vectors(kin, out.sigma_n, out.tau, out.D, weights,
-                                          law.l_n, law.l_t, tangent=tangent and not apart)
+            if res_fused is not None and not (tangent and not apart):
+                res, Ke = res_fused, None  # the same expression, evaluated in the pass
+            else:
+                res, Ke = nts.element_vectors(kin, out.sigma_n, out.tau, out.D, weights,
+                                              law.l_n, law.l_t, tangent=tangent and not apart)
             if apart:
                 E, G = law.linear_moduli()
                 D = out.D
@@ -791,6 +816,43 @@ class ContactInterface:
                                out.failed, K_pairs, K_lin)
         self.last = ev
         return ev
+
+    def _fused(self, law) -> bool:
+        """Whether the bonds can be evaluated in one compiled pass (:meth:`_bonds_fused`):
+        the paper's law compiled (``ElastoPlastic`` with quadratic hardening and a constant
+        G, numba available) on its own history fields, with one-pass residuals."""
+        return (getattr(law, "_jit_params", None) is not None and elastoplastic_jit.ENABLED
+                and elastoplastic_jit.AVAILABLE
+                and (self.algorithm == "one_pass" or self._pieces is None)
+                and set(self.state) == set(law.state_fields))
+
+    def _bonds_fused(self, tp, eps_n, eps_t, trial):
+        """The bonds' law and residual vectors in one pass
+        (:func:`~fem_contact.kernels.elastoplastic_jit.bonds`): the same numbers as
+        ``law.update`` on the gathered history, the scatter of its trial history and
+        ``nts.element_vectors``' residual (the same expressions), without the arrays in
+        between (measured on the 1250-disk rigid specimen: ~1.2 ms of a residual's 2.3
+        ms). Returns ``(LawResult, res (m, 6))``."""
+        law, st, idx = self.law, self.state, tp.idx
+        broken0 = st["broken"]
+        if self.freeze_breakage and self.broke_in_step[idx].any():
+            # remedy for active-set cycling: a bond that broke in an earlier iteration of
+            # this attempt stays broken (breakage is irreversible within the step too)
+            broken0 = np.where(self.broke_in_step, 1.0, broken0)
+        m = len(idx)
+        sigma_n, tau, D = np.empty(m), np.empty(m), np.empty((m, 2, 2))
+        flags, failed = np.empty(m, dtype=np.uint8), np.empty(m, dtype=bool)
+        nb, tb, res = np.empty(m, dtype=np.int8), np.empty(m, dtype=np.int8), np.empty((m, 6))
+        f = np.ascontiguousarray
+        elastoplastic_jit.bonds(
+            f(eps_n), f(eps_t), idx, f(st["eps_n_p"]), f(st["eps_t_p"]), f(st["alpha_c"]),
+            f(st["alpha_tn"]), f(st["alpha_s"]), f(st["bonded"]), f(broken0),
+            law._jit_params, law.apex == "break", tp.weights, tp.dg, tp.ds, sigma_n, tau, D,
+            flags, failed, nb, tb, res, trial["eps_t_p"], trial["eps_n_p"], trial["alpha_c"],
+            trial["alpha_tn"], trial["alpha_s"], trial["broken"], trial["eps_t"])
+        if self.freeze_breakage:
+            self.broke_in_step[idx] |= trial["broken"][idx] > 0
+        return LawResult(sigma_n, tau, D, _PairState(trial, idx), flags, failed), res
 
     def _assemble_pieces(self, p_sl, pdofs, kin, out, tangent):
         """``modified`` variant: distribute each node's contact force over its pieces.
