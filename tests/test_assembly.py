@@ -730,3 +730,15 @@ def test_the_bonds_compiled_pass_is_the_numpy_evaluation_bit_for_bit():
 
     flags = np.bitwise_or.reduce(np.array(sorted(kinds), dtype=np.uint8))
     assert flags & FLAG_YIELD_N and flags & FLAG_SLIP and flags & FLAG_BROKEN
+
+
+def test_bench_residual_table_times_compiled_and_numpy():
+    """`fem-contact bench residual` on 6 x 12 rigid disks: both evaluations timed, the
+    compiled one counted in the contact time."""
+    from fem_contact.interfaces.bench_specimen import bench_residual
+
+    text = bench_residual(("rigid",), 6, 12, repeat=3)
+    rows = [r.strip("|").split("|") for r in text.splitlines()[2:]]
+    assert len(rows) == 4  # elastic and generic, with and without the tangent
+    for r in rows:
+        assert float(r[5]) > 0 and float(r[9]) > 0 and float(r[10]) > 0

@@ -323,8 +323,11 @@ def bench_residual(models=("rigid",), nx=25, ny=50, repeat=15):
     the prescribed motion: every bond in its linear range, as most are in a run) and
     ``generic`` (random displacements of 1e-10 m: a third of the bonds yield or soften,
     every branch of the law at once). ``formed pairs``: the pairs whose tangent values the
-    evaluation formed (the others keep their bonds' constant ones)."""
+    evaluation formed (the others keep their bonds' constant ones). ``numpy [ms]``: the
+    same residual without the compiled law and bonds pass (``FEM_CONTACT_JIT=0``,
+    kernels/elastoplastic_jit.py), timed alternately with the compiled one."""
     from fem_contact.interfaces.config import load_case
+    from fem_contact.kernels import elastoplastic_jit as jit
 
     rows = []
     for model in models:
@@ -335,13 +338,22 @@ def bench_residual(models=("rigid",), nx=25, ny=50, repeat=15):
                   "generic": 1e-10 * np.random.default_rng(0).standard_normal(sc.n_dofs)}
         for state, U in states.items():
             for tangent in (True, False):
-                times, split = [], []
-                for _ in range(repeat):
-                    c0, a0 = sc.timing["contact"], sc.timing["assembly"]
-                    t0 = time.perf_counter()
-                    sc.residual(U, tangent=tangent)
-                    times.append(time.perf_counter() - t0)
-                    split.append((sc.timing["contact"] - c0, sc.timing["assembly"] - a0))
+                times, split, plain = [], [], []
+                prev = jit.ENABLED
+                try:
+                    for _ in range(repeat):
+                        jit.ENABLED = False
+                        t0 = time.perf_counter()
+                        sc.residual(U, tangent=tangent)
+                        plain.append(time.perf_counter() - t0)
+                        jit.ENABLED = prev
+                        c0, a0 = sc.timing["contact"], sc.timing["assembly"]
+                        t0 = time.perf_counter()
+                        sc.residual(U, tangent=tangent)
+                        times.append(time.perf_counter() - t0)
+                        split.append((sc.timing["contact"] - c0, sc.timing["assembly"] - a0))
+                finally:
+                    jit.ENABLED = prev
                 i = int(np.argsort(times)[len(times) // 2])
                 evs = [it.last for it in sc.interfaces if it.last is not None]
                 formed = sum(len(e.pair_slave) if e.K_pairs is None else len(e.K_pairs)
@@ -350,15 +362,17 @@ def bench_residual(models=("rigid",), nx=25, ny=50, repeat=15):
                              "dofs": sc.n_dofs, "tangent": tangent,
                              "residual_ms": 1e3 * times[i], "contact_ms": 1e3 * split[i][0],
                              "assembly_ms": 1e3 * split[i][1], "formed": formed,
+                             "numpy_ms": 1e3 * statistics.median(plain),
                              "pairs": sum(len(e.pair_slave) for e in evs)})
     out = ["| body model | state | disks | DOFs | tangent | residual [ms] | contact [ms] | "
-           "assembly [ms] | formed pairs / pairs |",
-           "| --- | --- | ---: | ---: | --- | ---: | ---: | ---: | ---: |"]
+           "assembly [ms] | formed pairs / pairs | numpy [ms] | numpy / compiled |",
+           "| --- | --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in rows:
         formed = "" if r["formed"] is None else f"{r['formed']} / {r['pairs']}"
         out.append(f"| {r['model']} | {r['state']} | {r['disks']} | {r['dofs']} | "
                    f"{r['tangent']} | {r['residual_ms']:.1f} | {r['contact_ms']:.1f} | "
-                   f"{r['assembly_ms']:.1f} | {formed} |")
+                   f"{r['assembly_ms']:.1f} | {formed} | {r['numpy_ms']:.1f} | "
+                   f"{r['numpy_ms'] / r['residual_ms']:.2f} |")
     return "\n".join(out)
 
 
