@@ -687,8 +687,8 @@ def test_the_bonds_compiled_pass_is_the_numpy_evaluation_bit_for_bit():
         return (R, K, info["changes"], info["signature"],
                 [i._last_flags.copy() for i in sc.interfaces],
                 [{k: v.copy() for k, v in i._trial_state.items()} for i in sc.interfaces],
-                [(i.last.law.sigma_n.copy(), i.last.law.D.copy(), i.last.res.copy())
-                 for i in sc.interfaces])
+                [(i.last.law.sigma_n.copy(), i.last.law.D.copy(), i.last.res.copy(),
+                  i.last.kin.g.copy(), i.last.kin.s.copy()) for i in sc.interfaces])
 
     def same(a, b):
         (Ra, Ka, ca, sa, fa, ta, la), (Rb, Kb, cb, sb, fb, tb, lb) = a, b

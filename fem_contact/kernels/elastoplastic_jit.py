@@ -374,16 +374,28 @@ def kernel(eps_n, eps_t, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm, ape
 
 
 @_jit_entry
-def bonds(eps_n, eps_t, idx, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm,
-          apex_break, weights, dg, ds, sigma_n, tau, D, flags, failed, nb, tb, res, t_etp,
-          t_epsnp, t_ac, t_atn, t_as, t_broken, t_eps_t):
-    """The bonded pairs of a contact interface in one pass: pair ``p`` (slave ``i =
-    idx[p]``, history read from the interface's arrays at ``i``) through :func:`_point`,
-    its trial history written into the ``t_*`` arrays at ``i``, and its residual vector
-    ``res[p] = w (-sigma_n dg + tau ds)`` (``nts.element_vectors``' expression)."""
-    for p in range(eps_n.shape[0]):
+def bonds(U, pdofs, l_n, l_t, idx, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm,
+          apex_break, E_lin, G_lin, weights, dg, ds, gd, sd, sigma_n, tau, D, flags,
+          failed, nb, tb, lin, res, t_etp, t_epsnp, t_ac, t_atn, t_as, t_broken, t_eps_t):
+    """The bonded pairs of a contact interface in one pass, from the displacements ``U``:
+    pair ``p`` (DOFs ``pdofs[p]``, slave ``i = idx[p]``, history read from the
+    interface's arrays at ``i``) gets its gap change and slip ``gd[p] = dg[p] . u``,
+    ``sd[p] = ds[p] . u`` (``u = U[pdofs[p]]``, summed left to right: :func:`dot_rows`),
+    its strains ``-gd / l_n``, ``sd / l_t`` through :func:`_point`, its trial history
+    written into the ``t_*`` arrays at ``i``, its residual vector ``res[p] = w (-sigma_n
+    dg + tau ds)`` (``nts.element_vectors``' expression) and ``lin[p]``: its tangent is
+    the linear one (``D == diag(E_lin, G_lin)``)."""
+    for p in range(pdofs.shape[0]):
         i = idx[p]
-        en, et = eps_n[p], eps_t[p]
+        g = dg[p, 0] * U[pdofs[p, 0]]
+        s = ds[p, 0] * U[pdofs[p, 0]]
+        for j in range(1, 6):
+            g += dg[p, j] * U[pdofs[p, j]]
+            s += ds[p, j] * U[pdofs[p, j]]
+        gd[p] = g
+        sd[p] = s
+        en = -g / l_n
+        et = s / l_t
         (sn, t, Dnn, Dtn, Dtt, etp, enp, ac, atn, a_s, brk, fl, fail, cn, ct) = _point(
             en, et, epsnp0[i], etp0[i], ac0[i], atn0[i], as0[i], bonded[i], broken0[i],
             prm, apex_break)
@@ -397,6 +409,7 @@ def bonds(eps_n, eps_t, idx, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm,
         failed[p] = fail
         nb[p] = cn
         tb[p] = ct
+        lin[p] = Dnn == E_lin and Dtt == G_lin and Dtn == 0.0
         t_etp[i] = etp
         t_epsnp[i] = enp
         t_ac[i] = ac
@@ -407,3 +420,12 @@ def bonds(eps_n, eps_t, idx, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm,
         w = weights[p]
         for j in range(6):
             res[p, j] = w * (-sn * dg[p, j] + t * ds[p, j])
+
+
+def dot_rows(A, B):
+    """``sum_j A[:, j] B[:, j]`` summed left to right (what :func:`bonds` computes per
+    pair; ``np.einsum`` may sum in another order)."""
+    s = A[:, 0] * B[:, 0]
+    for j in range(1, A.shape[1]):
+        s += A[:, j] * B[:, j]
+    return s

@@ -660,10 +660,6 @@ class ContactInterface:
         """
         tp = self._tied_pairs()
         law = self.law
-        # the bonds: linear kinematics in their fixed frames
-        u6 = U[tp.pdofs]
-        gd = np.einsum("ij,ij->i", tp.dg, u6)  # g - g_0
-        sd = np.einsum("ij,ij->i", tp.ds, u6)  # slip in the bond frame from the stress-free state
         # the unbonded nodes: search, projection kinematics
         trial_seg = self.seg_c.copy()
         trial_xi = self.xi_c.copy()
@@ -705,6 +701,17 @@ class ContactInterface:
             self._last_flags = flags
             self.last = ev
             return ev
+        # the bonds: linear kinematics in their fixed frames, gd = g - g_0 and sd the slip
+        # in the bond frame from the stress-free state; with the compiled pass (bonds only,
+        # the paper's law compiled) formed in it, with the law and the residual vectors
+        fused = None
+        if not len(f_sl) and self._fused(law):
+            fused = self._bonds_fused(tp, U, trial)
+            gd, sd = fused[2], fused[3]
+        else:
+            u6 = U[tp.pdofs]
+            gd = elastoplastic_jit.dot_rows(tp.dg, u6)
+            sd = elastoplastic_jit.dot_rows(tp.ds, u6)
         if len(f_sl):
             nodes_f = self.slaves[f_sl]
             n1 = self.segments[f_seg, 0]
@@ -745,11 +752,11 @@ class ContactInterface:
             p_seg = tp.seg
             kin = nts.Kinematics(tp.g0 + gd, tp.xi0, sd, tp.normal, tp.tangent, tp.length,
                                  tp.dg, tp.ds, kf.d2g, kf.d2s, fixed=tp.fixed)
-            eps_n = -gd / law.l_n
+            eps_n = -gd / law.l_n if fused is None else None
             weights = tp.weights
-        res_fused = None
-        if not len(f_sl) and self._fused(law):
-            out, res_fused = self._bonds_fused(tp, eps_n, sd / law.l_t, trial)
+        res_fused = lin_fused = None
+        if fused is not None:
+            out, res_fused, _, _, lin_fused = fused
         else:
             old = {k: v[p_sl] for k, v in self.state.items()}
             if self.freeze_breakage and "broken" in old and self.broke_in_step[p_sl].any():
@@ -782,10 +789,13 @@ class ContactInterface:
             if apart:
                 E, G = law.linear_moduli()
                 D = out.D
-                lin_ok = np.zeros(m, dtype=bool)
-                lin_ok[:nt] = ((D[:nt, 0, 0] == E) & (D[:nt, 1, 1] == G)
-                               & (D[:nt, 0, 1] == 0.0) & (D[:nt, 1, 0] == 0.0))
-                K_pairs = np.flatnonzero(~lin_ok)
+                if lin_fused is not None:  # the same comparisons, made in the pass
+                    K_pairs = np.flatnonzero(~lin_fused)
+                else:
+                    lin_ok = np.zeros(m, dtype=bool)
+                    lin_ok[:nt] = ((D[:nt, 0, 0] == E) & (D[:nt, 1, 1] == G)
+                                   & (D[:nt, 0, 1] == 0.0) & (D[:nt, 1, 0] == 0.0))
+                    K_pairs = np.flatnonzero(~lin_ok)
                 K_lin = tp.lin
                 a = K_pairs
                 # the free pairs (after the bonds) are all in K_pairs: their Hessians too
@@ -826,13 +836,16 @@ class ContactInterface:
                 and (self.algorithm == "one_pass" or self._pieces is None)
                 and set(self.state) == set(law.state_fields))
 
-    def _bonds_fused(self, tp, eps_n, eps_t, trial):
-        """The bonds' law and residual vectors in one pass
-        (:func:`~fem_contact.kernels.elastoplastic_jit.bonds`): the same numbers as
-        ``law.update`` on the gathered history, the scatter of its trial history and
-        ``nts.element_vectors``' residual (the same expressions), without the arrays in
-        between (measured on the 1250-disk rigid specimen: ~1.2 ms of a residual's 2.3
-        ms). Returns ``(LawResult, res (m, 6))``."""
+    def _bonds_fused(self, tp, U, trial):
+        """The bonds' kinematics, law and residual vectors in one pass
+        (:func:`~fem_contact.kernels.elastoplastic_jit.bonds`): the same numbers as the
+        gather of their DOFs' displacements, their gap and slip changes
+        (:func:`~fem_contact.kernels.elastoplastic_jit.dot_rows`), ``law.update`` on the
+        gathered history, the scatter of its trial history and ``nts.element_vectors``'
+        residual (the same expressions), without the arrays in between (measured on the
+        1250-disk rigid specimen: ~1.2 ms of a residual's 2.3 ms for the law and the
+        residual; the gather and the gap were another ~0.4 ms). Returns ``(LawResult, res
+        (m, 6), gd, sd, lin)``, ``lin``: the pairs whose ``D`` is the law's linear one."""
         law, st, idx = self.law, self.state, tp.idx
         broken0 = st["broken"]
         if self.freeze_breakage and self.broke_in_step[idx].any():
@@ -841,18 +854,25 @@ class ContactInterface:
             broken0 = np.where(self.broke_in_step, 1.0, broken0)
         m = len(idx)
         sigma_n, tau, D = np.empty(m), np.empty(m), np.empty((m, 2, 2))
-        flags, failed = np.empty(m, dtype=np.uint8), np.empty(m, dtype=bool)
+        gd, sd = np.empty(m), np.empty(m)
+        flags, failed, lin = (np.empty(m, dtype=np.uint8), np.empty(m, dtype=bool),
+                              np.empty(m, dtype=bool))
         nb, tb, res = np.empty(m, dtype=np.int8), np.empty(m, dtype=np.int8), np.empty((m, 6))
+        moduli = law.linear_moduli()
+        E_lin, G_lin = (float(moduli[0]), float(moduli[1])) if moduli is not None else (
+            np.nan, np.nan)
         f = np.ascontiguousarray
         elastoplastic_jit.bonds(
-            f(eps_n), f(eps_t), idx, f(st["eps_n_p"]), f(st["eps_t_p"]), f(st["alpha_c"]),
-            f(st["alpha_tn"]), f(st["alpha_s"]), f(st["bonded"]), f(broken0),
-            law._jit_params, law.apex == "break", tp.weights, tp.dg, tp.ds, sigma_n, tau, D,
-            flags, failed, nb, tb, res, trial["eps_t_p"], trial["eps_n_p"], trial["alpha_c"],
-            trial["alpha_tn"], trial["alpha_s"], trial["broken"], trial["eps_t"])
+            f(U, dtype=float), tp.pdofs, float(law.l_n), float(law.l_t), idx,
+            f(st["eps_n_p"]), f(st["eps_t_p"]), f(st["alpha_c"]), f(st["alpha_tn"]),
+            f(st["alpha_s"]), f(st["bonded"]), f(broken0), law._jit_params,
+            law.apex == "break", E_lin, G_lin, tp.weights, tp.dg, tp.ds, gd, sd, sigma_n,
+            tau, D, flags, failed, nb, tb, lin, res, trial["eps_t_p"], trial["eps_n_p"],
+            trial["alpha_c"], trial["alpha_tn"], trial["alpha_s"], trial["broken"],
+            trial["eps_t"])
         if self.freeze_breakage:
             self.broke_in_step[idx] |= trial["broken"][idx] > 0
-        return LawResult(sigma_n, tau, D, _PairState(trial, idx), flags, failed), res
+        return LawResult(sigma_n, tau, D, _PairState(trial, idx), flags, failed), res, gd, sd, lin
 
     def _assemble_pieces(self, p_sl, pdofs, kin, out, tangent):
         """``modified`` variant: distribute each node's contact force over its pieces.
