@@ -306,6 +306,20 @@ UPDATE_RESIDUAL_MAX = 1e-9
 UPDATE_BUDGET = 4.0
 
 
+_THREADS = None
+
+
+def _one_blas_thread():
+    """A context in which the BLAS libraries (numpy's and scipy's OpenBLAS, which SuperLU
+    calls) use one thread: threadpoolctl's controller, made once (its scan of the loaded
+    libraries costs ~1.6 ms; a limit then ~30 us)."""
+    global _THREADS
+    if _THREADS is None:
+        from threadpoolctl import ThreadpoolController
+        _THREADS = ThreadpoolController()
+    return _THREADS.limit(limits=1, user_api="blas")
+
+
 class _Columns:
     """Columns of ``K0^-1`` (``solve``: b -> K0^-1 b with K0's factors) for the unknowns
     asked so far, computed once each, in blocks; stored as rows (``ZT``, capacity doubled as
@@ -328,13 +342,16 @@ class _Columns:
                 ZT = np.empty((min(max(2 * (k + len(new)), 64), UPDATE_COLUMNS_MAX), self.n))
                 ZT[:k] = self.ZT[:k]
                 self.ZT = ZT
-            # one right-hand side per solve: SuperLU's solve of many at once goes through
-            # BLAS-3 calls whose rounding depends on the thread count (kernels/dense_jit.py)
-            e = np.zeros(self.n)
-            for j, i in enumerate(new):
-                e[i] = 1.0
-                self.ZT[k + j] = self.solve(e)
-                e[i] = 0.0
+            # one block solve on one BLAS thread: SuperLU's solve of many right-hand sides
+            # goes through BLAS-3 calls whose rounding depends on the thread count
+            # (docs/linear_solvers.md); on one thread it is fixed, and about twice as
+            # fast as a solve per column (measured on the 1250-disk rigid tangent:
+            # 16 columns 26.1 -> 13.3 ms, 64 columns 96 -> 50 ms)
+            E = np.zeros((self.n, len(new)))
+            E[new, np.arange(len(new))] = 1.0
+            with _one_blas_thread():
+                Z = self.solve(E)
+            self.ZT[k:k + len(new)] = Z.T
             self.where[new] = np.arange(k, k + len(new))
             self.k = k + len(new)
         return self.ZT[self.where[S]]
