@@ -198,3 +198,29 @@ def test_a_repeated_evaluation_answers_as_a_new_one():
     sc.begin_step(U)
     sc.residual(U, tangent=False, reuse=True)
     assert sc.counts["residuals"] == counted + 5
+
+
+@pytest.mark.parametrize("model", ["rigid", "condensed"])
+def test_few_formed_pairs_are_scattered_onto_the_linear_tangent(model):
+    """Few bonds off their linear tangent (fewer than LIN_COLUMNS_MAX of the values): their
+    differences from the linear values are scattered column by column onto the constant
+    part plus the linear values' entries (dense_jit.add_columns); many: ``M`` on all
+    values. Both are the direct assembly to round-off, and so is the same tangent after
+    the linear values' entries were kept for another one."""
+    from fem_contact.model import scene as scene_mod
+
+    case = load_case(MACRO, specimen_overrides(6, 12) + [f'bodies.specimen.model="{model}"'])
+    sc = build(case).scene
+    iface = sc.interfaces[0]
+    nt = len(iface._tied_pairs().idx)
+    rng = np.random.default_rng(2)
+    seen = set()
+    for amp in (3e-11, 3e-10, 3e-11):
+        U = amp * rng.standard_normal(sc.n_dofs)
+        _, K, _ = sc.residual(U)
+        ev = iface.last
+        frac = len(ev.K_pairs) / (nt + sum(len(i.last.pair_slave) for i in sc.interfaces[1:]))
+        seen.add(frac <= scene_mod.LIN_COLUMNS_MAX)
+        Kd = _direct(sc, U)
+        assert abs(K - Kd).max() <= 1e-13 * abs(Kd).max()
+    assert seen == {True, False}  # both ways were taken

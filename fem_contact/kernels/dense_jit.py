@@ -96,3 +96,16 @@ def minus_rows(y, ZT, w):
         for i in range(n):
             x[i] = x[i] - wj * ZT[j, i]
     return x
+
+
+@_jit
+def add_columns(data, hit, indptr, indices, values, col, corr):
+    """``data[hit] += M[:, col] @ corr`` for a CSC matrix ``M`` (``indptr``, ``indices``,
+    ``values``), column after column in the order of ``col``, without forming the columns'
+    matrix (the tangent pattern's correction for the contact pairs off their linear
+    tangent: :meth:`~fem_contact.model.scene.TangentPattern.matrix`)."""
+    for q in range(col.shape[0]):
+        c = col[q]
+        v = corr[q]
+        for k in range(indptr[c], indptr[c + 1]):
+            data[hit[indices[k]]] += values[k] * v

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
+from fem_contact.kernels import dense_jit
 from fem_contact.kernels.laws import FLAG_SLIP, FLAG_YIELD_N, ContactLaw
 from fem_contact.kernels.newton import SplitMatrix
 from fem_contact.model.contact import ContactInterface
@@ -142,6 +143,7 @@ class TangentPattern:
         self._offsets = np.concatenate([[0], np.cumsum([len(x) for x in self.rows])])[:-1]
         self._M_csc = None
         self._lin = None  # (ids, the linear values, as one vector, M times it)
+        self._base_lin = None  # (its self._lin, the constant part plus M times the linear values)
 
     def matches(self, rows, cols, base=None) -> bool:
         """Whether ``rows``/``cols`` (one array per interface) and the constant part
@@ -157,6 +159,18 @@ class TangentPattern:
         pairs' columns times their difference from the linear values."""
         if pairs is None or all(p is None for p in pairs):
             return self.M @ (np.concatenate(vals) if vals else np.zeros(0))
+        self._contact_values_lin(lins)
+        _, _, full, M_lin = self._lin
+        col, corr = self._formed(vals, pairs)
+        if corr is None:  # many pairs formed: M on all values
+            w = full.copy()
+            w[col] = np.concatenate(vals)
+            return self.M @ w
+        return M_lin + self._M_csc[:, col] @ corr
+
+    def _contact_values_lin(self, lins):
+        """``M`` times the linear values (``lins``, one array per interface or None), made
+        once per set of them (``self._lin``)."""
         key = [id(x) for x in lins]
         if self._lin is None or self._lin[0] != key:
             full = np.zeros(self.M.shape[1])
@@ -167,17 +181,19 @@ class TangentPattern:
             self._lin = (key, list(lins), full, self.M @ full)
             if self._M_csc is None:
                 self._M_csc = self.M.tocsc()
-        _, _, full, M_lin = self._lin
+
+    def _formed(self, vals, pairs):
+        """The columns of ``M`` of the given values and their differences from the linear
+        values (``None`` when they are more than LIN_COLUMNS_MAX of all: then ``M`` on all
+        values is faster)."""
+        full = self._lin[2]
         cols = [off + (np.arange(len(v)) if p is None
                        else (36 * p[:, None] + np.arange(36)).reshape(-1))
                 for off, v, p in zip(self._offsets, vals, pairs, strict=True)]
         col = np.concatenate(cols)
-        if len(col) > LIN_COLUMNS_MAX * len(full):  # many pairs formed: M on all values
-            w = full.copy()
-            w[col] = np.concatenate(vals)
-            return self.M @ w
-        corr = np.concatenate(vals) - full[col]
-        return M_lin + self._M_csc[:, col] @ corr
+        if len(col) > LIN_COLUMNS_MAX * len(full):
+            return col, None
+        return col, np.concatenate(vals) - full[col]
 
     def contact_matrix(self, vals, pairs=None, lins=None):
         """``T^T K_c T`` alone (without the constant part), on the entries contact reaches
@@ -192,9 +208,29 @@ class TangentPattern:
         """The tangent ``base + T^T K_c T`` for the contact entries' values ``vals`` (one
         array per interface; with ``pairs`` and ``lins``, of the given pairs only, the
         others' values being their linear ones: ContactEvaluation.K_pairs, K_lin)."""
+        if pairs is not None and any(p is not None for p in pairs):
+            self._contact_values_lin(lins)
+            col, corr = self._formed(vals, pairs)
+            if corr is not None:
+                # the constant part plus the linear values' entries (kept per set of linear
+                # values), and the formed pairs' differences scattered column by column:
+                # no matrix of the columns (measured on the 1250 rigid disks' run: 3.2 s of
+                # its 2515 tangents in _contact_values and add.at)
+                if self._base_lin is None or self._base_lin[0] is not self._lin:
+                    b = self.base_data.copy()
+                    np.add.at(b, self.hit, self._lin[3])
+                    self._base_lin = (self._lin, b)
+                data = self._base_lin[1].copy()
+                Mc = self._M_csc
+                dense_jit.add_columns(data, self.hit, Mc.indptr, Mc.indices, Mc.data, col,
+                                      corr)
+                return self._csr(data)
         data = self.base_data.copy()
         # (the hit entries are distinct: add.at is a faster scatter than fancy +=)
         np.add.at(data, self.hit, self._contact_values(vals, pairs, lins))
+        return self._csr(data)
+
+    def _csr(self, data):
         # the pattern's index arrays are shared by every matrix it makes (canonical: sorted,
         # no duplicates, so scipy does not sort them in place); only the data is new
         K = sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n),
