@@ -742,3 +742,55 @@ def test_bench_residual_table_times_compiled_and_numpy():
     assert len(rows) == 4  # elastic and generic, with and without the tangent
     for r in rows:
         assert float(r[5]) > 0 and float(r[9]) > 0 and float(r[10]) > 0
+
+
+def test_the_glue_compiled_pass_is_the_tied_law_bit_for_bit():
+    """``elastoplastic_jit.tied`` (the glued platens' bonds in one pass) against
+    ``TiedPenalty.update`` and ``nts.element_vectors``' residual on random pairs, bonded and
+    not, in tension and compression: every output bit for bit."""
+    from fem_contact.kernels import elastoplastic_jit as jit
+    from fem_contact.kernels import nts
+    from fem_contact.kernels.laws import TiedPenalty
+
+    if not jit.AVAILABLE:
+        pytest.skip("numba not installed")
+    rng = np.random.default_rng(5)
+    m = 400
+    law = TiedPenalty(E_n=7.152e15, E_t=8.448e13, l_n=1.0, l_t=1.0)
+    pdofs = rng.permutation(6 * m).reshape(m, 6)
+    U = 1e-9 * rng.standard_normal(6 * m)
+    dg, ds = rng.standard_normal((m, 6)), rng.standard_normal((m, 6))
+    w = rng.uniform(1e-7, 1e-6, m)
+    idx = np.sort(rng.choice(2 * m, m, replace=False))
+    bonded = (rng.random(2 * m) < 0.5).astype(float)
+    st = {"eps_t": rng.standard_normal(2 * m), "eps_t_p": rng.standard_normal(2 * m),
+          "bonded": bonded}
+    t_eps_t, t_etp = st["eps_t"].copy(), st["eps_t_p"].copy()
+    gd, sd, sig, tau = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+    D, res = np.empty((m, 2, 2)), np.empty((m, 6))
+    flags, lin = np.empty(m, dtype=np.uint8), np.empty(m, dtype=bool)
+    jit.tied(U, pdofs, law.l_n, law.l_t, idx, bonded, law.E_n, law.E_t, w, dg, ds, gd, sd,
+             sig, tau, D, flags, lin, res, t_eps_t, t_etp)
+
+    u6 = U[pdofs]
+    gd0, sd0 = jit.dot_rows(dg, u6), jit.dot_rows(ds, u6)
+    out = law.update(-gd0 / law.l_n, sd0 / law.l_t, {k: v[idx] for k, v in st.items()})
+    z = np.zeros(m)
+    kin = nts.Kinematics(z, z, sd0, np.zeros((m, 2)), np.zeros((m, 2)), z, dg, ds, None, None,
+                         fixed=np.ones(m, dtype=bool))
+    res0 = nts.element_vectors(kin, out.sigma_n, out.tau, out.D, w, law.l_n, law.l_t,
+                               tangent=False)[0]
+    E, G = law.linear_moduli()
+    lin0 = (out.D[:, 0, 0] == E) & (out.D[:, 1, 1] == G) & (out.D[:, 0, 1] == 0) & (
+        out.D[:, 1, 0] == 0)
+
+    def bits(a):
+        return np.ascontiguousarray(a, dtype=float).view(np.uint64).tolist()
+
+    assert bits(gd) == bits(gd0) and bits(sd) == bits(sd0)
+    assert bits(sig) == bits(out.sigma_n) and bits(tau) == bits(out.tau)
+    assert bits(D) == bits(out.D) and bits(res) == bits(res0)
+    assert flags.tolist() == out.flags.tolist() and lin.tolist() == lin0.tolist()
+    assert bits(t_eps_t[idx]) == bits(out.state["eps_t"])
+    assert bits(t_etp[idx]) == bits(out.state["eps_t_p"])
+    assert 0 < lin.sum() < m and (sig > 0).any() and (sig < 0).any() and (sig == 0).any()

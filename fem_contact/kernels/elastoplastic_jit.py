@@ -422,6 +422,47 @@ def bonds(U, pdofs, l_n, l_t, idx, epsnp0, etp0, ac0, atn0, as0, bonded, broken0
             res[p, j] = w * (-sn * dg[p, j] + t * ds[p, j])
 
 
+@_jit_entry
+def tied(U, pdofs, l_n, l_t, idx, bonded, E_n, E_t, weights, dg, ds, gd, sd, sigma_n, tau, D,
+         flags, lin, res, t_eps_t, t_etp):
+    """The bonded pairs of a glued interface (:class:`~fem_contact.kernels.laws.TiedPenalty`)
+    in one pass, as :func:`bonds` for the paper's law: ``gd``, ``sd`` and the strains from
+    ``U``; a bonded point (``bonded[i] > 0``) bilateral, ``sigma_n = E_n eps_n``, ``tau =
+    E_t eps_t``, the others unilateral and frictionless; the trial ``eps_t`` and
+    ``eps_t_p`` (0 bonded, ``eps_t`` otherwise) written at ``i``; the residual vectors and
+    ``lin`` (``D == diag(E_n, E_t)``). The same expressions as ``TiedPenalty.update``."""
+    for p in range(pdofs.shape[0]):
+        i = idx[p]
+        g = dg[p, 0] * U[pdofs[p, 0]]
+        s = ds[p, 0] * U[pdofs[p, 0]]
+        for j in range(1, 6):
+            g += dg[p, j] * U[pdofs[p, j]]
+            s += ds[p, j] * U[pdofs[p, j]]
+        gd[p] = g
+        sd[p] = s
+        en = -g / l_n
+        et = s / l_t
+        b = bonded[i] > 0
+        closed = b or (en > 0.0)
+        sn = E_n * en if closed else 0.0
+        t = E_t * et if b else 0.0
+        Dnn = E_n if closed else 0.0
+        Dtt = E_t if b else 0.0
+        sigma_n[p] = sn
+        tau[p] = t
+        D[p, 0, 0] = Dnn
+        D[p, 0, 1] = 0.0
+        D[p, 1, 0] = 0.0
+        D[p, 1, 1] = Dtt
+        flags[p] = (F_CLOSED if closed else 0) | (F_BONDED if b else 0)
+        lin[p] = Dnn == E_n and Dtt == E_t
+        t_eps_t[i] = et
+        t_etp[i] = 0.0 if b else et
+        w = weights[p]
+        for j in range(6):
+            res[p, j] = w * (-sn * dg[p, j] + t * ds[p, j])
+
+
 def dot_rows(A, B):
     """``sum_j A[:, j] B[:, j]`` summed left to right (what :func:`bonds` computes per
     pair; ``np.einsum`` may sum in another order)."""

@@ -42,7 +42,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from fem_contact.kernels import elastoplastic_jit, nts
-from fem_contact.kernels.laws import ContactLaw, LawResult
+from fem_contact.kernels.laws import ContactLaw, LawResult, TiedPenalty
 
 log = logging.getLogger(__name__)
 
@@ -799,11 +799,12 @@ class ContactInterface:
                 K_lin = tp.lin
                 a = K_pairs
                 # the free pairs (after the bonds) are all in K_pairs: their Hessians too
-                kin_a = nts.Kinematics(kin.g[a], kin.xi[a], kin.s[a], kin.normal[a],
-                                       kin.tangent[a], kin.length[a], kin.dg[a], kin.ds[a],
-                                       kin.d2g, kin.d2s, fixed=kin.fixed[a])
-                Ke = nts.element_vectors(kin_a, out.sigma_n[a], out.tau[a], D[a],
-                                         weights[a], law.l_n, law.l_t)[1]
+                kin_a = None if not len(a) else nts.Kinematics(
+                    kin.g[a], kin.xi[a], kin.s[a], kin.normal[a], kin.tangent[a],
+                    kin.length[a], kin.dg[a], kin.ds[a], kin.d2g, kin.d2s, fixed=kin.fixed[a])
+                Ke = (np.zeros((0, 6, 6)) if kin_a is None else  # (every pair linear)
+                      nts.element_vectors(kin_a, out.sigma_n[a], out.tau[a], D[a],
+                                          weights[a], law.l_n, law.l_t)[1])
             rows = pdofs.reshape(-1)
             vals = res.reshape(-1)
             if tangent:
@@ -831,8 +832,8 @@ class ContactInterface:
         """Whether the bonds can be evaluated in one compiled pass (:meth:`_bonds_fused`):
         the paper's law compiled (``ElastoPlastic`` with quadratic hardening and a constant
         G, numba available) on its own history fields, with one-pass residuals."""
-        return (getattr(law, "_jit_params", None) is not None and elastoplastic_jit.ENABLED
-                and elastoplastic_jit.AVAILABLE
+        return ((getattr(law, "_jit_params", None) is not None or type(law) is TiedPenalty)
+                and elastoplastic_jit.ENABLED and elastoplastic_jit.AVAILABLE
                 and (self.algorithm == "one_pass" or self._pieces is None)
                 and set(self.state) == set(law.state_fields))
 
@@ -847,6 +848,8 @@ class ContactInterface:
         residual; the gather and the gap were another ~0.4 ms). Returns ``(LawResult, res
         (m, 6), gd, sd, lin)``, ``lin``: the pairs whose ``D`` is the law's linear one."""
         law, st, idx = self.law, self.state, tp.idx
+        if type(law) is TiedPenalty:
+            return self._tied_fused(tp, U, trial)
         broken0 = st["broken"]
         if self.freeze_breakage and self.broke_in_step[idx].any():
             # remedy for active-set cycling: a bond that broke in an earlier iteration of
@@ -873,6 +876,24 @@ class ContactInterface:
         if self.freeze_breakage:
             self.broke_in_step[idx] |= trial["broken"][idx] > 0
         return LawResult(sigma_n, tau, D, _PairState(trial, idx), flags, failed), res, gd, sd, lin
+
+    def _tied_fused(self, tp, U, trial):
+        """:meth:`_bonds_fused` for a glued interface
+        (:func:`~fem_contact.kernels.elastoplastic_jit.tied`): measured on the platens of
+        the 1250-disk specimen (150 slave nodes each), ~0.2 ms of numpy calls per
+        evaluation whatever their size."""
+        law, idx = self.law, tp.idx
+        m = len(idx)
+        sigma_n, tau, D = np.empty(m), np.empty(m), np.empty((m, 2, 2))
+        gd, sd, res = np.empty(m), np.empty(m), np.empty((m, 6))
+        flags, lin = np.empty(m, dtype=np.uint8), np.empty(m, dtype=bool)
+        elastoplastic_jit.tied(
+            np.ascontiguousarray(U, dtype=float), tp.pdofs, float(law.l_n), float(law.l_t),
+            idx, np.ascontiguousarray(self.state["bonded"]), float(law.E_n), float(law.E_t),
+            tp.weights, tp.dg, tp.ds, gd, sd, sigma_n, tau, D, flags, lin, res,
+            trial["eps_t"], trial["eps_t_p"])
+        return (LawResult(sigma_n, tau, D, _PairState(trial, idx), flags,
+                          np.zeros(m, dtype=bool)), res, gd, sd, lin)
 
     def _assemble_pieces(self, p_sl, pdofs, kin, out, tangent):
         """``modified`` variant: distribute each node's contact force over its pieces.
