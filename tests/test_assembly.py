@@ -757,8 +757,8 @@ def test_the_glue_compiled_pass_is_the_tied_law_bit_for_bit():
     rng = np.random.default_rng(5)
     m = 400
     law = TiedPenalty(E_n=7.152e15, E_t=8.448e13, l_n=1.0, l_t=1.0)
-    pdofs = rng.permutation(6 * m).reshape(m, 6)
-    U = 1e-9 * rng.standard_normal(6 * m)
+    pdofs = rng.integers(0, 3 * m, size=(m, 6))  # DOFs shared by pairs, as in a scene
+    U = 1e-9 * rng.standard_normal(3 * m)
     dg, ds = rng.standard_normal((m, 6)), rng.standard_normal((m, 6))
     w = rng.uniform(1e-7, 1e-6, m)
     idx = np.sort(rng.choice(2 * m, m, replace=False))
@@ -769,8 +769,9 @@ def test_the_glue_compiled_pass_is_the_tied_law_bit_for_bit():
     gd, sd, sig, tau = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
     D, res = np.empty((m, 2, 2)), np.empty((m, 6))
     flags, lin = np.empty(m, dtype=np.uint8), np.empty(m, dtype=bool)
+    rc = np.zeros(3 * m)
     jit.tied(U, pdofs, law.l_n, law.l_t, idx, bonded, law.E_n, law.E_t, w, dg, ds, gd, sd,
-             sig, tau, D, flags, lin, res, t_eps_t, t_etp)
+             sig, tau, D, flags, lin, res, t_eps_t, t_etp, True, rc)
 
     u6 = U[pdofs]
     gd0, sd0 = jit.dot_rows(dg, u6), jit.dot_rows(ds, u6)
@@ -790,6 +791,9 @@ def test_the_glue_compiled_pass_is_the_tied_law_bit_for_bit():
     assert bits(gd) == bits(gd0) and bits(sd) == bits(sd0)
     assert bits(sig) == bits(out.sigma_n) and bits(tau) == bits(out.tau)
     assert bits(D) == bits(out.D) and bits(res) == bits(res0)
+    rc0 = np.zeros(3 * m)
+    np.add.at(rc0, pdofs.reshape(-1), res0.reshape(-1))  # the scene's scatter
+    assert bits(rc) == bits(rc0)
     assert flags.tolist() == out.flags.tolist() and lin.tolist() == lin0.tolist()
     assert bits(t_eps_t[idx]) == bits(out.state["eps_t"])
     assert bits(t_etp[idx]) == bits(out.state["eps_t_p"])

@@ -376,7 +376,8 @@ def kernel(eps_n, eps_t, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm, ape
 @_jit_entry
 def bonds(U, pdofs, l_n, l_t, idx, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm,
           apex_break, E_lin, G_lin, weights, dg, ds, gd, sd, sigma_n, tau, D, flags,
-          failed, nb, tb, lin, res, t_etp, t_epsnp, t_ac, t_atn, t_as, t_broken, t_eps_t):
+          failed, nb, tb, lin, res, t_etp, t_epsnp, t_ac, t_atn, t_as, t_broken, t_eps_t,
+          scatter, rc):
     """The bonded pairs of a contact interface in one pass, from the displacements ``U``:
     pair ``p`` (DOFs ``pdofs[p]``, slave ``i = idx[p]``, history read from the
     interface's arrays at ``i``) gets its gap change and slip ``gd[p] = dg[p] . u``,
@@ -384,7 +385,8 @@ def bonds(U, pdofs, l_n, l_t, idx, epsnp0, etp0, ac0, atn0, as0, bonded, broken0
     its strains ``-gd / l_n``, ``sd / l_t`` through :func:`_point`, its trial history
     written into the ``t_*`` arrays at ``i``, its residual vector ``res[p] = w (-sigma_n
     dg + tau ds)`` (``nts.element_vectors``' expression) and ``lin[p]``: its tangent is
-    the linear one (``D == diag(E_lin, G_lin)``)."""
+    the linear one (``D == diag(E_lin, G_lin)``). ``scatter``: the residual vectors are also
+    added into ``rc`` at their DOFs, pair after pair (``np.bincount``'s order)."""
     for p in range(pdofs.shape[0]):
         i = idx[p]
         g = dg[p, 0] * U[pdofs[p, 0]]
@@ -419,12 +421,15 @@ def bonds(U, pdofs, l_n, l_t, idx, epsnp0, etp0, ac0, atn0, as0, bonded, broken0
         t_eps_t[i] = et
         w = weights[p]
         for j in range(6):
-            res[p, j] = w * (-sn * dg[p, j] + t * ds[p, j])
+            r = w * (-sn * dg[p, j] + t * ds[p, j])
+            res[p, j] = r
+            if scatter:
+                rc[pdofs[p, j]] += r
 
 
 @_jit_entry
 def tied(U, pdofs, l_n, l_t, idx, bonded, E_n, E_t, weights, dg, ds, gd, sd, sigma_n, tau, D,
-         flags, lin, res, t_eps_t, t_etp):
+         flags, lin, res, t_eps_t, t_etp, scatter, rc):
     """The bonded pairs of a glued interface (:class:`~fem_contact.kernels.laws.TiedPenalty`)
     in one pass, as :func:`bonds` for the paper's law: ``gd``, ``sd`` and the strains from
     ``U``; a bonded point (``bonded[i] > 0``) bilateral, ``sigma_n = E_n eps_n``, ``tau =
@@ -460,7 +465,23 @@ def tied(U, pdofs, l_n, l_t, idx, bonded, E_n, E_t, weights, dg, ds, gd, sd, sig
         t_etp[i] = 0.0 if b else et
         w = weights[p]
         for j in range(6):
-            res[p, j] = w * (-sn * dg[p, j] + t * ds[p, j])
+            r = w * (-sn * dg[p, j] + t * ds[p, j])
+            res[p, j] = r
+            if scatter:
+                rc[pdofs[p, j]] += r
+
+
+@_jit_entry
+def max_abs_diff(a, b):
+    """``max |a - b|`` (0 for empty arrays; NaN if a difference is NaN), in one pass."""
+    m = 0.0
+    for i in range(a.shape[0]):
+        d = abs(a[i] - b[i])
+        if d > m or d != d:
+            m = d
+            if d != d:
+                return d
+    return m
 
 
 def dot_rows(A, B):

@@ -67,6 +67,11 @@ class ContactEvaluation:
     # the bonds hold); None: K_vals holds every pair's
     K_pairs: np.ndarray | None = None
     K_lin: np.ndarray | None = None
+    # evaluate(..., residual_out=R): the residual vectors were also added into R
+    scattered: bool = False
+
+
+_NO_RC = np.zeros(0)  # the compiled passes' residual target when they do not scatter
 
 
 class _PairState(Mapping):
@@ -641,8 +646,8 @@ class ContactInterface:
                 self.seg_len0[seg], self.weights[idx], np.ones(len(idx), dtype=bool))
         return tp
 
-    def evaluate(self, U, *, tangent: bool = True, linear_apart: bool = False
-                 ) -> ContactEvaluation:
+    def evaluate(self, U, *, tangent: bool = True, linear_apart: bool = False,
+                 residual_out: np.ndarray | None = None) -> ContactEvaluation:
         """Residual and tangent contributions at global displacement U (trial history kept).
 
         Bonded nodes, intact or broken, stay on their bond segment and frame (a broken bond
@@ -657,6 +662,10 @@ class ContactInterface:
         tangent (``D = diag(E_n, E_t)`` exactly: the bulk of a bonded assembly) are not
         formed; ``K_pairs`` names the pairs whose values ``K_vals`` holds and ``K_lin`` has
         the others' (constant): the scene keeps them in the tangent's constant part.
+
+        ``residual_out`` (U's length): where the bonds are evaluated in one compiled pass,
+        their residual vectors are also added into it there (``scattered``), pair after
+        pair, instead of by the caller's ``np.bincount(rows, res)``.
         """
         tp = self._tied_pairs()
         law = self.law
@@ -672,7 +681,9 @@ class ContactInterface:
             # it carries nothing, so it is not searched, and not a pair (measured on the
             # 1250-disk specimen: 708 nodes 27 um apart, motions of ~1e-10 m per step)
             U0, g0 = self._apart
-            reach = APART_MARGIN * float(np.abs(U - U0).max(initial=0.0))
+            reach = APART_MARGIN * (
+                float(elastoplastic_jit.max_abs_diff(U, U0)) if elastoplastic_jit.AVAILABLE
+                else float(np.abs(U - U0).max(initial=0.0)))
             near_start = ~(g0 > reach)
             self.skipped = len(free) - int(np.count_nonzero(near_start))
             free = free[near_start]
@@ -706,7 +717,7 @@ class ContactInterface:
         # the paper's law compiled) formed in it, with the law and the residual vectors
         fused = None
         if not len(f_sl) and self._fused(law):
-            fused = self._bonds_fused(tp, U, trial)
+            fused = self._bonds_fused(tp, U, trial, residual_out)
             gd, sd = fused[2], fused[3]
         else:
             u6 = U[tp.pdofs]
@@ -824,7 +835,8 @@ class ContactInterface:
         if not tangent:
             K_rows = K_cols = K_vals = None
         ev = ContactEvaluation(rows, vals, K_rows, K_cols, K_vals, p_sl, p_seg, out, kin,
-                               out.failed, K_pairs, K_lin)
+                               out.failed, K_pairs, K_lin,
+                               fused is not None and residual_out is not None)
         self.last = ev
         return ev
 
@@ -837,7 +849,7 @@ class ContactInterface:
                 and (self.algorithm == "one_pass" or self._pieces is None)
                 and set(self.state) == set(law.state_fields))
 
-    def _bonds_fused(self, tp, U, trial):
+    def _bonds_fused(self, tp, U, trial, rc=None):
         """The bonds' kinematics, law and residual vectors in one pass
         (:func:`~fem_contact.kernels.elastoplastic_jit.bonds`): the same numbers as the
         gather of their DOFs' displacements, their gap and slip changes
@@ -849,7 +861,7 @@ class ContactInterface:
         (m, 6), gd, sd, lin)``, ``lin``: the pairs whose ``D`` is the law's linear one."""
         law, st, idx = self.law, self.state, tp.idx
         if type(law) is TiedPenalty:
-            return self._tied_fused(tp, U, trial)
+            return self._tied_fused(tp, U, trial, rc)
         broken0 = st["broken"]
         if self.freeze_breakage and self.broke_in_step[idx].any():
             # remedy for active-set cycling: a bond that broke in an earlier iteration of
@@ -872,12 +884,12 @@ class ContactInterface:
             law.apex == "break", E_lin, G_lin, tp.weights, tp.dg, tp.ds, gd, sd, sigma_n,
             tau, D, flags, failed, nb, tb, lin, res, trial["eps_t_p"], trial["eps_n_p"],
             trial["alpha_c"], trial["alpha_tn"], trial["alpha_s"], trial["broken"],
-            trial["eps_t"])
+            trial["eps_t"], rc is not None, _NO_RC if rc is None else rc)
         if self.freeze_breakage:
             self.broke_in_step[idx] |= trial["broken"][idx] > 0
         return LawResult(sigma_n, tau, D, _PairState(trial, idx), flags, failed), res, gd, sd, lin
 
-    def _tied_fused(self, tp, U, trial):
+    def _tied_fused(self, tp, U, trial, rc=None):
         """:meth:`_bonds_fused` for a glued interface
         (:func:`~fem_contact.kernels.elastoplastic_jit.tied`): measured on the platens of
         the 1250-disk specimen (150 slave nodes each), ~0.2 ms of numpy calls per
@@ -891,7 +903,7 @@ class ContactInterface:
             np.ascontiguousarray(U, dtype=float), tp.pdofs, float(law.l_n), float(law.l_t),
             idx, np.ascontiguousarray(self.state["bonded"]), float(law.E_n), float(law.E_t),
             tp.weights, tp.dg, tp.ds, gd, sd, sigma_n, tau, D, flags, lin, res,
-            trial["eps_t"], trial["eps_t_p"])
+            trial["eps_t"], trial["eps_t_p"], rc is not None, _NO_RC if rc is None else rc)
         return (LawResult(sigma_n, tau, D, _PairState(trial, idx), flags,
                           np.zeros(m, dtype=bool)), res, gd, sd, lin)
 

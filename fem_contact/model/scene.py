@@ -549,7 +549,7 @@ class Scene:
         reasons = []
         for iface in self.interfaces:
             t0 = time.perf_counter()
-            ev = iface.evaluate(Uc, tangent=tangent, linear_apart=True)
+            ev = iface.evaluate(Uc, tangent=tangent, linear_apart=True, residual_out=Rc)
             t_contact += time.perf_counter() - t0
             if ev.failed is not None and np.any(ev.failed):
                 bad = iface.slaves[ev.pair_slave[np.asarray(ev.failed, bool)]]
@@ -557,7 +557,10 @@ class Scene:
                                f"{', '.join(str(int(b)) for b in bad[:5])}"
                                f"{' ...' if len(bad) > 5 else ''}")
             if len(ev.rows):
-                Rc += np.bincount(ev.rows, weights=ev.res, minlength=nc)
+                # the residual vectors added into Rc pair after pair (what a compiled pass
+                # of the bonds does in itself: the same bits either way)
+                if not ev.scattered:
+                    np.add.at(Rc, ev.rows, ev.res)
                 if tangent:
                     rows.append(ev.K_rows)
                     cols.append(ev.K_cols)
