@@ -371,3 +371,43 @@ def test_a_retried_path_step_reuses_its_predictor_and_changes_nothing(tmp_path, 
     assert ev[False, True]["tangents"] < ev[False, False]["tangents"]
     # the stepper's evaluation of each converged state is Newton's last one, not made again
     assert ev[False, True]["repeated"] >= runs[False, True]["steps"]
+
+
+def test_a_lazy_tangent_is_made_only_for_a_solve():
+    """newton_path asks ``fun(u, t, LAZY)``: a fun may answer with a LazyTangent, made only
+    when a solve needs it; the converged iterate's and the full steps that the line search
+    shortens are never made, and the answer is the eager fun's bit for bit."""
+    import scipy.sparse as sp
+
+    from fem_contact.kernels.newton import LAZY, LazyTangent, newton_path
+
+    def parts(uv, t):
+        u = uv[0]
+        R = np.array([np.arctan(4.0 * u) + 0.05 * u - 0.5 * t])  # a line search is needed
+        K = sp.csr_matrix([[4.0 / (1.0 + 16.0 * u * u) + 0.05]])
+        return R, K, np.array([-0.5])
+
+    made, asked = [], []
+
+    def lazy(uv, t, tangent=True):
+        R, K, q = parts(uv, t)
+        asked.append(tangent)
+        if tangent == LAZY:
+            return R, LazyTangent(lambda: (made.append(1), (K, q))[1]), None, {}
+        return R, (K if tangent else None), (q if tangent else None), {}
+
+    def eager(uv, t, tangent=True):
+        R, K, q = parts(uv, t)
+        return R, (K if tangent else None), (q if tangent else None), {}
+
+    def g(uv, t):  # the load factor is held at 2: u with arctan(4u) + 0.05 u = 1
+        return t - 2.0, np.zeros(1), 1.0
+
+    opts = NewtonOptions(rtol=1e-12, atol=1e-14)
+    a = newton_path(lazy, g, np.array([3.0]), 2.0, opts)
+    b = newton_path(eager, g, np.array([3.0]), 2.0, opts)
+    assert a.converged and b.converged
+    assert a.u.tobytes() == b.u.tobytes() and a.iterations == b.iterations
+    assert any(r["alpha"] < 1.0 for r in a.rows)  # a step was shortened
+    assert len(made) == a.iterations  # one tangent per solve, none for the converged one
+    assert asked.count(LAZY) > len(made)

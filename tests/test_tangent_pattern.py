@@ -224,3 +224,41 @@ def test_few_formed_pairs_are_scattered_onto_the_linear_tangent(model):
         Kd = _direct(sc, U)
         assert abs(K - Kd).max() <= 1e-13 * abs(Kd).max()
     assert seen == {True, False}  # both ways were taken
+
+
+@pytest.mark.parametrize("model", ["rigid", "condensed"])
+def test_a_tangent_made_after_the_residual_is_the_evaluations_tangent(model):
+    """Scene.tangent after a residual-only evaluation at the same U forms the tangent from
+    that evaluation (no second law evaluation: ``counts["residuals"]`` unchanged): the same
+    bits as residual(U, tangent=True), in parts too; at another U than the last evaluation
+    it evaluates again."""
+    from fem_contact.kernels.newton import SplitMatrix
+
+    case = load_case(MACRO, specimen_overrides(6, 12) + [f'bodies.specimen.model="{model}"'])
+    sc = build(case).scene
+    sc.begin_step(np.zeros(sc.n_dofs))  # the open unbonded nodes are not searched (a run's)
+    rng = np.random.default_rng(4)
+
+    def same(A, B):
+        if isinstance(A, SplitMatrix):
+            return same(A.bodies, B.bodies) and same(A.rest, B.rest)
+        A, B = A.tocsr(), B.tocsr()
+        return (np.array_equal(A.indptr, B.indptr) and np.array_equal(A.indices, B.indices)
+                and np.array_equal(A.data.view(np.uint64), B.data.view(np.uint64)))
+
+    for parts in (False, True):
+        for amp in (0.0, 3e-11, 3e-10):  # elastic, a few and many bonds off their linear D
+            U = amp * rng.standard_normal(sc.n_dofs)
+            _, K_full, _ = sc.residual(U, tangent=True, parts=parts)
+            K_full = K_full.copy() if not isinstance(K_full, SplitMatrix) else SplitMatrix(
+                K_full.bodies, K_full.rest.copy())
+            R, _, _ = sc.residual(U, tangent=False, parts=parts)
+            n = sc.counts["residuals"]
+            K_after = sc.tangent(U, parts=parts)
+            assert sc.counts["residuals"] == n  # made from the evaluation
+            assert same(K_after, K_full)
+    U2 = 1e-10 * rng.standard_normal(sc.n_dofs)
+    sc.residual(U2, tangent=False)
+    n = sc.counts["residuals"]
+    sc.tangent(U2 + 1e-12)  # not the last evaluation's U: evaluated again
+    assert sc.counts["residuals"] == n + 1

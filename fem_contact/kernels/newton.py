@@ -852,6 +852,27 @@ def _ls_stall_reason(opts: NewtonOptions, rn: float, info: dict) -> str:
             f"(|R| = {rn:.3e})")
 
 
+#: ``fun(u, t, LAZY)``: the residual now, the tangent when a solve needs it (a fun may
+#: return a :class:`LazyTangent` in place of K, and None for q; one that does not know
+#: LAZY takes it as True)
+LAZY = "lazy"
+
+
+class LazyTangent:
+    """``(K, q)`` made on the first :meth:`get` (``make()``), for an iterate whose
+    tangent may not be needed: the one that converges, or a full step that the line
+    search then shortens (measured on the 1250-disk rigid compression: 969 of its 2515
+    tangents)."""
+
+    def __init__(self, make):
+        self._make, self._value = make, None
+
+    def get(self):
+        if self._value is None:
+            self._value = self._make()
+        return self._value
+
+
 def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float = 0.0,
                 solver: DirectSolver | None = None) -> NewtonResult:
     """Newton on the extended system R(u, t) = 0, g(u, t) = 0 (path following).
@@ -879,7 +900,7 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
     solver = solver or DirectSolver(opts.linear_solver)
     u = np.array(u0, dtype=float)
     t = float(t0)
-    R, K, q, info = fun(u, t, True)
+    R, K, q, info = fun(u, t, LAZY)
     g, g_u, g_t = constraint(u, t)
     rows: list[dict] = []
     e0 = None
@@ -947,6 +968,8 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
         if it == opts.max_iterations:
             rows.append(row)
             break
+        if isinstance(K, LazyTangent):
+            K, q = K.get()
         ab = solver.solve(K, -np.column_stack([R, q]))
         a, b = ab[:, 0], ab[:, 1]
         dt = None
@@ -980,7 +1003,7 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
         alpha = 1.0
         m0 = merit(R, g)
         u_new, t_new = u + du, t + dt
-        R_new, K_new, q_new, info_new = pre if pre is not None else fun(u_new, t_new, True)
+        R_new, K_new, q_new, info_new = pre if pre is not None else fun(u_new, t_new, LAZY)
         g_new, gu_new, gt_new = constraint(u_new, t_new)
         m_new = merit(R_new, g_new)
         if opts.line_search and not (m_new <= (1.0 - opts.ls_beta) * m0) and m0 > 0:
@@ -1004,7 +1027,8 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
             (m_new, alpha, u_new, t_new, R_new, K_new, q_new, info_new,
              g_new, gu_new, gt_new) = best
             if K_new is None or last != alpha:
-                R_new, K_new, q_new, info_new = fun(u_new, t_new, True)
+                # (the last trial's point: its evaluation answers again, stepper's reuse)
+                R_new, K_new, q_new, info_new = fun(u_new, t_new, LAZY)
         row["alpha"] = alpha
         rows.append(row)
         u, t, R, K, q, info = u_new, t_new, R_new, K_new, q_new, info_new

@@ -34,6 +34,7 @@ Variants (``algorithm``):
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -254,6 +255,9 @@ class ContactInterface:
         self._apart = None
         self.skipped = 0  # unbonded slave nodes the last evaluation did not search
         self.last: ContactEvaluation | None = None
+        # the last evaluation's kinematics and law output when it made no tangent (for
+        # tangent_of_last), "empty" when it had no pairs
+        self._last_st = None
         self._last_flags = np.zeros(S, dtype=np.uint8)  # per slave, previous evaluation
         self.changes = 0  # slave nodes whose state flags changed since the last evaluation
         self.freeze_breakage = False  # see evaluate(); set by the stepper against cycling
@@ -512,6 +516,7 @@ class ContactInterface:
         self._apart = None
         self._pieces = None
         self.last = None
+        self._last_st = None
         self.changes = 0
         self.freeze_breakage = False
         self.broke_in_step = np.zeros(S, dtype=bool)
@@ -711,6 +716,7 @@ class ContactInterface:
             self.changes = int(np.count_nonzero(flags != self._last_flags))
             self._last_flags = flags
             self.last = ev
+            self._last_st = "empty"
             return ev
         # the bonds: linear kinematics in their fixed frames, gd = g - g_0 and sd the slip
         # in the bond frame from the stress-free state; with the compiled pass (bonds only,
@@ -790,45 +796,22 @@ class ContactInterface:
         pdofs = np.concatenate([tp.pdofs, f_pdofs]) if len(f_sl) else tp.pdofs
 
         K_pairs = K_lin = None
+        self._last_st = None
         if self.algorithm == "one_pass" or self._pieces is None:
             apart = linear_apart and tangent and tp.lin is not None
+            Ke = None
             if res_fused is not None and not (tangent and not apart):
-                res, Ke = res_fused, None  # the same expression, evaluated in the pass
+                res = res_fused  # the same expression, evaluated in the pass
             else:
                 res, Ke = nts.element_vectors(kin, out.sigma_n, out.tau, out.D, weights,
                                               law.l_n, law.l_t, tangent=tangent and not apart)
-            if apart:
-                E, G = law.linear_moduli()
-                D = out.D
-                if lin_fused is not None:  # the same comparisons, made in the pass
-                    K_pairs = np.flatnonzero(~lin_fused)
-                else:
-                    lin_ok = np.zeros(m, dtype=bool)
-                    lin_ok[:nt] = ((D[:nt, 0, 0] == E) & (D[:nt, 1, 1] == G)
-                                   & (D[:nt, 0, 1] == 0.0) & (D[:nt, 1, 0] == 0.0))
-                    K_pairs = np.flatnonzero(~lin_ok)
-                K_lin = tp.lin
-                a = K_pairs
-                # the free pairs (after the bonds) are all in K_pairs: their Hessians too
-                kin_a = None if not len(a) else nts.Kinematics(
-                    kin.g[a], kin.xi[a], kin.s[a], kin.normal[a], kin.tangent[a],
-                    kin.length[a], kin.dg[a], kin.ds[a], kin.d2g, kin.d2s, fixed=kin.fixed[a])
-                Ke = (np.zeros((0, 6, 6)) if kin_a is None else  # (every pair linear)
-                      nts.element_vectors(kin_a, out.sigma_n[a], out.tau[a], D[a],
-                                          weights[a], law.l_n, law.l_t)[1])
+            st = (kin, out, weights, lin_fused, pdofs, nt, m)
+            if tangent:
+                K_rows, K_cols, K_vals, K_pairs, K_lin = self._tangent_values(st, apart, Ke)
+            else:
+                self._last_st = st  # for tangent_of_last
             rows = pdofs.reshape(-1)
             vals = res.reshape(-1)
-            if tangent:
-                # the same pairs on the same segments: the same index arrays (the scene
-                # then reuses its tangent's pattern, Scene.TangentPattern)
-                kp = self._k_pattern
-                if kp is not None and np.array_equal(kp[0], pdofs):
-                    K_rows, K_cols = kp[1], kp[2]
-                else:
-                    K_rows = np.repeat(pdofs, 6, axis=1).reshape(-1)
-                    K_cols = np.tile(pdofs, (1, 6)).reshape(-1)
-                    self._k_pattern = (pdofs, K_rows, K_cols)
-                K_vals = Ke.reshape(-1)
         else:
             rows, vals, K_rows, K_cols, K_vals = self._assemble_pieces(
                 p_sl, pdofs, kin, out, tangent)
@@ -839,6 +822,73 @@ class ContactInterface:
                                fused is not None and residual_out is not None)
         self.last = ev
         return ev
+
+    def _tangent_values(self, st, apart, Ke=None):
+        """``(K_rows, K_cols, K_vals, K_pairs, K_lin)`` of an evaluation from its
+        kinematics and law output ``st`` (``apart``: the bonds answering their linear
+        tangent are not formed, see :meth:`evaluate`; ``Ke``: every pair's, when made
+        already)."""
+        kin, out, weights, lin_fused, pdofs, nt, m = st
+        law, tp = self.law, self._tied_pairs()
+        K_pairs = K_lin = None
+        if apart:
+            E, G = law.linear_moduli()
+            D = out.D
+            if lin_fused is not None:  # the same comparisons, made in the pass
+                K_pairs = np.flatnonzero(~lin_fused)
+            else:
+                lin_ok = np.zeros(m, dtype=bool)
+                lin_ok[:nt] = ((D[:nt, 0, 0] == E) & (D[:nt, 1, 1] == G)
+                               & (D[:nt, 0, 1] == 0.0) & (D[:nt, 1, 0] == 0.0))
+                K_pairs = np.flatnonzero(~lin_ok)
+            K_lin = tp.lin
+            a = K_pairs
+            # the free pairs (after the bonds) are all in K_pairs: their Hessians too
+            kin_a = None if not len(a) else nts.Kinematics(
+                kin.g[a], kin.xi[a], kin.s[a], kin.normal[a], kin.tangent[a],
+                kin.length[a], kin.dg[a], kin.ds[a], kin.d2g, kin.d2s, fixed=kin.fixed[a])
+            Ke = (np.zeros((0, 6, 6)) if kin_a is None else  # (every pair linear)
+                  nts.element_vectors(kin_a, out.sigma_n[a], out.tau[a], D[a],
+                                      weights[a], law.l_n, law.l_t)[1])
+        elif Ke is None:
+            Ke = nts.element_vectors(kin, out.sigma_n, out.tau, out.D, weights, law.l_n,
+                                     law.l_t)[1]
+        # the same pairs on the same segments: the same index arrays (the scene then
+        # reuses its tangent's pattern, Scene.TangentPattern)
+        kp = self._k_pattern
+        if kp is not None and np.array_equal(kp[0], pdofs):
+            K_rows, K_cols = kp[1], kp[2]
+        else:
+            K_rows = np.repeat(pdofs, 6, axis=1).reshape(-1)
+            K_cols = np.tile(pdofs, (1, 6)).reshape(-1)
+            self._k_pattern = (pdofs, K_rows, K_cols)
+        return K_rows, K_cols, Ke.reshape(-1), K_pairs, K_lin
+
+    def tangent_of_last(self, *, linear_apart: bool = False):
+        """The tangent of the last evaluation, made without the tangent
+        (``evaluate(U, tangent=False)``), as ``evaluate(U, tangent=True)`` would have
+        given it (the same functions on the same numbers: the same bits), without
+        evaluating the law again: :attr:`last` then holds it too. ``None`` where it cannot:
+        the last evaluation had its tangent or was not one-pass, or a pair in contact
+        outside the bonds needs the Hessians it did not make."""
+        st = self._last_st
+        if st is None:
+            return None
+        if isinstance(st, str):  # no pairs: no tangent entries
+            return self.last
+        kin = st[0]
+        if kin.d2g is None:
+            if kin.fixed is None or not kin.fixed.all():
+                return None
+            z66 = np.zeros((0, 6, 6))  # bonds only: fixed frames, no Hessians
+            kin = dataclasses.replace(kin, d2g=z66, d2s=z66)
+            st = (kin,) + st[1:]
+        apart = linear_apart and self._tied_pairs().lin is not None
+        K_rows, K_cols, K_vals, K_pairs, K_lin = self._tangent_values(st, apart)
+        self._last_st = None
+        self.last = dataclasses.replace(self.last, K_rows=K_rows, K_cols=K_cols,
+                                        K_vals=K_vals, K_pairs=K_pairs, K_lin=K_lin)
+        return self.last
 
     def _fused(self, law) -> bool:
         """Whether the bonds can be evaluated in one compiled pass (:meth:`_bonds_fused`):

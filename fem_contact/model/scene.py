@@ -257,6 +257,9 @@ class _Memo:
     K: object
     parts: bool
     info: dict
+    # each interface's residual-only evaluation (ContactInterface._last_st), for a
+    # tangent made afterwards from it (Scene.tangent)
+    states: tuple = ()
 
 
 @dataclass
@@ -274,7 +277,7 @@ class Scene:
         # vectors) and in assembly (scatter, sparse matrix, node map) by residual()
         self.timing = {"contact": 0.0, "assembly": 0.0}
         # residual() calls computed, with a tangent, and answered by the last one (_memo)
-        self.counts = {"residuals": 0, "tangents": 0, "repeated": 0}
+        self.counts = {"residuals": 0, "tangents": 0, "repeated": 0, "tangents_after": 0}
         self._memo = None  # the last evaluation (_Memo) while the history it used holds
         self._pattern = None  # TangentPattern of the last tangent's contact entries
         self._K_base = None  # the tangent's constant part (_tangent_base)
@@ -570,16 +573,7 @@ class Scene:
             failed |= bool(np.any(ev.failed))
         if self.T is not None:
             R += self.TT @ Rc
-        K = None
-        if tangent:
-            base = self._tangent_base()
-            if parts and self.stabilisation is None:  # then base is K_bodies
-                rest = (self._contact_pattern(rows, cols, base).contact_matrix(vals, pairs, lins)
-                        if rows else sp.csr_matrix(base.shape))
-                K = SplitMatrix(self.K_bodies, rest)
-            else:
-                K = (self._contact_tangent(nc, rows, cols, vals, base, pairs, lins) if rows
-                     else base.copy())
+        K = self._assemble(nc, rows, cols, vals, pairs, lins, parts) if tangent else None
         if self.stabilisation is not None:
             k, idx, U_n = self.stabilisation
             R[idx] += k * (U[idx] - U_n[idx])
@@ -592,8 +586,54 @@ class Scene:
                 "signature": hash(b"".join(i._last_flags.tobytes() for i in self.interfaces))}
         if reasons:
             info["failed_reason"] = "local return mapping failed at " + "; ".join(reasons)
-        self._memo = _Memo(U.copy(), R.copy(), K, parts, dict(info))
+        self._memo = _Memo(U.copy(), R.copy(), K, parts, dict(info),
+                           () if tangent else tuple(i._last_st for i in self.interfaces))
         return R, K, info
+
+    def _assemble(self, nc, rows, cols, vals, pairs, lins, parts):
+        """The tangent from the interfaces' entries (as :meth:`residual` returns it)."""
+        base = self._tangent_base()
+        if parts and self.stabilisation is None:  # then base is K_bodies
+            rest = (self._contact_pattern(rows, cols, base).contact_matrix(vals, pairs, lins)
+                    if rows else sp.csr_matrix(base.shape))
+            return SplitMatrix(self.K_bodies, rest)
+        return (self._contact_tangent(nc, rows, cols, vals, base, pairs, lins) if rows
+                else base.copy())
+
+    def tangent(self, U, parts: bool = False):
+        """The tangent at U: when the last evaluation was :meth:`residual` at this U bit for
+        bit without a tangent, and nothing has changed since (as ``reuse``), it is made from
+        that evaluation's kinematics and law output (ContactInterface.tangent_of_last: the
+        same bits as an evaluation with the tangent, without the law's second evaluation);
+        else by a new evaluation (which also makes the interfaces' trial history U's).
+        Counted in ``counts["tangents"]`` either way (``counts["tangents_after"]``: made
+        afterwards)."""
+        m = self._memo
+        if (m is not None and m.K is None and m.states
+                and len(m.states) == len(self.interfaces)
+                and all(i._last_st is st for i, st in zip(self.interfaces, m.states, strict=True))
+                and np.array_equal(m.U, U)):
+            t0 = time.perf_counter()
+            evs = [i.tangent_of_last(linear_apart=True) for i in self.interfaces]
+            t1 = time.perf_counter()
+            if all(ev is not None for ev in evs):
+                rows, cols, vals, pairs, lins = [], [], [], [], []
+                for ev in evs:
+                    if len(ev.rows):
+                        rows.append(ev.K_rows)
+                        cols.append(ev.K_cols)
+                        vals.append(ev.K_vals)
+                        pairs.append(ev.K_pairs)
+                        lins.append(ev.K_lin)
+                nc = self.T.shape[0] if self.T is not None else self.n_dofs
+                K = self._assemble(nc, rows, cols, vals, pairs, lins, parts)
+                self.counts["tangents"] += 1
+                self.counts["tangents_after"] += 1
+                self._memo = _Memo(m.U, m.R, K, parts, m.info)
+                self.timing["contact"] += t1 - t0
+                self.timing["assembly"] += time.perf_counter() - t1
+                return K
+        return self.residual(U, tangent=True, parts=parts)[1]
 
     def _bodies_apply(self, U):
         """``K_bodies U``: bodies that apply their stiffness themselves (condensed disk

@@ -36,6 +36,7 @@ takes, bit for bit.
 
 from __future__ import annotations
 
+import functools
 import logging
 import time as _time
 from dataclasses import dataclass, field
@@ -45,7 +46,9 @@ import scipy.sparse as sp
 
 from fem_contact.errors import SingularTangentError
 from fem_contact.kernels.newton import (
+    LAZY,
     DirectSolver,
+    LazyTangent,
     NewtonOptions,
     SplitMatrix,
     newton,
@@ -339,18 +342,33 @@ class Stepper:
             U[fixed] = self.prescribed_values(t)
             U[free] = uf
             F = self.external_forces(t)
-            R, K, info = scene.residual(U, tangent=tangent, parts=self._parts)
+            # LAZY (newton.newton_path): the residual now (the last evaluation's answer when
+            # it was at this U: Scene.residual's reuse), the tangent when a solve needs it
+            lazy = tangent == LAZY
+            R, K, info = scene.residual(U, tangent=bool(tangent) and not lazy,
+                                        parts=self._parts, reuse=lazy)
             react = float(np.linalg.norm(R[fixed])) if len(fixed) else 0.0
             info["force_scale"] = max(react, float(np.linalg.norm(F[free])))
             info["noise_floor"] = self._noise_floor(U)
             info["constraint_scale"] = constraint_scale()
             if not tangent:
                 return R[free] - F[free], None, None, info
+            if lazy:
+                return R[free] - F[free], LazyTangent(
+                    functools.partial(self._path_tangent, U.copy(), t, state["dir"])), None, info
             dUd, dF = self._rates(t, state["dir"])
             Kff, Kfd = self._blocks.split(K)
             return R[free] - F[free], Kff, Kfd @ dUd - dF[free], info
 
         return fun, state
+
+    def _path_tangent(self, U, t, direction):
+        """``(K_ff, q)`` at (U, t) for path following (the lazy half of ``_fun_path``'s fun:
+        made from the residual's evaluation when that was the last one, Scene.tangent)."""
+        K = self.scene.tangent(U, parts=self._parts)
+        dUd, dF = self._rates(t, direction)
+        Kff, Kfd = self._blocks.split(K)
+        return Kff, Kfd @ dUd - dF[self.free]
 
     # a retried path step takes the first attempt's predictor (the same state: the same
     # predictor); off only to test that it changes nothing
