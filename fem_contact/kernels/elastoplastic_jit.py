@@ -373,6 +373,29 @@ def kernel(eps_n, eps_t, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm, ape
         D[i, 0, 1] = 0.0
 
 
+@_jit_inline
+def _gap_slip(U, pdofs, dg, ds, p):
+    """Pair ``p``'s gap change and slip, ``dg[p] . u`` and ``ds[p] . u`` with ``u =
+    U[pdofs[p]]``, summed left to right (:func:`dot_rows`)."""
+    g = dg[p, 0] * U[pdofs[p, 0]]
+    s = ds[p, 0] * U[pdofs[p, 0]]
+    for j in range(1, 6):
+        g += dg[p, j] * U[pdofs[p, j]]
+        s += ds[p, j] * U[pdofs[p, j]]
+    return g, s
+
+
+@_jit_inline
+def _residual(res, rc, scatter, pdofs, dg, ds, p, w, sn, t):
+    """Pair ``p``'s residual vector ``w (-sigma_n dg + tau ds)`` into ``res[p]``, and added
+    into ``rc`` at its DOFs when ``scatter``."""
+    for j in range(6):
+        r = w * (-sn * dg[p, j] + t * ds[p, j])
+        res[p, j] = r
+        if scatter:
+            rc[pdofs[p, j]] += r
+
+
 @_jit_entry
 def bonds(U, pdofs, l_n, l_t, idx, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm,
           apex_break, E_lin, G_lin, weights, dg, ds, gd, sd, sigma_n, tau, D, flags,
@@ -389,11 +412,7 @@ def bonds(U, pdofs, l_n, l_t, idx, epsnp0, etp0, ac0, atn0, as0, bonded, broken0
     added into ``rc`` at their DOFs, pair after pair (``np.bincount``'s order)."""
     for p in range(pdofs.shape[0]):
         i = idx[p]
-        g = dg[p, 0] * U[pdofs[p, 0]]
-        s = ds[p, 0] * U[pdofs[p, 0]]
-        for j in range(1, 6):
-            g += dg[p, j] * U[pdofs[p, j]]
-            s += ds[p, j] * U[pdofs[p, j]]
+        g, s = _gap_slip(U, pdofs, dg, ds, p)
         gd[p] = g
         sd[p] = s
         en = -g / l_n
@@ -419,12 +438,7 @@ def bonds(U, pdofs, l_n, l_t, idx, epsnp0, etp0, ac0, atn0, as0, bonded, broken0
         t_as[i] = a_s
         t_broken[i] = brk
         t_eps_t[i] = et
-        w = weights[p]
-        for j in range(6):
-            r = w * (-sn * dg[p, j] + t * ds[p, j])
-            res[p, j] = r
-            if scatter:
-                rc[pdofs[p, j]] += r
+        _residual(res, rc, scatter, pdofs, dg, ds, p, weights[p], sn, t)
 
 
 @_jit_entry
@@ -438,11 +452,7 @@ def tied(U, pdofs, l_n, l_t, idx, bonded, E_n, E_t, weights, dg, ds, gd, sd, sig
     ``lin`` (``D == diag(E_n, E_t)``). The same expressions as ``TiedPenalty.update``."""
     for p in range(pdofs.shape[0]):
         i = idx[p]
-        g = dg[p, 0] * U[pdofs[p, 0]]
-        s = ds[p, 0] * U[pdofs[p, 0]]
-        for j in range(1, 6):
-            g += dg[p, j] * U[pdofs[p, j]]
-            s += ds[p, j] * U[pdofs[p, j]]
+        g, s = _gap_slip(U, pdofs, dg, ds, p)
         gd[p] = g
         sd[p] = s
         en = -g / l_n
@@ -463,12 +473,7 @@ def tied(U, pdofs, l_n, l_t, idx, bonded, E_n, E_t, weights, dg, ds, gd, sd, sig
         lin[p] = Dnn == E_n and Dtt == E_t
         t_eps_t[i] = et
         t_etp[i] = 0.0 if b else et
-        w = weights[p]
-        for j in range(6):
-            r = w * (-sn * dg[p, j] + t * ds[p, j])
-            res[p, j] = r
-            if scatter:
-                rc[pdofs[p, j]] += r
+        _residual(res, rc, scatter, pdofs, dg, ds, p, weights[p], sn, t)
 
 
 @_jit_entry
