@@ -204,10 +204,22 @@ def test_a_repeated_evaluation_answers_as_a_new_one():
 def test_few_formed_pairs_are_scattered_onto_the_linear_tangent(model):
     """Few bonds off their linear tangent (fewer than LIN_COLUMNS_MAX of the values): their
     differences from the linear values are scattered column by column onto the constant
-    part plus the linear values' entries (dense_jit.add_columns); many: ``M`` on all
-    values. Both are the direct assembly to round-off, and so is the same tangent after
-    the linear values' entries were kept for another one."""
+    part plus the linear values' entries (dense_jit.add_columns, no product with ``M``);
+    many: ``M`` on all values. Both are the direct assembly to round-off, and so is the
+    same tangent after the linear values' entries were kept for another one."""
     from fem_contact.model import scene as scene_mod
+
+    class Counting:  # M, counting its products
+        def __init__(self, A):
+            self.A, self.products = A, 0
+
+        def __matmul__(self, x):
+            self.products += 1
+            return self.A @ x
+
+        @property
+        def shape(self):
+            return self.A.shape
 
     case = load_case(MACRO, specimen_overrides(6, 12) + [f'bodies.specimen.model="{model}"'])
     sc = build(case).scene
@@ -215,12 +227,18 @@ def test_few_formed_pairs_are_scattered_onto_the_linear_tangent(model):
     nt = len(iface._tied_pairs().idx)
     rng = np.random.default_rng(2)
     seen = set()
-    for amp in (3e-11, 3e-10, 3e-11):
+    for k, amp in enumerate((3e-11, 3e-10, 3e-11)):
         U = amp * rng.standard_normal(sc.n_dofs)
+        if k == 1:  # the pattern and the linear values' product made: count from here
+            M = sc._pattern.M = Counting(sc._pattern.M)
         _, K, _ = sc.residual(U)
         ev = iface.last
         frac = len(ev.K_pairs) / (nt + sum(len(i.last.pair_slave) for i in sc.interfaces[1:]))
-        seen.add(frac <= scene_mod.LIN_COLUMNS_MAX)
+        few = frac <= scene_mod.LIN_COLUMNS_MAX
+        seen.add(few)
+        if k:
+            assert M.products == (0 if few else 1)  # M on all values only when many
+            M.products = 0
         Kd = _direct(sc, U)
         assert abs(K - Kd).max() <= 1e-13 * abs(Kd).max()
     assert seen == {True, False}  # both ways were taken

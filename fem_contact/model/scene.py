@@ -225,9 +225,14 @@ class TangentPattern:
                 dense_jit.add_columns(data, self.hit, Mc.indptr, Mc.indices, Mc.data, col,
                                       corr)
                 return self._csr(data)
+            w = self._lin[2].copy()  # many pairs formed: M on all values
+            w[col] = np.concatenate(vals)
+            contact = self.M @ w
+        else:
+            contact = self._contact_values(vals)
         data = self.base_data.copy()
         # (the hit entries are distinct: add.at is a faster scatter than fancy +=)
-        np.add.at(data, self.hit, self._contact_values(vals, pairs, lins))
+        np.add.at(data, self.hit, contact)
         return self._csr(data)
 
     def _csr(self, data):
@@ -609,6 +614,9 @@ class Scene:
         Counted in ``counts["tangents"]`` either way (``counts["tangents_after"]``: made
         afterwards)."""
         m = self._memo
+        if (m is not None and m.K is not None and m.parts == parts
+                and np.array_equal(m.U, U)):  # made already
+            return m.K
         if (m is not None and m.K is None and m.states
                 and len(m.states) == len(self.interfaces)
                 and all(i._last_st is st for i, st in zip(self.interfaces, m.states, strict=True))
