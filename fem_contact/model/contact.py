@@ -722,8 +722,9 @@ class ContactInterface:
         # in the bond frame from the stress-free state; with the compiled pass (bonds only,
         # the paper's law compiled) formed in it, with the law and the residual vectors
         fused = None
-        if not len(f_sl) and self._fused(law):
-            fused = self._bonds_fused(tp, U, trial, residual_out)
+        compiled = None if len(f_sl) else self._fused(law)
+        if compiled is not None:
+            fused = compiled(tp, U, trial, residual_out)
             gd, sd = fused[2], fused[3]
         else:
             u6 = U[tp.pdofs]
@@ -832,11 +833,11 @@ class ContactInterface:
         law, tp = self.law, self._tied_pairs()
         K_pairs = K_lin = None
         if apart:
-            E, G = law.linear_moduli()
             D = out.D
             if lin_fused is not None:  # the same comparisons, made in the pass
                 K_pairs = np.flatnonzero(~lin_fused)
             else:
+                E, G = law.linear_moduli()
                 lin_ok = np.zeros(m, dtype=bool)
                 lin_ok[:nt] = ((D[:nt, 0, 0] == E) & (D[:nt, 1, 1] == G)
                                & (D[:nt, 0, 1] == 0.0) & (D[:nt, 1, 0] == 0.0))
@@ -890,14 +891,18 @@ class ContactInterface:
                                         K_vals=K_vals, K_pairs=K_pairs, K_lin=K_lin)
         return self.last
 
-    def _fused(self, law) -> bool:
-        """Whether the bonds can be evaluated in one compiled pass (:meth:`_bonds_fused`):
-        the paper's law compiled (``ElastoPlastic`` with quadratic hardening and a constant
-        G, numba available) on its own history fields, with one-pass residuals."""
-        return ((getattr(law, "_jit_params", None) is not None or type(law) is TiedPenalty)
-                and elastoplastic_jit.ENABLED and elastoplastic_jit.AVAILABLE
+    def _fused(self, law):
+        """The compiled pass that evaluates the bonds at once, or None: :meth:`_bonds_fused`
+        for the paper's law compiled (``ElastoPlastic`` with quadratic hardening and a
+        constant G), :meth:`_tied_fused` for glue (``TiedPenalty``); numba available, the
+        law on its own history fields, one-pass residuals."""
+        if not (elastoplastic_jit.ENABLED and elastoplastic_jit.AVAILABLE
                 and (self.algorithm == "one_pass" or self._pieces is None)
-                and set(self.state) == set(law.state_fields))
+                and set(self.state) == set(law.state_fields)):
+            return None
+        if getattr(law, "_jit_params", None) is not None:
+            return self._bonds_fused
+        return self._tied_fused if type(law) is TiedPenalty else None
 
     def _bonds_fused(self, tp, U, trial, rc=None):
         """The bonds' kinematics, law and residual vectors in one pass
@@ -910,8 +915,6 @@ class ContactInterface:
         residual; the gather and the gap were another ~0.4 ms). Returns ``(LawResult, res
         (m, 6), gd, sd, lin)``, ``lin``: the pairs whose ``D`` is the law's linear one."""
         law, st, idx = self.law, self.state, tp.idx
-        if type(law) is TiedPenalty:
-            return self._tied_fused(tp, U, trial, rc)
         broken0 = st["broken"]
         if self.freeze_breakage and self.broke_in_step[idx].any():
             # remedy for active-set cycling: a bond that broke in an earlier iteration of

@@ -552,7 +552,7 @@ class Scene:
         Uc = self.contact_U(U)
         nc = len(Uc)
         Rc = np.zeros(nc) if self.T is not None else R
-        rows, cols, vals, pairs, lins = [], [], [], [], []
+        with_entries = []  # the evaluations with tangent entries
         failed = False
         reasons = []
         for iface in self.interfaces:
@@ -570,15 +570,11 @@ class Scene:
                 if not ev.scattered:
                     np.add.at(Rc, ev.rows, ev.res)
                 if tangent:
-                    rows.append(ev.K_rows)
-                    cols.append(ev.K_cols)
-                    vals.append(ev.K_vals)
-                    pairs.append(ev.K_pairs)
-                    lins.append(ev.K_lin)
+                    with_entries.append(ev)
             failed |= bool(np.any(ev.failed))
         if self.T is not None:
             R += self.TT @ Rc
-        K = self._assemble(nc, rows, cols, vals, pairs, lins, parts) if tangent else None
+        K = self._assemble(with_entries, parts) if tangent else None
         if self.stabilisation is not None:
             k, idx, U_n = self.stabilisation
             R[idx] += k * (U[idx] - U_n[idx])
@@ -595,14 +591,20 @@ class Scene:
                            () if tangent else tuple(i._last_st for i in self.interfaces))
         return R, K, info
 
-    def _assemble(self, nc, rows, cols, vals, pairs, lins, parts):
-        """The tangent from the interfaces' entries (as :meth:`residual` returns it)."""
+    def _assemble(self, evs, parts):
+        """The tangent (as :meth:`residual` returns it) from the entries of the interfaces'
+        evaluations ``evs`` (those with pairs)."""
+        rows = [ev.K_rows for ev in evs]
+        cols = [ev.K_cols for ev in evs]
+        vals = [ev.K_vals for ev in evs]
+        pairs = [ev.K_pairs for ev in evs]
+        lins = [ev.K_lin for ev in evs]
         base = self._tangent_base()
         if parts and self.stabilisation is None:  # then base is K_bodies
             rest = (self._contact_pattern(rows, cols, base).contact_matrix(vals, pairs, lins)
                     if rows else sp.csr_matrix(base.shape))
             return SplitMatrix(self.K_bodies, rest)
-        return (self._contact_tangent(nc, rows, cols, vals, base, pairs, lins) if rows
+        return (self._contact_tangent(rows, cols, vals, base, pairs, lins) if rows
                 else base.copy())
 
     def tangent(self, U, parts: bool = False):
@@ -625,16 +627,7 @@ class Scene:
             evs = [i.tangent_of_last(linear_apart=True) for i in self.interfaces]
             t1 = time.perf_counter()
             if all(ev is not None for ev in evs):
-                rows, cols, vals, pairs, lins = [], [], [], [], []
-                for ev in evs:
-                    if len(ev.rows):
-                        rows.append(ev.K_rows)
-                        cols.append(ev.K_cols)
-                        vals.append(ev.K_vals)
-                        pairs.append(ev.K_pairs)
-                        lins.append(ev.K_lin)
-                nc = self.T.shape[0] if self.T is not None else self.n_dofs
-                K = self._assemble(nc, rows, cols, vals, pairs, lins, parts)
+                K = self._assemble([ev for ev in evs if len(ev.rows)], parts)
                 self.counts["tangents"] += 1
                 self.counts["tangents_after"] += 1
                 self._memo = _Memo(m.U, m.R, K, parts, m.info)
@@ -678,7 +671,7 @@ class Scene:
             self._K_base = K
         return self._K_base
 
-    def _contact_tangent(self, nc, rows, cols, vals, base, pairs=None, lins=None):
+    def _contact_tangent(self, rows, cols, vals, base, pairs=None, lins=None):
         """``base + T^T K_c T`` of the contact entries, always through a TangentPattern
         (built for new pairs, reused while they hold): the tangent's round-off then depends
         on the current entries only, not on what was evaluated before, so that a resumed

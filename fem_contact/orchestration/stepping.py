@@ -356,19 +356,20 @@ class Stepper:
             if lazy:
                 return R[free] - F[free], LazyTangent(
                     functools.partial(self._path_tangent, U.copy(), t, state["dir"])), None, info
-            dUd, dF = self._rates(t, state["dir"])
-            Kff, Kfd = self._blocks.split(K)
-            return R[free] - F[free], Kff, Kfd @ dUd - dF[free], info
+            return (R[free] - F[free], *self._path_blocks(K, t, state["dir"]), info)
 
         return fun, state
+
+    def _path_blocks(self, K, t, direction):
+        """``(K_ff, q)`` of the tangent K at load factor t, ``q = dR_f/dt``."""
+        dUd, dF = self._rates(t, direction)
+        Kff, Kfd = self._blocks.split(K)
+        return Kff, Kfd @ dUd - dF[self.free]
 
     def _path_tangent(self, U, t, direction):
         """``(K_ff, q)`` at (U, t) for path following (the lazy half of ``_fun_path``'s fun:
         made from the residual's evaluation when that was the last one, Scene.tangent)."""
-        K = self.scene.tangent(U, parts=self._parts)
-        dUd, dF = self._rates(t, direction)
-        Kff, Kfd = self._blocks.split(K)
-        return Kff, Kfd @ dUd - dF[self.free]
+        return self._path_blocks(self.scene.tangent(U, parts=self._parts), t, direction)
 
     # a retried path step takes the first attempt's predictor (the same state: the same
     # predictor); off only to test that it changes nothing
@@ -389,12 +390,9 @@ class Stepper:
         if self._last_inc is None:
             _, K0, q0, _ = fun(uf_n, t, True)
             return K0, q0
-        free = self.free
         R, K, _ = self.scene.residual(U + self.DIRECTIONAL_EPS * self._last_inc, tangent=True,
                                       parts=self._parts)
-        dUd, dF = self._rates(t, 1.0)
-        Kff, Kfd = self._blocks.split(K)
-        return Kff, Kfd @ dUd - dF[free]
+        return self._path_blocks(K, t, 1.0)
 
     def _tangent_increment(self, U, t, t_new):
         """Free-DOF increment of the linearised response at the converged state (U, t) to
