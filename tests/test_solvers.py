@@ -430,8 +430,8 @@ def test_an_update_does_not_depend_on_the_blas_thread_count():
     LU of the 190 x 190 capacitance matrix, Z's 190 columns solved at once, Z w), and the
     last bits depend on the split, which made a resumed run (a fresh process) differ from
     the uninterrupted one (tests/test_resume.py, the micro compression from step 14). The
-    update's dense part is done by kernels/dense_jit.py, and Z one column per solve;
-    with the BLAS calls this test fails."""
+    update's dense part is done by kernels/dense_jit.py, and Z by the compiled block solve
+    (kernels/triangular_jit.py); with the BLAS calls this test fails."""
     import os
     import subprocess
 
@@ -443,3 +443,74 @@ def test_an_update_does_not_depend_on_the_blas_thread_count():
         assert p.returncode == 0, p.stderr
         out.append(p.stdout.strip())
     assert out[0] == out[1]
+
+
+@pytest.mark.parametrize("ordered", [True, False], ids=["nested dissection", "colamd"])
+@pytest.mark.parametrize("make", [_spd, _nonsymmetric], ids=["spd", "nonsymmetric"])
+def test_block_solves_with_superlus_factors(make, ordered):
+    """The compiled block solve (kernels/triangular_jit.py) answers with SuperLU's factors
+    what SuperLU's own solve does, to round-off, through the ordering, the equilibration
+    and SuperLU's two permutations, for blocks of right-hand sides and for unit columns
+    (the low-rank updates' columns of K0^-1); each column's answer does not depend on the
+    block it is solved in (bit for bit: the columns never mix), so neither do the updates."""
+    from fem_contact.kernels.newton import _nested_dissection
+
+    K = make(n=150, seed=3)
+    # mixed units (the equilibration matters) and an unsymmetric permutation of pivots
+    d = np.where(np.arange(K.shape[0]) % 3 == 2, 1e-3, 1.0)
+    K = sp.diags(d) @ K @ sp.diags(d)
+    s = DirectSolver("auto" if ordered else "superlu")
+    if ordered:
+        s._perm = _nested_dissection(sp.csc_matrix(K))
+    solve = s._factorise(sp.csc_matrix(K))
+    rng = np.random.default_rng(5)
+    B = rng.standard_normal((K.shape[0], 7))
+    X = solve.block(B)
+    assert X.shape == B.shape
+    assert np.abs(X - solve(B)).max() <= 1e-12 * np.abs(X).max()
+    assert _rel_residual(K, X, B) < 1e-12
+    for j in (0, 4):
+        assert np.array_equal(solve.block(B[:, j:j + 1])[:, 0], X[:, j])
+        assert np.array_equal(solve.block(np.ascontiguousarray(B[:, j])), X[:, j])
+    E = np.zeros((K.shape[0], 3))
+    E[[5, 60, 149], [0, 1, 2]] = 1.0
+    Z = solve.block(E)
+    assert np.abs(Z - solve(E)).max() <= 1e-12 * np.abs(Z).max()
+    assert np.array_equal(solve.block(E[:, 1:2]), Z[:, 1:2])
+
+
+def test_the_updates_columns_come_from_the_block_solve(monkeypatch):
+    """An update's new columns of K0^-1 are solved as one block by the compiled solve (not
+    SuperLU's column by column): the kept rows of Z^T equal the block solve's columns bit
+    for bit."""
+    import fem_contact.kernels.newton as nw
+
+    monkeypatch.setattr(nw, "UPDATE_BUDGET", 1e9)
+    K = _nonsymmetric()
+    s = DirectSolver("auto")
+    b = np.ones(K.shape[0])
+    s.solve(K, b)
+    calls = []
+    block = s._factor.block
+    s._factor.block = lambda E: calls.append(E.shape[1]) or block(E)
+    K2 = _changed(K, [3, 50])
+    s.solve(K2, b)
+    assert s.n_updates == 1 and calls == [s._cols.k]
+    E = np.zeros((K.shape[0], s._cols.k))
+    S = np.flatnonzero(s._cols.where >= 0)
+    E[S, s._cols.where[S]] = 1.0
+    assert np.array_equal(s._cols.ZT[:s._cols.k], block(E).T)
+
+
+def test_bench_triangular_table():
+    """`fem-contact bench triangular` on 6 x 12 rigid disks: both solves give the same
+    answers to round-off on every block."""
+    from fem_contact.interfaces.bench_specimen import bench_triangular
+    from fem_contact.interfaces.cli import _parser
+
+    assert _parser().parse_args(["bench", "triangular"]).name == "triangular"
+    text = bench_triangular(6, 12, columns=(1, 5), repeat=1)
+    rows = [r.strip("|").split("|") for r in text.splitlines()[-3:]]
+    assert [r[0].strip() for r in rows] == ["1 random", "5 random", "16 unit"]
+    for r in rows:
+        assert float(r[6]) < 1e-12 and float(r[7]) < 1e-10  # difference, residual

@@ -447,6 +447,11 @@ def main(args) -> int:
 
         text = bs.bench_updates(*((10, 20) if args.quick else (25, 50)),
                                 repeat=max(args.repeat, 5))
+    elif args.name == "triangular":
+        from fem_contact.interfaces import bench_specimen as bs
+
+        text = bs.bench_triangular(*((10, 20) if args.quick else (25, 50)),
+                                   repeat=max(args.repeat, 30))
     elif args.name == "stall":
         from fem_contact.interfaces import bench_specimen as bs
 

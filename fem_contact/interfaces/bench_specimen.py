@@ -502,3 +502,58 @@ def bench_updates(nx=25, ny=50, disks=(1, 4, 16, 48), repeat=5):
                    f"{q['up'] / q['new']:.2f} | {1e3 * q['up2']:.2f} | "
                    f"{q['up2'] / q['new']:.2f} | {q['diff']:.1e} | {q['res']:.1e} |")
     return "\n".join(out)
+
+
+def bench_triangular(nx=25, ny=50, columns=(1, 2, 4, 16, 64), repeat=30):
+    """Solves with the factors of the rigid macro specimen's tangent (at an elastic state,
+    the "auto" ordering and equilibration): SuperLU's own solve (on one BLAS thread, as the
+    low-rank updates called it for their columns before the compiled solve: its rounding
+    then does not depend on the thread count) against the compiled block solve
+    (kernels/triangular_jit.py) on blocks of ``columns`` random right-hand sides and
+    on 16 unit columns (a low-rank update's new columns of K0^-1); medians of ``repeat``
+    solves, the two timed alternately; the largest difference of the answers over the
+    largest entry, and the compiled answer's relative residual."""
+    from fem_contact.interfaces.config import load_case
+    from fem_contact.kernels.newton import DirectSolver, _nested_dissection, _one_blas_thread
+
+    case = load_case(MACRO, specimen_overrides(nx, ny) + ["output.vtk=false"])
+    sc, free, U, _ = elastic_state(case)
+    _, K, _ = sc.residual(U)
+    K0 = K[free][:, free].tocsc()
+    d = DirectSolver("auto")
+    d._perm = _nested_dissection(K0)
+    solve = d._factorise(K0)
+    n = K0.shape[0]
+    rng = np.random.default_rng(0)
+    cases = [(f"{k} random", rng.standard_normal((n, k))) for k in columns]
+    E = np.zeros((n, 16))
+    E[rng.choice(n, 16, replace=False), np.arange(16)] = 1.0
+    cases.append(("16 unit", E))
+    solve.block(cases[0][1])  # made (and compiled) before the timing
+    rows = []
+    for label, B in cases:
+        t_lu, t_jit = [], []
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            with _one_blas_thread():
+                x_lu = solve(B)
+            t1 = time.perf_counter()
+            x_jit = solve.block(B)
+            t_jit.append(time.perf_counter() - t1)
+            t_lu.append(t1 - t0)
+        k = B.shape[1]
+        rows.append({"rhs": label, "lu": statistics.median(t_lu),
+                     "jit": statistics.median(t_jit),
+                     "diff": float(np.abs(x_jit - x_lu).max() / np.abs(x_lu).max()),
+                     "res": float(np.max(np.linalg.norm(K0 @ x_jit - B, axis=0)
+                                         / np.linalg.norm(B, axis=0))), "k": k})
+    out = [f"solves with the factors of {nx} x {ny} rigid disks' tangent ({n} unknowns, "
+           f"{d.fill} entries in L + U), median of {repeat}", "",
+           "| right-hand sides | SuperLU's solve [ms] | per column [ms] | compiled block "
+           "solve [ms] | per column [ms] | ratio | difference | residual |",
+           "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for q in rows:
+        out.append(f"| {q['rhs']} | {1e3 * q['lu']:.3f} | {1e3 * q['lu'] / q['k']:.3f} | "
+                   f"{1e3 * q['jit']:.3f} | {1e3 * q['jit'] / q['k']:.3f} | "
+                   f"{q['jit'] / q['lu']:.2f} | {q['diff']:.1e} | {q['res']:.1e} |")
+    return "\n".join(out)

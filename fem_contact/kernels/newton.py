@@ -29,7 +29,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from fem_contact.errors import SingularTangentError
-from fem_contact.kernels import dense_jit
+from fem_contact.kernels import dense_jit, triangular_jit
 
 log = logging.getLogger(__name__)
 
@@ -342,15 +342,19 @@ class _Columns:
                 ZT = np.empty((min(max(2 * (k + len(new)), 64), UPDATE_COLUMNS_MAX), self.n))
                 ZT[:k] = self.ZT[:k]
                 self.ZT = ZT
-            # one block solve on one BLAS thread: SuperLU's solve of many right-hand sides
-            # goes through BLAS-3 calls whose rounding depends on the thread count
-            # (docs/linear_solvers.md); on one thread it is fixed, and about twice as
-            # fast as a solve per column (measured on the 1250-disk rigid tangent:
-            # 16 columns 26.1 -> 13.3 ms, 64 columns 96 -> 50 ms)
+            # one block solve: compiled loops over the factors (their rounding does not
+            # depend on the thread count, as that of SuperLU's BLAS-3 calls on many
+            # right-hand sides does: docs/linear_solvers.md) where the factors are
+            # SuperLU's, else on one BLAS thread (measured on the 1250-disk rigid tangent:
+            # 16 unit columns 10.0 ms with SuperLU's solve, 2.0 ms compiled)
             E = np.zeros((self.n, len(new)))
             E[new, np.arange(len(new))] = 1.0
-            with _one_blas_thread():
-                Z = self.solve(E)
+            block = getattr(self.solve, "block", None)
+            if block is not None:
+                Z = block(E)
+            else:
+                with _one_blas_thread():
+                    Z = self.solve(E)
             self.ZT[k:k + len(new)] = Z.T
             self.where[new] = np.arange(k, k + len(new))
             self.k = k + len(new)
@@ -446,10 +450,15 @@ class DirectSolver:
         if getattr(self, "_pardiso", None) is not None:
             self.release()
 
-    def _superlu(self, A, **options):
-        """SuperLU on the equilibrated ``A`` (:func:`_equilibrated`), its pivots checked: a
-        function b -> x. Records the factors' size in ``self.fill`` (entries of L + U)."""
-        As, s = _equilibrated(A)
+    def _superlu(self, A, perm=None, **options):
+        """SuperLU on the equilibrated ``A`` (:func:`_equilibrated`; ``A[perm][:, perm]``
+        when an ordering ``perm`` is given, factorised in that order), its pivots checked: a
+        function b -> x for A. Records the factors' size in ``self.fill`` (entries of L +
+        U). Its ``block`` attribute solves a block of many right-hand sides with the same
+        factors in one compiled pass (:class:`~fem_contact.kernels.triangular_jit.
+        FactorSolve`, made on first use; SuperLU's own solve goes column by column)."""
+        Ap = A if perm is None else A[perm][:, perm].tocsc()
+        As, s = _equilibrated(Ap)
         lu = spla.splu(As, **options)
         L, U = lu.L, lu.U  # each a copy of SuperLU's factors: made once here
         _check_pivots(lu, U)
@@ -464,11 +473,25 @@ class DirectSolver:
         right = np.bincount(U.indices, minlength=U.shape[0]) - 1
         ops = float(np.dot(below.astype(float), right.astype(float)))
         self._factor_cost = max(ops / (2.0 * max(self.fill, 1)), 1.0)
+        blocks = []  # the FactorSolve, once made
 
-        def solve(b):
-            w = s if b.ndim == 1 else s[:, None]
-            return w * lu.solve(w * b)
+        if perm is None:
+            def solve(b):
+                w = s if b.ndim == 1 else s[:, None]
+                return w * lu.solve(w * b)
+        else:
+            def solve(b):
+                w = s if b.ndim == 1 else s[:, None]
+                x = np.empty_like(b)
+                x[perm] = w * lu.solve(w * b[perm])
+                return x
 
+        def block(B):
+            if not blocks:
+                blocks.append(triangular_jit.FactorSolve(lu, s, perm, L, U))
+            return blocks[0](B)
+
+        solve.block = block
         return solve
 
     def _factorise(self, K):
@@ -480,15 +503,8 @@ class DirectSolver:
             p = self._perm
             if p is None:
                 return self._superlu(K)
-            solve = self._superlu(K[p][:, p].tocsc(), permc_spec="NATURAL",
-                                  diag_pivot_thresh=DIAG_PIVOT_THRESH)
-
-            def solve_permuted(b):
-                x = np.empty_like(b)
-                x[p] = solve(b[p])
-                return x
-
-            return solve_permuted
+            return self._superlu(K, p, permc_spec="NATURAL",
+                                 diag_pivot_thresh=DIAG_PIVOT_THRESH)
         if self.method == "superlu":
             return self._superlu(K)
         if self.method == "umfpack":
