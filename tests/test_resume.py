@@ -283,10 +283,37 @@ def test_resume_in_the_softening_control_of_the_macro_specimen(tmp_path):
     assert h["specimen.contacts.yield_n"][k - 2] > 0
     out = tmp_path / "k"
     _interrupted_at(load_case(macro, sets), out, k)
+    # the linear solver's kept factors go on across steps: the checkpoint has their matrix
+    # and the unknowns of their kept columns, which the continuation makes again
+    st = read_checkpoint(out / "checkpoint.npz")["stepper"]["solver"]
+    assert st is not None and len(st["columns"]) > 0 and st["answered"] > 0
     s, c = run_case(load_case(macro, sets), out, resume=True)
     assert (s["status"], c) == (summary["status"], code)
     assert s["resumed_from_step"] == k - 1
     assert_same_results(ref, out)
+
+
+def test_a_resume_without_the_kept_factors_parts_at_round_off(tmp_path, monkeypatch):
+    """The counterpart of the test above: a continuation that factorises afresh instead of
+    taking back the kept factors (its solves then differ in the last bits) does not repeat
+    the uninterrupted run bit for bit, so the solver's state in the checkpoint matters."""
+    from fem_contact.interfaces.bench_specimen import specimen_overrides
+    from fem_contact.kernels.newton import DirectSolver
+
+    macro = REPO / "cases" / "tuff_macro_compression.toml"
+    sets = specimen_overrides(6, 12) + ["solver.path.max_steps=22", "output.vtk=false"]
+    ref = tmp_path / "ref"
+    run_case(load_case(macro, sets), ref)
+    out = tmp_path / "k"
+    _interrupted_at(load_case(macro, sets), out, 17)
+    load = DirectSolver.load_state_dict
+    monkeypatch.setattr(DirectSolver, "load_state_dict", lambda self, st: load(self, None))
+    run_case(load_case(macro, sets), out, resume=True)
+    a, b = read_history(ref / "history.csv"), read_history(out / "history.csv")
+    assert not np.array_equal(a["specimen.stress"], b["specimen.stress"])
+    # the rows up to the checkpoint (step 16) are the interrupted run's own
+    assert np.array_equal(b["specimen.stress"][:16], a["specimen.stress"][:16])
+    np.testing.assert_allclose(b["specimen.stress"], a["specimen.stress"], rtol=1e-9)
 
 
 def test_checkpoint_round_trip_is_exact_and_deterministic(tmp_path):

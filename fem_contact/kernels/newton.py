@@ -304,6 +304,11 @@ UPDATE_RESIDUAL_MAX = 1e-9
 # each: budget 1: 940 factorisations and 538 updates, linear solve 13.7 s; 4: 265 and 1207,
 # 9.6 s; none: 252 and 1219, 10.8 s; no updates: 1453 factorisations, 16.5 s
 UPDATE_BUDGET = 4.0
+# kept factors are carried across steps (DirectSolver.begin_step) when their matrix has at
+# most this many entries: it is saved in every checkpoint (12 bytes an entry: 0.7 MB for
+# the 1250-disk rigid specimen's 55k). Measured on its compression: 265 -> 8
+# factorisations, 1207 -> 1520 updates, linear solve 15.7 -> 13.0 s, the curve to 4e-11
+KEEP_ENTRIES_MAX = 300_000
 
 
 _THREADS = None
@@ -406,6 +411,9 @@ class DirectSolver:
         self._base_ok = False  # the kept factors may be updated (see begin_step)
         self._answered = 0  # matrices answered by updates of the kept factors
         self._factor_cost = 1.0  # a factorisation's cost in solves (see _superlu)
+        # carry kept factors across step boundaries (begin_step), saved with the stepper's
+        # state (state_dict): set by the stepper for its own solver
+        self.keep_across_steps = False
         self.fill = 0  # entries of L + U of the last SuperLU factorisation
 
     @property
@@ -426,15 +434,64 @@ class DirectSolver:
         self._factor = None
 
     def begin_step(self) -> None:
-        """A step boundary (where a run can be resumed): from here on, update only factors
-        made (or matched bit for bit) after this call, with columns of their inverse
-        computed after it. The stepper calls it at the first attempt of every step, so that
-        a step's solves, its retries' too, depend on that step's matrices only, as those of
-        a run resumed at its start do (factors matched bit for bit are those a new
-        factorisation would give)."""
+        """A step boundary (where a run can be resumed). With ``keep_across_steps`` and
+        kept factors that :meth:`state_dict` can save (of at most ``KEEP_ENTRIES_MAX``
+        entries), nothing changes: they go on being updated, and a run resumed here starts
+        from the same factors and columns (:meth:`load_state_dict`). Otherwise, from here
+        on, update only factors made (or matched bit for bit) after this call, with columns
+        of their inverse computed after it, so that a step's solves, its retries' too,
+        depend on that step's matrices only, as those of a run resumed at its start do
+        (factors matched bit for bit are those a new factorisation would give). The
+        stepper calls it at the first attempt of every step."""
+        if self._savable():
+            return
         self._base_ok = False
         self._cols = None
         self._answered = 0
+
+    def _savable(self) -> bool:
+        """Kept factors that are carried across steps (see :meth:`begin_step`)."""
+        return (self.keep_across_steps and self.low_rank and self._factor is not None
+                and self._K is not None and self._K.nnz <= KEEP_ENTRIES_MAX
+                and self.method in ("auto", "superlu"))
+
+    def state_dict(self) -> dict | None:
+        """What the solves after a step boundary depend on, beyond the ordering: the kept
+        matrix K0 (its factors are made again from it, bit for bit the same), the unknowns
+        whose columns of K0^-1 are kept (in their order; computed again, the same bits:
+        each column of the compiled block solve is computed as if alone) and the update
+        counters; None when the factors are not carried across steps (:meth:`begin_step`)."""
+        if not self._savable():
+            return None
+        K = self._K
+        cols = self._cols
+        kept = np.zeros(0, dtype=np.int64)
+        if cols is not None and cols.k:
+            kept = np.flatnonzero(cols.where >= 0)
+            kept = kept[np.argsort(cols.where[kept])]
+        return {"data": K.data, "indices": K.indices, "indptr": K.indptr,
+                "n": int(K.shape[0]), "columns": kept, "answered": int(self._answered),
+                "base_ok": bool(self._base_ok)}
+
+    def load_state_dict(self, st: dict | None) -> None:
+        """Take back a :meth:`state_dict` (after the ordering): K0 factorised again, its
+        kept columns computed again. None: no kept factors."""
+        self.forget()
+        self._cols = None
+        self._answered = 0
+        self._base_ok = False
+        if st is None:
+            return
+        n = int(st["n"])
+        K = sp.csc_matrix((np.asarray(st["data"], dtype=float),
+                           np.asarray(st["indices"]), np.asarray(st["indptr"])), shape=(n, n))
+        self._guarded(lambda: self._keep_factors(K))
+        cols = np.asarray(st["columns"], dtype=np.int64)
+        if cols.size:
+            self._cols = _Columns(self._factor, n)
+            self._cols.get(cols)
+        self._answered = int(st["answered"])
+        self._base_ok = bool(st["base_ok"])
 
     def release(self) -> None:
         """Drop the kept factorisation, and PARDISO's analysis and memory (also done when

@@ -284,6 +284,10 @@ class Stepper:
         self.free = np.nonzero(~fixed)[0]
         self.solver = make_solver(newton_opts.linear_solver, scene, self.free,
                                   newton_opts.low_rank)
+        if hasattr(self.solver, "keep_across_steps"):
+            # its kept factors go on from step to step where they are small enough to be
+            # saved with the stepper's state (DirectSolver.begin_step, state_dict)
+            self.solver.keep_across_steps = True
         self._blocks = _Blocks(self.free, self.fixed)
         # the tangent in parts (bodies' stiffness, the rest) for a solver that uses them
         self._parts = bool(getattr(self.solver, "takes_parts", False))
@@ -448,6 +452,7 @@ class Stepper:
                      "ref": 0.0, "pmax": 0.0}
         self._frozen = False
         self._solver_step = None  # the step whose start the solver was told (_begin_attempt)
+        self._solver_state = None  # the solver's state_dict at the last step boundary
         self._last_inc = None  # last converged increment of all DOFs
         self._R_last = None
         self._boundary = None
@@ -488,6 +493,9 @@ class Stepper:
         jump, the tangent-retry flag, the arc-length flip and the frozen breakage; all of
         them are reset when a step is accepted, so none is needed here."""
         self._boundary = (U, t, mode, local)
+        # the linear solver's kept factors as they are now, before the next step's solves
+        save = getattr(self.solver, "state_dict", None)
+        self._solver_state = save() if save is not None else None
         if self.observer is not None and hasattr(self.observer, "on_checkpoint"):
             self.observer.on_checkpoint(self.state_dict())
 
@@ -523,6 +531,7 @@ class Stepper:
                       for k, v in local.items()},
             "scene": self.scene.state_dict(),
             "solver_ordering": arr(self.solver.ordering),
+            "solver": self._solver_state,
         }
 
     def _restore(self, st):
@@ -549,6 +558,12 @@ class Stepper:
             # DirectSolver keeps the ordering of the first factorisation of a run; the
             # continuation must factorise with the same one to round off the same way
             self.solver.ordering = st["solver_ordering"]
+        load = getattr(self.solver, "load_state_dict", None)
+        if load is not None:
+            # the kept factors and columns the uninterrupted run went on with (None in a
+            # checkpoint of an earlier version: then the first step factorises)
+            load(st.get("solver"))
+        self._solver_state = st.get("solver")
         t = float(st["t"])
         local = dict(st["local"])
         mode = st["mode"]
