@@ -153,11 +153,15 @@ class TwoLevelSolver:
             self._S_diag = self._S.diagonal()
             self._S_abs = [(idx, np.abs(S)) for idx, S in space.stiffness]
         self._coarse = DirectSolver("auto")
-        # no low-rank updates of the coarse factors: a tangent's ~30 coarse solves (the
-        # GMRES cycles) each pay the update's extra products and residual check, which
-        # cost more than the factorisations saved (measured, 100 path steps of the 1250
-        # condensed disks: linear solve 22.2 -> 29.3 s with them)
-        self._coarse.low_rank = False
+        # low-rank updates of the coarse factors within a step (not carried across steps:
+        # this solver's state is not in the checkpoint). A tangent's ~20 coarse solves
+        # (the GMRES cycles) each pay the update's extra products and residual check; with
+        # the columns solved one by one that cost more than the factorisations saved (100
+        # path steps of the 1250 condensed disks: linear solve 22.2 -> 29.3 s), with the
+        # compiled block solve of the columns it is a little less: 60 path steps, linear
+        # solve medians of three 28.5 -> 25.7 s, then three interleaved pairs 31.4 -> 29.8,
+        # 29.6 -> 28.9, 23.0 -> 21.5 s (2026-12-21, a noisy machine)
+        self._coarse.low_rank = True
         self._coarse_solve = None  # b -> x with the coarse matrix's factors (_prepare)
         self._direct = None  # for the fallback, made on first use
         self._K = None  # the last matrix whose coarse matrix was formed
