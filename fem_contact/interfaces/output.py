@@ -738,6 +738,9 @@ _ARRAY = "__array__"
 CHECKPOINT_META = "meta.json"
 
 
+_PLAIN = (bool, int, float, str, type(None))  # JSON scalars as they are
+
+
 def _split_arrays(obj: Any, arrays: dict[str, np.ndarray], where: str) -> Any:
     """JSON-able data with every numpy array replaced by ``{"__array__": name}``."""
     if isinstance(obj, np.ndarray):
@@ -751,6 +754,10 @@ def _split_arrays(obj: Any, arrays: dict[str, np.ndarray], where: str) -> Any:
     if isinstance(obj, Mapping):
         return {str(k): _split_arrays(v, arrays, f"{where}/{k}") for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
+        if all(type(v) in _PLAIN for v in obj):
+            # (a row of the VTK series, [step, time, file]: the checkpoint's series grow
+            # with the run, ~150k calls in the 311 of the 1250-disk compression otherwise)
+            return list(obj)
         return [_split_arrays(v, arrays, f"{where}/{i}") for i, v in enumerate(obj)]
     if isinstance(obj, np.generic):
         return obj.item()

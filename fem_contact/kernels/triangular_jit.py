@@ -22,16 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-try:  # pragma: no cover - numba is a dependency
-    import numba
-except ImportError:  # pragma: no cover
-    numba = None
-
-
-def _jit(f):
-    if numba is None:  # pragma: no cover - plain Python: slow, the same answers
-        return f
-    return numba.njit(cache=True, error_model="numpy")(f)
+from fem_contact.kernels.dense_jit import _jit  # numba.njit, or plain Python without it
 
 
 @_jit
