@@ -544,8 +544,8 @@ class DirectSolver:
                 return x
 
         def block(B):
-            if not blocks:
-                blocks.append(triangular_jit.FactorSolve(lu, s, perm, L, U))
+            if not blocks:  # (L and U again from lu: the closure keeps no copy of them)
+                blocks.append(triangular_jit.FactorSolve(lu, s, perm))
             return blocks[0](B)
 
         solve.block = block
