@@ -7,12 +7,12 @@ Why not SuperLU's own solve: it runs one sweep per right-hand side through its
 supernodes' dense blocks, ~0.7 ms for one right-hand side and ~0.8 ms per column of a
 block of 16 on the 1250-disk rigid tangent (3750 unknowns, 267k entries in L + U); the
 low-rank updates of :class:`~fem_contact.kernels.newton.DirectSolver` need blocks of new
-columns of ``K0^-1`` at every contact state change, and a path-following Newton iteration
-solves two columns. Here one pass over the factors' entries updates all columns of a row
-at once (the columns are the contiguous inner loop), and the forward sweep skips the rows
-of L whose right-hand sides are all zero (a unit column of the low-rank updates touches
-only the rows below it in the elimination tree). ``fem-contact bench triangular`` measures
-it against SuperLU's solve.
+columns of ``K0^-1`` at every contact state change (one or two right-hand sides stay with
+SuperLU's solve, as fast or faster there). Here one pass over the factors' entries
+updates all columns of a row at once (the columns are the contiguous inner loop), and the
+forward sweep skips the rows of L whose right-hand sides are all zero (a unit column of
+the low-rank updates touches only the rows below it in the elimination tree).
+``fem-contact bench triangular`` measures it against SuperLU's solve.
 
 The loops run in one fixed order (no BLAS): the answer does not depend on the machine's
 thread count (``kernels/dense_jit.py`` says why that matters for resumed runs).
@@ -70,27 +70,6 @@ def _sweeps(Lp, Li, Lx, Up, Ui, Ux, Ud, gather, scale_in, scatter, scale_out, B,
 
 
 @_jit
-def _sweeps1(Lp, Li, Lx, Up, Ui, Ux, Ud, gather, scale_in, scatter, scale_out, b, x):
-    """:func:`_sweeps` for one right-hand side (b, x (n,))."""
-    n = b.shape[0]
-    w = np.empty(n)
-    for i in range(n):
-        w[i] = scale_in[i] * b[gather[i]]
-    for j in range(n):
-        wj = w[j]
-        if wj != 0.0:
-            for p in range(Lp[j], Lp[j + 1]):
-                w[Li[p]] -= Lx[p] * wj
-    for j in range(n - 1, -1, -1):
-        wj = w[j] / Ud[j]
-        w[j] = wj
-        for p in range(Up[j], Up[j + 1]):
-            w[Ui[p]] -= Ux[p] * wj
-    for i in range(n):
-        x[scatter[i]] = scale_out[i] * w[i]
-
-
-@_jit
 def _split(indptr, indices, data, lower):
     """The strictly lower (``lower``) or upper part of a square CSC matrix (CSC arrays, row
     indices int32, each column's entries in their stored order) and its diagonal."""
@@ -132,12 +111,10 @@ class FactorSolve:
     ``As = D A[p][:, p] D`` (``D = diag(s)``; ``p``: an ordering applied before SuperLU, or
     None; ``s``: the equilibration, or None): ``x[p] = s * As^-1 (s * b[p])``, as the
     caller's solve with ``lu.solve`` gives (to round-off: the sums run in another order).
-    ``L``, ``U``: ``lu.L``, ``lu.U`` when the caller has them already (each access copies
-    SuperLU's factors)."""
+    ``lu.L`` and ``lu.U`` (copies of SuperLU's factors) are read once, here."""
 
-    def __init__(self, lu, s=None, p=None, L=None, U=None):
-        L = lu.L if L is None else L
-        U = lu.U if U is None else U
+    def __init__(self, lu, s=None, p=None):
+        L, U = lu.L, lu.U
         n = L.shape[0]
         self.n = n
         Lp, Li, Lx, Ld = _strict(L, lower=True)
@@ -162,11 +139,6 @@ class FactorSolve:
 
     def __call__(self, b):
         b = np.asarray(b, dtype=float)
-        if b.ndim == 1:
-            x = np.empty(self.n)
-            _sweeps1(*self._factors, self._gather, self._scale_in, self._scatter,
-                     self._scale_out, np.ascontiguousarray(b), x)
-            return x
         B = b.reshape(self.n, -1)
         if not B.flags.c_contiguous:
             B = np.ascontiguousarray(B)
