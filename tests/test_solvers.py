@@ -445,6 +445,38 @@ def test_an_update_does_not_depend_on_the_blas_thread_count():
     assert out[0] == out[1]
 
 
+def test_update_products_are_scipys_bit_for_bit():
+    """The low-rank update's products with D = (K - K0)[S, S] from its entries in CSR order
+    (kernels/dense_jit.py coo_matmat, coo_matvec) give the bits of scipy's csr_matrix of
+    those entries, whose products the updates used before (so that a run's path did not
+    move); minus_rows_at on kept rows gives minus_rows' bits on their gather. Entries of
+    mixed signs and magnitudes, rows with none, and -0.0 in x."""
+    from fem_contact.kernels import dense_jit
+
+    rng = np.random.default_rng(11)
+    k, n = 37, 300
+    m = 160
+    flat = rng.choice(k * k - 3 * k, m, replace=False)  # the last 3 rows stay empty
+    r, c = flat // k, flat % k
+    v = rng.standard_normal(m) * 10.0 ** rng.integers(-8, 9, m)
+    D = sp.csr_matrix((v, (r, c)), shape=(k, k))
+    order = np.lexsort((c, r))
+    ri, ci, dv = r[order], c[order], np.ascontiguousarray(v[order])
+    M = rng.standard_normal((k, 5)) * 10.0 ** rng.integers(-6, 7, (k, 5))
+    x = rng.standard_normal(k)
+    x[::7] = -0.0
+    P = dense_jit.coo_matmat(ri, ci, dv, M, k)
+    assert P.tobytes() == (D @ M).tobytes()
+    y = dense_jit.coo_matvec(ri, ci, dv, x, k)
+    assert y.tobytes() == (D @ x).tobytes()
+    assert not np.array_equal(P, 0.0 * P) and not np.array_equal(y, 0.0 * y)
+    ZT = rng.standard_normal((50, n))
+    rows = rng.permutation(50)[:k]
+    w, yy = rng.standard_normal(k), rng.standard_normal(n)
+    got = dense_jit.minus_rows_at(yy, ZT, rows, w)
+    assert got.tobytes() == dense_jit.minus_rows(yy, ZT[rows], w).tobytes()
+
+
 @pytest.mark.parametrize("ordered", [True, False], ids=["nested dissection", "colamd"])
 @pytest.mark.parametrize("make", [_spd, _nonsymmetric], ids=["spd", "nonsymmetric"])
 def test_block_solves_with_superlus_factors(make, ordered):

@@ -109,3 +109,49 @@ def add_columns(data, hit, indptr, indices, values, col, corr):
         v = corr[q]
         for k in range(indptr[c], indptr[c + 1]):
             data[hit[indices[k]]] += values[k] * v
+
+
+@_jit
+def minus_rows_at(y, ZT, rows, w):
+    """:func:`minus_rows` with the rows ``rows`` of ``ZT`` (``y - ZT[rows]^T w``), without
+    gathering them (the low-rank updates' kept columns of K0^-1: up to 600 x n)."""
+    x = y.copy()
+    n = y.shape[0]
+    for j in range(rows.shape[0]):
+        wj = w[j]
+        r = rows[j]
+        for i in range(n):
+            x[i] = x[i] - wj * ZT[r, i]
+    return x
+
+
+@_jit
+def coo_matmat(ri, ci, v, M, k):
+    """``D @ M`` for the (k, k) matrix D of the entries ``(ri, ci, v)``, given in CSR order
+    (rows ascending, columns ascending within a row), and a dense M (k, m): the sums of
+    scipy's ``csr_matrix @ M`` in the same order (row ``ri[e]`` of the product gets ``v[e]
+    M[ci[e]]`` added, entry after entry), without making the sparse matrix."""
+    P = np.zeros((k, M.shape[1]))
+    for e in range(ri.shape[0]):
+        a = v[e]
+        i = ri[e]
+        j = ci[e]
+        for c in range(M.shape[1]):
+            P[i, c] += a * M[j, c]
+    return P
+
+
+@_jit
+def coo_matvec(ri, ci, v, x, k):
+    """``D @ x`` for :func:`coo_matmat`'s D and a vector x (k,): scipy's ``csr_matvec``
+    sums (each row from 0.0, its entries in order)."""
+    y = np.zeros(k)
+    e = 0
+    m = ri.shape[0]
+    for i in range(k):
+        s = 0.0
+        while e < m and ri[e] == i:
+            s += v[e] * x[ci[e]]
+            e += 1
+        y[i] = s
+    return y

@@ -363,7 +363,15 @@ class _Columns:
             self.ZT[k:k + len(new)] = Z.T
             self.where[new] = np.arange(k, k + len(new))
             self.k = k + len(new)
-        return self.ZT[self.where[S]]
+        return self.ZT[self.rows(S)]
+
+    def rows(self, S):
+        """The rows of ``self.ZT`` that hold the columns of the unknowns ``S``, computed
+        now where new (:meth:`get` without the gather); None above UPDATE_COLUMNS_MAX."""
+        new = S[self.where[S] < 0]
+        if len(new) and self.get(new) is None:
+            return None
+        return self.where[S]
 
 
 class DirectSolver:
@@ -660,15 +668,19 @@ class DirectSolver:
             # the columns would cost more than the factorisations the updates of these
             # factors have saved (and this one would): factorise
             return None
-        ZT = cols.get(S)
-        if ZT is None:
+        rows = cols.rows(S)
+        if rows is None:
             return None
+        ZT = cols.ZT  # its rows ``rows`` are K0^-1's columns for S (not gathered)
         # the dense part without BLAS: its rounding would depend on the thread count
-        # (kernels/dense_jit.py); D as a sparse matrix (scipy's own loops)
+        # (kernels/dense_jit.py); D = (K - K0)[S, S] by its entries in CSR order, with the
+        # sums of scipy's CSR products (the same bits as a csr_matrix of them, without
+        # making one: 1.1 s of the 1250-disk rigid compression's 1520 updates)
         k = len(S)
-        Dss = sp.csr_matrix((dv, (np.searchsorted(S, r), np.searchsorted(S, c))),
-                            shape=(k, k))
-        C = np.eye(k) + Dss @ np.ascontiguousarray(ZT[:, S].T)
+        ri, ci = np.searchsorted(S, r), np.searchsorted(S, c)
+        order = np.lexsort((ci, ri))
+        ri, ci, dv = ri[order], ci[order], np.ascontiguousarray(dv[order])
+        C = np.eye(k) + dense_jit.coo_matmat(ri, ci, dv, ZT[np.ix_(rows, S)].T.copy(), k)
         lu, piv = dense_jit.lu_factor(C)
         d = np.abs(np.diag(lu))
         if not np.all(np.isfinite(d)) or d.min() < PIVOT_RATIO_MIN * d.max():
@@ -678,13 +690,14 @@ class DirectSolver:
         def solve(b):
             y = ref(b)
             if y.ndim == 1:
-                x = dense_jit.minus_rows(y, ZT, dense_jit.lu_solve(lu, piv, Dss @ y[S]))
+                x = dense_jit.minus_rows_at(y, ZT, rows, dense_jit.lu_solve(
+                    lu, piv, dense_jit.coo_matvec(ri, ci, dv, y[S], k)))
             else:
                 x = np.empty_like(y)
                 for j in range(y.shape[1]):
                     yj = np.ascontiguousarray(y[:, j])
-                    x[:, j] = dense_jit.minus_rows(
-                        yj, ZT, dense_jit.lu_solve(lu, piv, Dss @ yj[S]))
+                    x[:, j] = dense_jit.minus_rows_at(yj, ZT, rows, dense_jit.lu_solve(
+                        lu, piv, dense_jit.coo_matvec(ri, ci, dv, yj[S], k)))
             r = Kk @ x - b
             rn = np.linalg.norm(r.reshape(len(b), -1), axis=0)
             bn = np.linalg.norm(b.reshape(len(b), -1), axis=0)

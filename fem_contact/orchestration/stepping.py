@@ -293,14 +293,26 @@ class Stepper:
         self._parts = bool(getattr(self.solver, "takes_parts", False))
         self._kmax = None
         self._softening = any(getattr(i.law, "can_soften", False) for i in scene.interfaces)
+        self._pv_memo: dict = {}  # t -> prescribed_values(t), the last few
 
     # ------------------------------------------------------------------ loading
     def prescribed_values(self, t: float) -> np.ndarray:
+        """The prescribed DOFs' values at t (``self.fixed``'s order). The last few t are
+        remembered (a path step asks for the same t ~5 times: its residual, the rates,
+        the constraint; 18k calls in the 1250-disk rigid compression, 1.2 s)."""
+        memo = self._pv_memo
+        hit = memo.get(t)
+        if hit is not None:
+            return hit.copy()
         Ud = np.zeros(self.scene.n_dofs)
         for p in self.prescribed:
             f = 1.0 if p.amplitude is None else float(p.amplitude(t))
             Ud[p.dofs] = p.ref * f
-        return Ud[self.fixed]
+        out = Ud[self.fixed]
+        if len(memo) >= 8:
+            memo.pop(next(iter(memo)))
+        memo[t] = out.copy()
+        return out
 
     def external_forces(self, t: float) -> np.ndarray:
         """External nodal forces at time t (force-controlled DOFs), (n_dofs,)."""
