@@ -7,14 +7,19 @@ stiffer than their contacts, so the error of any approximation splits into a par
 moves each disk rigidly, which only the contacts resist (the *coarse* problem: the rigid
 model's tangent ``P^T K P``, 3 unknowns per disk), and a deformation of each disk, which
 its own ``S_i`` resists almost alone (the *smoother*: ``S_i`` with its rigid modes pinned,
-inverted once per template). One iteration is the symmetric two-level cycle
+inverted once per template). One iteration is the two-level cycle
 
     y  = P Ac^-1 P^T r              (coarse)
     y += B^-1 (r - K y)             (smoother, block by block)
-    y += P Ac^-1 P^T (r - K y)      (coarse again)
 
 as the preconditioner of GMRES (right-preconditioned, so that the true residual is
-minimised). Measured on the 1250-disk macro specimen (65000 unknowns): at an elastic
+minimised). Its error propagation ``(I - B^-1 K)(I - P Ac^-1 P^T K)`` has the spectrum of
+the symmetric cycle's (a second coarse correction after the smoother: ``Pi S Pi`` with the
+projection ``Pi = I - P Ac^-1 P^T K``, ``S = I - B^-1 K``, against ``S Pi``: the same
+eigenvalues, ``Pi`` being idempotent), which only CG needs; it costs one coarse solve per
+iteration instead of two. Measured on the macro specimen's elastic tangent (``fem-contact
+bench two_level``'s system): 4 iterations either way; the smoother first and the coarse
+correction after needs 6. Measured on the 1250-disk macro specimen (65000 unknowns): at an elastic
 state the residual falls by ~1e-3 per iteration, to round-off in 4 iterations; past the
 peak of the tension case a few bond nodes have softening tangents that rival their
 disk's stiffness, where the cycle alone (Richardson) grows the error by 1.5 per
@@ -276,14 +281,11 @@ class TwoLevelSolver:
 
     def _cycle(self, Kc, Ac, KP, v):
         """The two-level cycle applied to v: ``(z, K z)`` with ``z ~ K^-1 v`` (one product
-        with K: the smoother's; the coarse corrections' ``K P c`` are ``KP c``)."""
-        c1 = self._coarse_solve(self.PT @ v)
-        w = v - KP @ c1
-        s = self._smooth(w)
-        Ks = self._mul(Kc, s)
-        c2 = self._coarse_solve(self.PT @ (w - Ks))
-        c = c1 + c2
-        return self.P @ c + s, KP @ c + Ks
+        with K: the smoother's; the coarse correction's ``K P c`` is ``KP c``)."""
+        c = self._coarse_solve(self.PT @ v)
+        KPc = KP @ c
+        s = self._smooth(v - KPc)
+        return self.P @ c + s, KPc + self._mul(Kc, s)
 
     def solve(self, K, b):
         b = np.asarray(b, dtype=float)

@@ -916,12 +916,15 @@ class Stepper:
             U_n = U.copy()
 
             if method == "indirect":
-                def constraint(uf, tt, _U_n=U_n, _L=csign * step_len, cvec=cvec):
-                    dU_f = uf - _U_n[free]
-                    dUd_ = self.prescribed_values(tt) - _U_n[fixed]
-                    g = float(cvec[free] @ dU_f + cvec[fixed] @ dUd_) - _L
+                # the control's parts and the step start's, gathered once per attempt (the
+                # constraint is evaluated at every iterate and line-search trial)
+                def constraint(uf, tt, _Uf=U_n[free], _Ud=U_n[fixed], _L=csign * step_len,
+                               _cf=cvec[free], _cd=cvec[fixed]):
+                    dU_f = uf - _Uf
+                    dUd_ = self.prescribed_values(tt) - _Ud
+                    g = float(_cf @ dU_f + _cd @ dUd_) - _L
                     rate, _ = self._rates(tt, fstate["dir"])
-                    return g, cvec[free], float(cvec[fixed] @ rate)
+                    return g, _cf, float(_cd @ rate)
             else:
                 constraint = _Sphere(self, U_n, step_len, fstate)
 
