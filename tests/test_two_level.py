@@ -219,3 +219,48 @@ def test_two_level_on_a_case_without_condensed_disks_names_the_key():
 
 def test_constants_are_ordered():
     assert 0 < krylov.ETA_STOP < two_level.ETA_ACCEPT < 1e-10
+
+
+def test_coarse_products_are_scipys_to_round_off():
+    """``_CoarseProducts``: ``K P`` and ``P^T K P`` from the values of K by the maps made
+    for its pattern equal scipy's sparse products (to round-off: the sums run in another
+    order), with an entry that cancels kept as an explicit zero; the maps answer only K's
+    own pattern."""
+    rng = np.random.default_rng(4)
+    n, m = 60, 14
+    P = sp.random(n, m, density=0.15, random_state=5, format="csr")
+    P = (P + sp.csr_matrix((np.ones(m), (np.arange(m), np.arange(m))), shape=(n, m))).tocsr()
+    K = sp.random(n, n, density=0.08, random_state=6, format="csr")
+    K.data = rng.standard_normal(K.nnz) * 10.0 ** rng.integers(-3, 4, K.nnz)
+    maps = two_level._CoarseProducts(K, P)
+    for scale in (1.0, -3.7):
+        K2 = K.copy()
+        K2.data *= scale
+        KP, Ac = maps(K2)
+        KP0, Ac0 = (K2 @ P).tocsr(), (P.T @ (K2 @ P)).tocsc()
+        assert KP.format == "csr" and Ac.format == "csc"
+        assert abs(KP - KP0).max() <= 1e-14 * abs(KP0).max()
+        assert abs(Ac - Ac0).max() <= 1e-14 * abs(Ac0).max()
+        assert KP.nnz >= KP0.nnz and Ac.nnz >= Ac0.nnz
+    assert maps.matches(K) and not maps.matches(sp.random(n, n, density=0.08, random_state=7,
+                                                          format="csr"))
+
+
+def test_condensed_solve_reuses_its_coarse_products(condensed):
+    """A second tangent of the same pattern takes the coarse products' maps made for the
+    first (no new maps), and the same tangent again takes its coarse solve as it was."""
+    sc, free, K, b = condensed
+    solver = TwoLevelSolver(sc.coarse_space(free))
+    S = solver._S
+    Kc = (K - S).tocsr()
+    K = (S + Kc).tocsr()
+    solver.solve(K, b)
+    maps, cs = solver._products, solver._coarse_solve
+    K2 = (S + Kc * (1.0 + 1e-9)).tocsr()  # the contacts' part changed, its pattern not
+    x2 = solver.solve(K2, b)
+    assert solver._products is maps and solver._coarse_solve is not cs
+    cs2 = solver._coarse_solve
+    x3 = solver.solve(K2, b)
+    assert solver._coarse_solve is cs2 and solver.n_reuses >= 1
+    assert np.array_equal(x2, x3)
+    assert _eta(K2, x2, b) < 1e-13

@@ -99,6 +99,70 @@ def apply_copies(blocks, v, ranges=None):
     return out
 
 
+class _CoarseProducts:
+    """``K P`` and ``P^T K P`` as linear maps of the values of K (CSR), for one pattern of
+    K: ``(K P).data = A1 @ K.data``, ``(P^T K P).data = A2 @ K.data`` (each entry of K
+    times the products of the two P entries of its row and column). Two sparse products
+    per new tangent (scipy's ``csr_matmat``, with its symbolic pass, twice) were 22 ms of
+    the 1250 condensed disks' 46 ms preparation; these are two matrix-vector products.
+    The patterns are the structural ones (an entry that cancels to 0.0 stays, explicit).
+    The sums run in another order than scipy's products: the same values to round-off."""
+
+    def __init__(self, K, P):
+        K = K.tocsr()
+        P = P.tocsr()
+        n, m = P.shape
+        self.indptr, self.indices = K.indptr.copy(), K.indices.copy()
+        nnz = len(K.indices)
+        e_row = np.repeat(np.arange(n, dtype=np.int64), np.diff(K.indptr))
+        e_col = K.indices.astype(np.int64)
+
+        def expand(rows):
+            """For each entry e of K, the P entries of row ``rows[e]``: (entry, position in
+            P.data) pairs."""
+            cnt = np.diff(P.indptr)[rows]
+            e = np.repeat(np.arange(len(rows), dtype=np.int64), cnt)
+            first = np.repeat(np.cumsum(cnt) - cnt, cnt)
+            pos = np.repeat(P.indptr[rows].astype(np.int64), cnt) + (np.arange(len(e)) - first)
+            return e, pos
+
+        # K P: entry (i, l) gets K_e P[c_e, l]
+        e1, q1 = expand(e_col)
+        key1 = e_row[e1] * m + P.indices[q1]
+        self.kp_keys, inv1 = np.unique(key1, return_inverse=True)
+        self.A1 = sp.csr_matrix((P.data[q1], (inv1, e1)), shape=(len(self.kp_keys), nnz))
+        kp_rows = self.kp_keys // m
+        self.kp_indptr = np.concatenate([[0], np.cumsum(np.bincount(kp_rows, minlength=n))]
+                                        ).astype(np.int32)
+        self.kp_indices = (self.kp_keys % m).astype(np.int32)
+        # P^T K P (CSC): entry (k, l) gets P[i_e, k] K_e P[c_e, l]
+        f, q2 = expand(e_row[e1])  # over the (e, l) pairs: the P entries of e's row
+        e2 = e1[f]
+        key2 = P.indices[q1][f] * m + P.indices[q2]  # column l, row k: CSC order
+        self.ac_keys, inv2 = np.unique(key2, return_inverse=True)
+        self.A2 = sp.csr_matrix((P.data[q1][f] * P.data[q2], (inv2, e2)),
+                                shape=(len(self.ac_keys), nnz))
+        ac_cols = self.ac_keys // m
+        self.ac_indptr = np.concatenate([[0], np.cumsum(np.bincount(ac_cols, minlength=m))]
+                                        ).astype(np.int32)
+        self.ac_indices = (self.ac_keys % m).astype(np.int32)
+        self.shape_kp, self.shape_ac = (n, m), (m, m)
+
+    def matches(self, K) -> bool:
+        return (np.array_equal(K.indptr, self.indptr)
+                and np.array_equal(K.indices, self.indices))
+
+    def __call__(self, K):
+        """``(K P, P^T K P)``: CSR and CSC, canonical."""
+        KP = sp.csr_matrix((self.A1 @ K.data, self.kp_indices, self.kp_indptr),
+                           shape=self.shape_kp)
+        Ac = sp.csc_matrix((self.A2 @ K.data, self.ac_indices, self.ac_indptr),
+                           shape=self.shape_ac)
+        KP.has_canonical_format = True
+        Ac.has_canonical_format = True
+        return KP, Ac
+
+
 @dataclass
 class CoarseSpace:
     """What the two-level solver needs to know of the scene, on the free unknowns.
@@ -170,6 +234,7 @@ class TwoLevelSolver:
         self._coarse_solve = None  # b -> x with the coarse matrix's factors (_prepare)
         self._direct = None  # for the fallback, made on first use
         self._K = None  # the last matrix whose coarse matrix was formed
+        self._products = None  # _CoarseProducts for the pattern of K_c
         self._Ac = None
         self.n_factorisations = 0
         self.n_reuses = 0
@@ -254,12 +319,14 @@ class TwoLevelSolver:
         else:
             Kc = (K - self._S).tocsr() if self._S is not None else K
         if self._K is not None and _same_matrix(Kc, self._K):
+            # the same coarse matrix: the same coarse solve (asking the coarse solver again
+            # made a new low-rank update of the kept factors for it, 15 ms)
             self.n_reuses += 1
-            self._coarse_solve = self._coarse.factors(self._Ac)
             return self._K, self._Ac, self._KP
         self.n_factorisations += 1
-        KP = (Kc @ self.P).tocsr()
-        Ac = (self.PT @ KP).tocsc()
+        if self._products is None or not self._products.matches(Kc):
+            self._products = _CoarseProducts(Kc, self.P)
+        KP, Ac = self._products(Kc)
         # a coarse unknown whose stiffness is what cancellation leaves of its terms is a
         # free rigid mode (the equilibration of the coarse factorisation would hide it: it
         # scales every diagonal to 1); the terms' scale: sum_i P_ij^2 |K_ii|
@@ -275,7 +342,9 @@ class TwoLevelSolver:
                 "rigid-body mode): " + _SINGULAR_HINT)
         self._K = Kc if self._S is not None else K.copy()
         self._Ac, self._KP = Ac, KP
-        self._absKc = abs(self._K)  # the backward error's scale (with |S|)
+        # the backward error's scale (with |S|); abs() would copy the index arrays too
+        Kk = self._K
+        self._absKc = sp.csr_matrix((np.abs(Kk.data), Kk.indices, Kk.indptr), shape=Kk.shape)
         self._coarse_solve = self._coarse.factors(Ac)
         return self._K, Ac, KP
 
