@@ -264,3 +264,24 @@ def test_condensed_solve_reuses_its_coarse_products(condensed):
     assert solver._coarse_solve is cs2 and solver.n_reuses >= 1
     assert np.array_equal(x2, x3)
     assert _eta(K2, x2, b) < 1e-13
+
+
+def test_apply_copies_in_place_is_the_gathered_product():
+    """``apply_copies`` where the copies' ranges cover the vector (the products written into
+    the result) gives the bits of the copies gathered and multiplied one template at a
+    time; where they do not, the unknowns outside every copy are 0."""
+    rng = np.random.default_rng(8)
+    d1, d2 = 6, 4
+    A1, A2 = rng.standard_normal((d1, d1)), rng.standard_normal((d2, d2))
+    idx1 = np.arange(5 * d1).reshape(5, d1)
+    idx2 = 5 * d1 + np.arange(3 * d2).reshape(3, d2)
+    v = rng.standard_normal(5 * d1 + 3 * d2)
+    blocks = [(idx2, A2), (idx1, A1)]
+    ranges = [two_level.copies_range(i) for i, _ in blocks]
+    got = two_level.apply_copies(blocks, v, ranges)
+    want = np.concatenate([(v[idx1] @ A1.T).ravel(), (v[idx2] @ A2.T).ravel()])
+    assert got.tobytes() == want.tobytes()
+    assert two_level.apply_copies(blocks, v).tobytes() == want.tobytes()  # gather, scatter
+    w = np.concatenate([v, rng.standard_normal(3)])  # three unknowns outside the copies
+    got = two_level.apply_copies(blocks, w, ranges)
+    assert got[:len(v)].tobytes() == want.tobytes() and np.all(got[len(v):] == 0.0)

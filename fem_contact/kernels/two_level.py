@@ -88,12 +88,22 @@ def apply_copies(blocks, v, ranges=None):
     """``A v`` for a block-diagonal ``A`` of copies: ``blocks`` ``[(idx (copies, d), A_t (d,
     d)), ...]``, one dense product per template; ``ranges`` (:func:`copies_range` of each
     ``idx``, or None) lets contiguous copies be a view of ``v``, not a gather and a scatter
-    (measured: 0.50 -> 0.24 ms per product, 1250 copies of 52 unknowns)."""
-    out = np.zeros_like(v)
+    (measured: 0.50 -> 0.24 ms per product, 1250 copies of 52 unknowns); where they cover
+    all of ``v`` the products are written into the result itself (no zeroed vector, no
+    product's own array copied into it: 0.75 -> 0.62 ms, medians of 400 interleaved)."""
+    out = None
+    if ranges is not None and ranges and all(r is not None for r in ranges):
+        spans = sorted(ranges)
+        if (spans[0][0] == 0 and spans[-1][1] == v.shape[0]
+                and all(a[1] == b[0] for a, b in zip(spans[:-1], spans[1:], strict=True))):
+            out = np.empty_like(v)
+    if out is None:
+        out = np.zeros_like(v)
     for j, (idx, A) in enumerate(blocks):
         rng = ranges[j] if ranges is not None else None
         if rng is not None:
-            out[rng[0]:rng[1]] = (v[rng[0]:rng[1]].reshape(idx.shape) @ A.T).ravel()
+            np.matmul(v[rng[0]:rng[1]].reshape(idx.shape), A.T,
+                      out=out[rng[0]:rng[1]].reshape(idx.shape))
         else:
             out[idx] = v[idx] @ A.T
     return out
