@@ -285,3 +285,64 @@ def test_apply_copies_in_place_is_the_gathered_product():
     w = np.concatenate([v, rng.standard_normal(3)])  # three unknowns outside the copies
     got = two_level.apply_copies(blocks, w, ranges)
     assert got[:len(v)].tobytes() == want.tobytes() and np.all(got[len(v):] == 0.0)
+
+
+def test_bordered_system_in_one_run(condensed):
+    """``solve_bordered``: the path following's bordered system [K q; c^T d] [x; t] = [f; h]
+    in one GMRES run equals the direct solve of it to round-off, the border given in its
+    own units (q a load rate in N, c a control's coefficients, h in m), in about as many
+    iterations as one column of K alone; it declines (None) a zero border."""
+    sc, free, K, b = condensed
+    n = K.shape[0]
+    rng = np.random.default_rng(3)
+    q = 1e-3 * np.abs(b).max() * rng.standard_normal(n)
+    c = np.zeros(n)
+    c[rng.choice(n, 20, replace=False)] = 1.0 / 20  # a mean displacement
+    d, f, h = 0.3, b, 2.5e-11
+    solver = TwoLevelSolver(sc.coarse_space(free))
+    solver.solve(K, f)
+    its_one = solver.iterations[-1]
+    x, t = solver.solve_bordered(K, q, c, d, f, h)
+    A = sp.bmat([[K, q[:, None]], [c[None, :], np.array([[d]])]]).tocsc()
+    ref = sp.linalg.spsolve(A, np.append(f, h))
+    assert abs(t - ref[-1]) <= 1e-9 * abs(ref[-1])
+    assert np.abs(x - ref[:-1]).max() <= 1e-9 * np.abs(ref[:-1]).max()
+    assert abs(float(c @ x) + d * t - h) <= 1e-9 * abs(h)
+    assert solver.iterations[-1] <= its_one + 3, (solver.iterations[-1], its_one)
+    assert solver.n_bordered == 1 and solver.n_bordered_fallbacks == 0
+    assert solver.solve_bordered(K, np.zeros(n), c, d, f, h) is None
+
+
+def test_path_following_with_the_bordered_solve_is_the_direct_path(tmp_path, monkeypatch):
+    """The macro case on 3 x 6 condensed disks, 25 path steps of indirect control: the
+    two-level solver (its bordered systems in one GMRES run each, every Newton iteration)
+    traces the direct solver's path, the same steps and Newton iterations, the stresses to
+    1e-9 of the largest."""
+    from fem_contact.interfaces.output import read_history
+    from fem_contact.interfaces.runner import run_case
+
+    answered = []
+    inner = TwoLevelSolver.solve_bordered
+
+    def counted(self, *args):
+        out = inner(self, *args)
+        answered.append(out is not None)
+        return out
+
+    monkeypatch.setattr(TwoLevelSolver, "solve_bordered", counted)
+    hist = {}
+    for method in ("auto", "direct"):
+        case = load_case(MACRO, specimen_overrides(3, 6) + [
+            'bodies.specimen.model="condensed"', "solver.path.max_steps=25",
+            "output.vtk=false", f'solver.linear_solver="{method}"'])
+        summary, _ = run_case(case, tmp_path / method, overwrite=True, log_file=False,
+                              checkpoint=False)
+        assert summary["steps"] == 25, summary["message"]
+        hist[method] = (read_history(tmp_path / method / "history.csv"),
+                        summary["newton_iterations"])
+    (a, it_a), (b, it_b) = hist["auto"], hist["direct"]
+    assert len(answered) == it_a and all(answered), (len(answered), it_a)
+    assert it_a == it_b
+    sa, sb = np.asarray(a["specimen.stress"]), np.asarray(b["specimen.stress"])
+    assert np.abs(sa - sb).max() <= 1e-9 * np.abs(sb).max()
+    assert np.abs(sb).max() > 0.0

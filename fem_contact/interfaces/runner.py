@@ -644,6 +644,18 @@ def _time_solves(solver, acc, count=None):
             acc[0] += time.perf_counter() - t0
 
     solver.solve = solve
+    inner_b = getattr(solver, "solve_bordered", None)
+    if inner_b is not None:
+        def solve_bordered(*args):
+            t0 = time.perf_counter()
+            if count is not None:
+                count[0] += 1
+            try:
+                return inner_b(*args)
+            finally:
+                acc[0] += time.perf_counter() - t0
+
+        solver.solve_bordered = solve_bordered
 
 
 def _log_solver(solver) -> None:
@@ -654,7 +666,9 @@ def _log_solver(solver) -> None:
         extra = (f", two-level iterations per solve (last {len(its)}): median "
                  f"{np.median(its) if its else 0:g}, max {max(its, default=0)}; "
                  f"{solver.n_restarts} restart(s) from the true residual, "
-                 f"{solver.n_fallbacks} direct fallback(s)")
+                 f"{solver.n_fallbacks} direct fallback(s); {solver.n_bordered} bordered "
+                 f"system(s) in one run ({solver.n_bordered_fallbacks} solved as two "
+                 "columns instead)")
     if getattr(solver, "n_updates", 0):
         extra += (f", {solver.n_updates} low-rank updates of kept factors "
                   f"({solver.n_update_fallbacks} refused by their residual check)")

@@ -1056,11 +1056,20 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
             break
         if isinstance(K, LazyTangent):
             K, q = K.get()
-        ab = solver.solve(K, -np.column_stack([R, q]))
-        a, b = ab[:, 0], ab[:, 1]
         dt = None
         pre = None  # (dt, R, K, q, info) evaluated while choosing a root
-        if hasattr(constraint, "roots"):  # e.g. the spherical constraint solved exactly
+        bordered = None
+        if not hasattr(constraint, "roots") and hasattr(solver, "solve_bordered"):
+            # a linear constraint and a solver that solves the bordered system in one run
+            # (the two-level solver: one GMRES run instead of one per column)
+            bordered = solver.solve_bordered(K, q, g_u, g_t, -R, -g)
+        if bordered is not None:
+            du, dt = bordered
+        else:
+            ab = solver.solve(K, -np.column_stack([R, q]))
+            a, b = ab[:, 0], ab[:, 1]
+        if bordered is None and hasattr(constraint, "roots"):
+            # e.g. the spherical constraint solved exactly
             roots = constraint.roots(u, t, a, b)
             if roots:
                 # both roots are on the sphere; the one nearer the path is the one whose
@@ -1080,7 +1089,8 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
                 raise SingularTangentError("singular bordered system: the path constraint "
                                            "does not control the load factor here")
             dt = -(g + float(g_u @ a)) / den
-        du = a + b * dt
+        if bordered is None:
+            du = a + b * dt
         energy = abs(float(du @ R))
         if e0 is None:
             e0 = max(energy, 1e-300)

@@ -250,6 +250,9 @@ class TwoLevelSolver:
         self.n_reuses = 0
         self.n_fallbacks = 0
         self.n_restarts = 0  # GMRES restarted from the true residual (MAX_RESTARTS)
+        self.n_bordered = 0  # bordered systems solved in one run (solve_bordered)
+        self.n_bordered_fallbacks = 0  # ... answered None: solved as two columns instead
+        self._diag_max = 0.0  # max K_ii of the last prepared K (the border's scaling)
         self.iterations = []  # per solve: iterations of the two-level cycle (recent ones)
         self.fill = 0
 
@@ -305,13 +308,17 @@ class TwoLevelSolver:
             return Kc @ v
         return apply_copies(self.space.stiffness, v, self._ranges) + Kc @ v
 
+    def _abs_mul(self, ax):
+        """``|S| ax + |K_c| ax`` for ``ax >= 0`` (at least ``|K| ax``)."""
+        y = self._absKc @ ax
+        if self._S is not None:
+            y += apply_copies(self._S_abs, ax, self._ranges)
+        return y
+
     def _scale(self, x):
         """``| |K| |x| |``, the backward error's scale, as ``|S| |x| + |K_c| |x|`` (at least
         ``|K| |x|``, the same where S and K_c do not overlap or agree in sign)."""
-        y = self._absKc @ np.abs(x)
-        if self._S is not None:
-            y += apply_copies(self._S_abs, np.abs(x), self._ranges)
-        return float(np.linalg.norm(y))
+        return float(np.linalg.norm(self._abs_mul(np.abs(x))))
 
     def _prepare(self, K):
         """``(Kc, Ac, KP)``: K's part ``K_c = K - S`` (K itself when not split), the coarse
@@ -342,6 +349,7 @@ class TwoLevelSolver:
         # scales every diagonal to 1); the terms' scale: sum_i P_ij^2 |K_ii|
         diag = Kc.diagonal() if self._S is None else Kc.diagonal() + self._S_diag
         ref = self._P2T @ np.abs(diag)
+        self._diag_max = float(np.abs(diag).max(initial=0.0))
         d = np.abs(Ac.diagonal())
         bad = d <= COARSE_RATIO_MIN * ref
         if np.any(bad):
@@ -365,6 +373,87 @@ class TwoLevelSolver:
         KPc = KP @ c
         s = self._smooth(v - KPc)
         return self.P @ c + s, KPc + self._mul(Kc, s)
+
+    def solve_bordered(self, K, q, c, d, f, h):
+        """``(x, t)`` solving the bordered system of path following
+
+            [K    q] [x]   [f]
+            [c^T  d] [t] = [h]
+
+        by one GMRES run on it, or None (then the caller solves ``K [a b] = [f -q]`` and
+        eliminates ``t``: its two columns cost two GMRES runs). The preconditioner is the
+        block factorisation of the bordered matrix with the two-level cycle ``M`` for
+        ``K^-1``: ``w = M q`` once (one cycle), ``s = d - c.w``; then per iteration ``z_1 =
+        M v_1``, ``z_2 = (v_2 - c.z_1) / s``, ``z_1 -= w z_2``: one cycle, as a column of
+        :meth:`solve`, so the bordered system takes about as many iterations as one column
+        (the border is a rank-two change of a preconditioned operator close to I). The
+        border is scaled to the size of K (its row by ``max K_ii / max |c|``, ``t`` by
+        ``max |q| / max K_ii``) so that the normwise backward error weighs it as a row of K.
+        None also when ``s`` is 0 or not finite, or when GMRES does not reach ETA_ACCEPT
+        (then the caller's two columns, with :meth:`solve`'s direct fallback)."""
+        q = np.asarray(q, dtype=float)
+        c = np.asarray(c, dtype=float)
+        f = np.asarray(f, dtype=float)
+        if not isinstance(K, SplitMatrix):
+            K = sp.csr_matrix(K, dtype=float)
+        n = self.space.n
+        if K.shape[0] != n or q.shape != (n,) or c.shape != (n,) or f.shape != (n,):
+            raise ValueError("two-level solver: a bordered system of the wrong size")
+        Kc, Ac, KP = self._prepare(K)
+        qmax, cmax, kmax = float(np.abs(q).max(initial=0.0)), float(np.abs(c).max(
+            initial=0.0)), self._diag_max
+        if not (qmax > 0.0 and cmax > 0.0 and kmax > 0.0 and np.isfinite(qmax * cmax * kmax)):
+            return None
+        alpha, beta = kmax / cmax, kmax / qmax  # row and column scaling of the border
+        qs, cs, ds = beta * q, alpha * c, alpha * beta * float(d)
+
+        def cycle(v):
+            return self._cycle(Kc, Ac, KP, v)
+
+        w, Kw = cycle(qs)
+        sch = ds - float(cs @ w)
+        if not np.isfinite(sch) or sch == 0.0:
+            return None
+
+        def apply(v):
+            z1, Kz1 = cycle(v[:n])
+            z2 = (v[n] - float(cs @ z1)) / sch
+            z1 = z1 - w * z2
+            Az = np.empty(n + 1)
+            Az[:n] = Kz1 - Kw * z2 + qs * z2
+            Az[n] = float(cs @ z1) + ds * z2
+            z = np.empty(n + 1)
+            z[:n], z[n] = z1, z2
+            return z, Az
+
+        def mul(x):
+            y = np.empty(n + 1)
+            y[:n] = self._mul(Kc, x[:n]) + qs * x[n]
+            y[n] = float(cs @ x[:n]) + ds * x[n]
+            return y
+
+        aq, ac = np.abs(qs), np.abs(cs)
+
+        def scale(x):
+            ax, at = np.abs(x[:n]), abs(float(x[n]))
+            y = self._abs_mul(ax) + aq * at
+            yn = float(ac @ ax) + abs(ds) * at
+            return float(np.sqrt(float(y @ y) + yn * yn))
+
+        b = np.empty(n + 1)
+        b[:n], b[n] = f, alpha * float(h)
+        x, eta, k, used = krylov.refined(apply, mul, scale, b, MAX_ITERATIONS, MAX_RESTARTS,
+                                         ETA_ACCEPT)
+        self.n_restarts += used
+        self.iterations = (self.iterations + [k + 1])[-50:]  # + the cycle for w
+        self.n_bordered += 1
+        if not (np.isfinite(eta) and eta <= ETA_ACCEPT and np.all(np.isfinite(x))):
+            log.info("two-level solver: bordered system at backward error %.2e after %d "
+                     "iterations; solving its two columns", float(eta), k)
+            self.n_bordered_fallbacks += 1
+            return None
+        self.fill = self._coarse.fill
+        return x[:n], beta * float(x[n])
 
     def solve(self, K, b):
         b = np.asarray(b, dtype=float)
