@@ -346,3 +346,18 @@ def test_path_following_with_the_bordered_solve_is_the_direct_path(tmp_path, mon
     sa, sb = np.asarray(a["specimen.stress"]), np.asarray(b["specimen.stress"])
     assert np.abs(sa - sb).max() <= 1e-9 * np.abs(sb).max()
     assert np.abs(sb).max() > 0.0
+
+
+def test_bench_two_level_table_has_the_bordered_row():
+    """``fem-contact bench two_level``'s table (4 x 8 disks here): one and two right-hand
+    sides with K split and not, and the bordered system in one run, whose answer is the two
+    columns' to round-off at a backward error of round-off."""
+    from fem_contact.interfaces import bench_specimen as bs
+
+    text = bs.bench_two_level(nx=4, ny=8, repeat=2)
+    rows = [line.split("|")[1:-1] for line in text.splitlines() if line.startswith("| split")]
+    assert len(rows) == 3, text
+    bordered = [r for r in rows if "bordered" in r[0]]
+    assert len(bordered) == 1, text
+    cells = [c.strip() for c in bordered[0]]
+    assert float(cells[5]) < 1e-13 and float(cells[6]) < 1e-8 and cells[7] == "0", text

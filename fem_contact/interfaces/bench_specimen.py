@@ -429,8 +429,38 @@ def bench_two_level(nx=25, ny=50, repeat=5):
         r["difference"] = float(np.abs(a - w).max() / np.abs(w).max())
         ref = next(q for q in rows if q["rhs"] == r["rhs"] and q["variant"] == "not split")
         r["ratio"] = r["time_ms"] / ref["time_ms"]
+    # the path following's bordered system [K q; c^T d] in one run (solve_bordered), against
+    # its two columns (the "split, 2" row): q the second right-hand side, c a mean
+    # displacement of 50 unknowns; ratio and difference against the two columns' answer
+    q, c = B[:, 1], np.zeros(len(b))
+    c[np.random.default_rng(1).choice(len(b), 50, replace=False)] = 1.0 / 50
+    d, h = 0.3, 1e-3 * float(np.abs(B[:, 1]).max()) / float(np.abs(Kc.diagonal()).max())
+    solver = TwoLevelSolver(space)
+    solver.solve(K, b)
+    times, its, xt = [], [], None
+    for k in range(repeat):
+        Kk = (S + Kc * (1.0 + 1e-12 * (k + 1))).tocsr()
+        t0 = time.perf_counter()
+        xt = solver.solve_bordered(Kk, q, c, d, b, h)
+        times.append(time.perf_counter() - t0)
+        its.append(solver.iterations[-1])
+    ab = TwoLevelSolver(space).solve(Kk, np.column_stack([b, -q]))
+    t2 = (h - float(c @ ab[:, 0])) / (d + float(c @ ab[:, 1]))
+    x2 = ab[:, 0] + ab[:, 1] * t2
+    A = sp.bmat([[Kk, q[:, None]], [c[None, :], np.array([[d]])]]).tocsr()
+    X = np.append(*xt)
+    bb = np.append(b, h)
+    two = next(r for r in rows if r["rhs"] == 2 and r["variant"] == "split")
+    rows.append({"variant": "split, bordered", "rhs": "[K q; c d]",
+                 "time_ms": 1e3 * statistics.median(times), "iterations": int(np.median(its)),
+                 "eta": float(np.linalg.norm(A @ X - bb) / (np.linalg.norm(abs(A) @ np.abs(X))
+                                                            + np.linalg.norm(bb))),
+                 "fallbacks": solver.n_bordered_fallbacks, "Kc_entries": int(Kc.nnz),
+                 "difference": float(np.abs(xt[0] - x2).max() / np.abs(x2).max()),
+                 "ratio": 1e3 * statistics.median(times) / two["time_ms"]})
     out = [f"two-level solver, {nx} x {ny} condensed disks, {len(b)} unknowns, "
-           f"median of {repeat}", "",
+           f"median of {repeat} (the bordered row: ratio and difference against the split "
+           "K's two columns, t eliminated)", "",
            "| K | right-hand sides | time [ms] | ratio | iterations | backward error | "
            "difference | fallbacks | entries of K (K_c) |",
            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
