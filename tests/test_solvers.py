@@ -449,8 +449,8 @@ def test_update_products_are_scipys_bit_for_bit():
     """The low-rank update's products with D = (K - K0)[S, S] from its entries in CSR order
     (kernels/dense_jit.py coo_matmat, coo_matvec) give the bits of scipy's csr_matrix of
     those entries, whose products the updates used before (so that a run's path did not
-    move); minus_rows_at on kept rows gives minus_rows' bits on their gather. Entries of
-    mixed signs and magnitudes, rows with none, and -0.0 in x."""
+    move); minus_rows_at on kept rows gives the bits of their gather summed row after
+    row. Entries of mixed signs and magnitudes, rows with none, and -0.0 in x."""
     from fem_contact.kernels import dense_jit
 
     rng = np.random.default_rng(11)
@@ -474,7 +474,10 @@ def test_update_products_are_scipys_bit_for_bit():
     rows = rng.permutation(50)[:k]
     w, yy = rng.standard_normal(k), rng.standard_normal(n)
     got = dense_jit.minus_rows_at(yy, ZT, rows, w)
-    assert got.tobytes() == dense_jit.minus_rows(yy, ZT[rows], w).tobytes()
+    want = yy.copy()
+    for j, r in enumerate(rows):  # the rows in order, as the updates always summed them
+        want = want - w[j] * ZT[r]
+    assert got.tobytes() == want.tobytes()
 
 
 @pytest.mark.parametrize("ordered", [True, False], ids=["nested dissection", "colamd"])

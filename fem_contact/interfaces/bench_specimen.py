@@ -401,27 +401,34 @@ def bench_two_level(nx=25, ny=50, repeat=5):
     S = TwoLevelSolver(space)._S
     Kc = (K - S).tocsr()
     variants = {"split": space, "not split": CoarseSpace(space.P, space.blocks)}
+
+    def timed(solver, call):
+        """``call(solver, Kk)`` on ``repeat`` new tangents (``K_c`` scaled by 1 + 1e-12 k):
+        median time, median iterations, the last answer and tangent."""
+        times, its, x, Kk = [], [], None, None
+        for k in range(repeat):
+            Kk = (S + Kc * (1.0 + 1e-12 * (k + 1))).tocsr()
+            t0 = time.perf_counter()
+            x = call(solver, Kk)
+            times.append(time.perf_counter() - t0)
+            its.append(solver.iterations[-1])
+        return 1e3 * statistics.median(times), int(np.median(its)), x, Kk
+
     rows, answers = [], {}
     for rhs in (1, 2):
         bb = B[:, 0] if rhs == 1 else B
         for name, space_v in variants.items():
             solver = TwoLevelSolver(space_v)
             solver.solve(K, bb)  # the coarse matrix' ordering, once per run: not timed
-            times, its, x = [], [], None
-            for k in range(repeat):
-                Kk = (S + Kc * (1.0 + 1e-12 * (k + 1))).tocsr()
-                t0 = time.perf_counter()
-                x = solver.solve(Kk, bb)
-                times.append(time.perf_counter() - t0)
-                its.append(solver.iterations[-1])
+            t_ms, its, x, Kk = timed(solver, lambda s_, K_, bb=bb: s_.solve(K_, bb))
             X = x.reshape(len(b), -1)
             Bm = bb.reshape(len(b), -1)
             eta = max(float(np.linalg.norm(Kk @ X[:, j] - Bm[:, j])
                             / (np.linalg.norm(abs(Kk) @ np.abs(X[:, j]))
                                + np.linalg.norm(Bm[:, j]))) for j in range(X.shape[1]))
             answers[name, rhs] = X
-            rows.append({"variant": name, "rhs": rhs, "time_ms": 1e3 * statistics.median(times),
-                         "iterations": int(np.median(its)), "eta": eta,
+            rows.append({"variant": name, "rhs": rhs, "time_ms": t_ms,
+                         "iterations": its, "eta": eta,
                          "fallbacks": solver.n_fallbacks, "K_entries": int(K.nnz),
                          "Kc_entries": int(Kc.nnz) if name == "split" else int(K.nnz)})
     for r in rows:
@@ -437,13 +444,7 @@ def bench_two_level(nx=25, ny=50, repeat=5):
     d, h = 0.3, 1e-3 * float(np.abs(B[:, 1]).max()) / float(np.abs(Kc.diagonal()).max())
     solver = TwoLevelSolver(space)
     solver.solve(K, b)
-    times, its, xt = [], [], None
-    for k in range(repeat):
-        Kk = (S + Kc * (1.0 + 1e-12 * (k + 1))).tocsr()
-        t0 = time.perf_counter()
-        xt = solver.solve_bordered(Kk, q, c, d, b, h)
-        times.append(time.perf_counter() - t0)
-        its.append(solver.iterations[-1])
+    t_ms, its, xt, Kk = timed(solver, lambda s_, K_: s_.solve_bordered(K_, q, c, d, b, h))
     ab = TwoLevelSolver(space).solve(Kk, np.column_stack([b, -q]))
     t2 = (h - float(c @ ab[:, 0])) / (d + float(c @ ab[:, 1]))
     x2 = ab[:, 0] + ab[:, 1] * t2
@@ -452,12 +453,12 @@ def bench_two_level(nx=25, ny=50, repeat=5):
     bb = np.append(b, h)
     two = next(r for r in rows if r["rhs"] == 2 and r["variant"] == "split")
     rows.append({"variant": "split, bordered", "rhs": "[K q; c d]",
-                 "time_ms": 1e3 * statistics.median(times), "iterations": int(np.median(its)),
+                 "time_ms": t_ms, "iterations": its,
                  "eta": float(np.linalg.norm(A @ X - bb) / (np.linalg.norm(abs(A) @ np.abs(X))
                                                             + np.linalg.norm(bb))),
                  "fallbacks": solver.n_bordered_fallbacks, "Kc_entries": int(Kc.nnz),
                  "difference": float(np.abs(xt[0] - x2).max() / np.abs(x2).max()),
-                 "ratio": 1e3 * statistics.median(times) / two["time_ms"]})
+                 "ratio": t_ms / two["time_ms"]})
     out = [f"two-level solver, {nx} x {ny} condensed disks, {len(b)} unknowns, "
            f"median of {repeat} (the bordered row: ratio and difference against the split "
            "K's two columns, t eliminated)", "",

@@ -630,32 +630,24 @@ def _check_fits(ck, sc) -> None:
 
 
 def _time_solves(solver, acc, count=None):
-    """Accumulate the wall time of ``solver.solve`` calls into ``acc[0]`` (and their number
-    into ``count[0]``)."""
-    inner = solver.solve
+    """Accumulate the wall time of ``solver.solve`` calls (and ``solve_bordered``'s, where
+    the solver has one) into ``acc[0]`` (and their number into ``count[0]``)."""
 
-    def solve(K, b):
-        t0 = time.perf_counter()
-        if count is not None:
-            count[0] += 1
-        try:
-            return inner(K, b)
-        finally:
-            acc[0] += time.perf_counter() - t0
-
-    solver.solve = solve
-    inner_b = getattr(solver, "solve_bordered", None)
-    if inner_b is not None:
-        def solve_bordered(*args):
+    def timed(inner):
+        def call(*args):
             t0 = time.perf_counter()
             if count is not None:
                 count[0] += 1
             try:
-                return inner_b(*args)
+                return inner(*args)
             finally:
                 acc[0] += time.perf_counter() - t0
 
-        solver.solve_bordered = solve_bordered
+        return call
+
+    solver.solve = timed(solver.solve)
+    if getattr(solver, "solve_bordered", None) is not None:
+        solver.solve_bordered = timed(solver.solve_bordered)
 
 
 def _log_solver(solver) -> None:

@@ -87,18 +87,6 @@ def lu_solve(LU, piv, b):
 
 
 @_jit
-def minus_rows(y, ZT, w):
-    """``y - ZT^T w`` for y (n,), ZT (k, n) and w (k,), summed over the rows in order."""
-    x = y.copy()
-    n = y.shape[0]
-    for j in range(ZT.shape[0]):
-        wj = w[j]
-        for i in range(n):
-            x[i] = x[i] - wj * ZT[j, i]
-    return x
-
-
-@_jit
 def add_columns(data, hit, indptr, indices, values, col, corr):
     """``data[hit] += M[:, col] @ corr`` for a CSC matrix ``M`` (``indptr``, ``indices``,
     ``values``), column after column in the order of ``col``, without forming the columns'
@@ -113,8 +101,9 @@ def add_columns(data, hit, indptr, indices, values, col, corr):
 
 @_jit
 def minus_rows_at(y, ZT, rows, w):
-    """:func:`minus_rows` with the rows ``rows`` of ``ZT`` (``y - ZT[rows]^T w``), without
-    gathering them (the low-rank updates' kept columns of K0^-1: up to 600 x n)."""
+    """``y - ZT[rows]^T w`` for y (n,), ZT (m, n), rows (k,) and w (k,), summed over the
+    rows in order, without gathering them (the low-rank updates' kept columns of K0^-1:
+    up to 600 x n)."""
     x = y.copy()
     n = y.shape[0]
     for j in range(rows.shape[0]):

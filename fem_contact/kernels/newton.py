@@ -327,8 +327,8 @@ def _one_blas_thread():
 
 class _Columns:
     """Columns of ``K0^-1`` (``solve``: b -> K0^-1 b with K0's factors) for the unknowns
-    asked so far, computed once each, in blocks; stored as rows (``ZT``, capacity doubled as
-    needed), so that gathering those of a set of unknowns copies contiguous memory."""
+    asked so far, computed once each, in blocks; stored as rows of ``ZT`` (capacity doubled
+    as needed), which the low-rank updates read in place through :meth:`rows`."""
 
     def __init__(self, solve, n):
         self.solve, self.n = solve, n
@@ -336,8 +336,9 @@ class _Columns:
         self.ZT = np.empty((0, n))
         self.k = 0  # rows in use
 
-    def get(self, S):
-        """The (len(S), n) rows of ``(K0^-1 P_S)^T``, or None above UPDATE_COLUMNS_MAX."""
+    def rows(self, S):
+        """The rows of ``self.ZT`` that hold ``(K0^-1 P_S)^T`` (the columns of the unknowns
+        ``S``, the new ones computed now), or None above UPDATE_COLUMNS_MAX."""
         new = S[self.where[S] < 0]
         if len(new):
             k = self.k
@@ -363,14 +364,6 @@ class _Columns:
             self.ZT[k:k + len(new)] = Z.T
             self.where[new] = np.arange(k, k + len(new))
             self.k = k + len(new)
-        return self.ZT[self.rows(S)]
-
-    def rows(self, S):
-        """The rows of ``self.ZT`` that hold the columns of the unknowns ``S``, computed
-        now where new (:meth:`get` without the gather); None above UPDATE_COLUMNS_MAX."""
-        new = S[self.where[S] < 0]
-        if len(new) and self.get(new) is None:
-            return None
         return self.where[S]
 
 
@@ -497,7 +490,7 @@ class DirectSolver:
         cols = np.asarray(st["columns"], dtype=np.int64)
         if cols.size:
             self._cols = _Columns(self._factor, n)
-            self._cols.get(cols)
+            self._cols.rows(cols)
         self._answered = int(st["answered"])
         self._base_ok = bool(st["base_ok"])
 
