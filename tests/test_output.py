@@ -697,6 +697,33 @@ def test_plot_newton_from_rows_and_from_csv(writer):
     assert _colored_pixels(_assert_not_blank(empty)) == 0
 
 
+def test_plot_newton_many_steps_one_collection(writer):
+    """More than 10 steps: one line collection and one set of markers coloured by step
+    (an artist per step took seconds for hundreds of steps), on a log axis that holds
+    every positive residual; zeros are left out as with few steps."""
+    from matplotlib.collections import LineCollection, PathCollection
+
+    from fem_contact.interfaces.output import _new_figure, draw_newton
+
+    rows = [{"step": s, "attempt": 1 + (s == 7), "iteration": it, "residual": r}
+            for s in range(1, 16) for it, r in enumerate([3.0 * s, 1e-3, 1e-9 / s, 0.0])]
+    fig = _new_figure()
+    ax = fig.add_subplot()
+    draw_newton(fig, ax, rows)
+    assert ax.get_yscale() == "log"
+    (lines,) = [c for c in ax.collections if isinstance(c, LineCollection)]
+    (marks,) = [c for c in ax.collections if isinstance(c, PathCollection)]
+    segs = lines.get_segments()
+    assert len(segs) == 15 and all(len(seg) == 3 for seg in segs)  # the zero left out
+    np.testing.assert_array_equal(segs[4][:, 1], [15.0, 1e-3, 1e-9 / 5])
+    assert len(marks.get_offsets()) == 45
+    np.testing.assert_array_equal(marks.get_array()[:3], [1.0, 1.0, 1.0])
+    lo, hi = ax.get_ylim()
+    assert lo <= 1e-9 / 15 and hi >= 45.0
+    png = writer.plot_newton(rows, filename="many.png")
+    assert _colored_pixels(_assert_not_blank(png)) > 200
+
+
 def test_plot_newton_needs_a_residual_column(writer):
     with pytest.raises(ValueError, match="residual"):
         writer.plot_newton([{"step": 1, "iteration": 0, "norm": 1.0}])

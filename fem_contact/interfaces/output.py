@@ -696,12 +696,25 @@ def draw_newton(fig, ax, newton: Any, *, residual: str | None = None, what: str 
         norm = Normalize(steps.min(), max(steps.max(), steps.min() + 1))
         cmap = colormaps["viridis"]
         several_attempts = len({g[1] for g in groups}) > 1
-        for s, a, x, r in groups:
-            label = f"step {s}" + (f" (attempt {a})" if several_attempts else "")
-            ax.semilogy(x, r, "o-", ms=3, lw=1, color=cmap(norm(float(s))), label=label)
         if len(groups) <= 10:
+            for s, a, x, r in groups:
+                label = f"step {s}" + (f" (attempt {a})" if several_attempts else "")
+                ax.semilogy(x, r, "o-", ms=3, lw=1, color=cmap(norm(float(s))), label=label)
             ax.legend(loc="best", fontsize="small")
         else:
+            # one collection of lines and one of markers, coloured by step: an artist per
+            # step took ~3 s to draw for the 1250-disk compression's 311 steps
+            from matplotlib.collections import LineCollection
+
+            ax.set_yscale("log")
+            lines = LineCollection([np.column_stack([x, r]) for _, _, x, r in groups],
+                                   colors=cmap(norm(steps)), linewidths=1)
+            ax.add_collection(lines)
+            ax.scatter(np.concatenate([g[2] for g in groups]),
+                       np.concatenate([g[3] for g in groups]),
+                       c=np.repeat(steps, [len(g[2]) for g in groups]), cmap=cmap, norm=norm,
+                       s=9, zorder=lines.get_zorder() + 0.1)
+            ax.autoscale_view()
             fig.colorbar(ScalarMappable(norm=norm, cmap=cmap), ax=ax, label="step")
         ax.xaxis.get_major_locator().set_params(integer=True)
     ax.set_xlabel("iteration")
