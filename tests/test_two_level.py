@@ -266,6 +266,88 @@ def test_condensed_solve_reuses_its_coarse_products(condensed):
     assert _eta(K2, x2, b) < 1e-13
 
 
+def _scene_like_rests(K, Kb, changes, seed=0):
+    """Rests ``K - Kb`` as the scene makes them: one pair of index arrays shared by all,
+    new values at ``changes[k]`` entries (random ones) for tangent k."""
+    rest = (K - Kb).tocsr()
+    rest.sort_indices()
+    rng = np.random.default_rng(seed)
+    out, data = [], rest.data.copy()
+    for n in changes:
+        data = data.copy()
+        e = rng.choice(len(data), n, replace=False)
+        data[e] *= 1.0 + rng.uniform(0.01, 0.5, n)
+        R = sp.csr_matrix((data, rest.indices, rest.indptr), shape=rest.shape, copy=False)
+        R.has_canonical_format = True
+        out.append(R)
+    return out
+
+
+def test_a_changed_contact_part_is_refreshed_where_it_changed(condensed):
+    """Tangents in parts whose rest shares its index arrays with the last one (as the
+    scene's do) get K_c, its coarse products, |K_c| and its diagonal made in place where
+    their bits changed: the same bits as a solver that forms them anew for each; the same
+    K again reuses; a change of more than CHANGED_MAX of the entries forms them anew."""
+    from fem_contact.kernels.newton import SplitMatrix
+
+    sc, free, K, b = condensed
+    space = sc.coarse_space(free)
+    Kb = sc.K_bodies[free][:, free].tocsr()
+    nnz = (K - Kb).tocsr().nnz
+    many = int(0.5 * nnz)
+    rests = _scene_like_rests(K, Kb, [0, 3, 40, 0, many, 7])
+    s = TwoLevelSolver(space)
+    for k, R in enumerate(rests):
+        x = s.solve(SplitMatrix(Kb, R), b)
+        fresh = TwoLevelSolver(space)
+        xf = fresh.solve(SplitMatrix(Kb, R.copy()), b)
+        for a, f in [(s._K, fresh._K), (s._KP, fresh._KP), (s._Ac, fresh._Ac),
+                     (s._absKc, fresh._absKc)]:
+            assert np.array_equal(a.data.view(np.uint64), f.data.view(np.uint64)), k
+            assert np.array_equal(a.indices, f.indices) and np.array_equal(a.indptr, f.indptr)
+        assert np.array_equal(s._dc, R.diagonal())
+        Kk = (Kb + R).tocsr()
+        assert _eta(Kk, x, b) < 1e-15
+        assert np.abs(x - xf).max() <= 1e-9 * np.abs(xf).max()
+    # 0 changes: reused (the first, the fourth); 3, 40, 7: refreshed; half: anew
+    assert s.n_refreshed == 3
+    assert s.n_factorisations == 5 and s.n_reuses == 1
+    # a K_c whose pattern is not the last one's (other index arrays) is formed anew
+    other = rests[-1].copy()
+    s.solve(SplitMatrix(Kb, other), b)
+    assert s.n_refreshed == 3 and s.n_reuses == 2  # a copy: the same bits, reused
+    other.data[5] *= 2.0
+    s.solve(SplitMatrix(Kb, other), b)
+    assert s.n_refreshed == 3 and s.n_factorisations == 6
+
+
+def test_a_failed_preparation_keeps_nothing(condensed, monkeypatch):
+    """A coarse factorisation that fails after K_c was made in place leaves no K_c behind:
+    the same tangent again is prepared (and fails) again, not answered with the factors of
+    the tangent before."""
+    from fem_contact.kernels.newton import SplitMatrix
+
+    sc, free, K, b = condensed
+    Kb = sc.K_bodies[free][:, free].tocsr()
+    first, second = _scene_like_rests(K, Kb, [0, 5])
+    s = TwoLevelSolver(sc.coarse_space(free))
+    s.solve(SplitMatrix(Kb, first), b)
+    calls = []
+
+    def failing(A):
+        calls.append(A)
+        raise SingularTangentError("singular tangent (test)")
+
+    monkeypatch.setattr(s._coarse, "factors", failing)
+    for _ in range(2):
+        with pytest.raises(SingularTangentError):
+            s.solve(SplitMatrix(Kb, second), b)
+    assert len(calls) == 2 and s._K is None
+    monkeypatch.undo()
+    x = s.solve(SplitMatrix(Kb, second), b)
+    assert _eta((Kb + second).tocsr(), x, b) < 1e-15
+
+
 def test_apply_copies_in_place_is_the_gathered_product():
     """``apply_copies`` where the copies' ranges cover the vector (the products written into
     the result) gives the bits of the copies gathered and multiplied one template at a

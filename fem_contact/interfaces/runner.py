@@ -655,7 +655,8 @@ def _log_solver(solver) -> None:
     extra = ""
     if getattr(solver, "method", "") == "two_level":
         its = solver.iterations
-        extra = (f", two-level iterations per solve (last {len(its)}): median "
+        extra = (f" ({solver.n_refreshed} refreshed where K_c changed)"
+                 f", two-level iterations per solve (last {len(its)}): median "
                  f"{np.median(its) if its else 0:g}, max {max(its, default=0)}; "
                  f"{solver.n_restarts} restart(s) from the true residual, "
                  f"{solver.n_fallbacks} direct fallback(s); {solver.n_bordered} bordered "

@@ -144,3 +144,26 @@ def coo_matvec(ri, ci, v, x, k):
             e += 1
         y[i] = s
     return y
+
+
+@_jit
+def refresh_rows(colptr, rowidx, changed, indptr, indices, data, x, out, stamp, tick):
+    """``out[r] = A[r] . x`` again for the rows ``r`` of A that the entries ``changed`` of x
+    reach: A by rows (``indptr, indices, data``, CSR) and its pattern by columns
+    (``colptr, rowidx``, CSC); ``stamp`` (A's rows, int64) marks the rows done with
+    ``tick``, new per call. Each row is summed left to right from 0.0, as scipy's CSR
+    matrix-vector product does: the same bits as ``A @ x`` where x changed, the other rows
+    kept. Returns the number of rows done."""
+    done = 0
+    for e in changed:
+        for p in range(colptr[e], colptr[e + 1]):
+            r = rowidx[p]
+            if stamp[r] == tick:
+                continue
+            stamp[r] = tick
+            s = 0.0
+            for q in range(indptr[r], indptr[r + 1]):
+                s += data[q] * x[indices[q]]
+            out[r] = s
+            done += 1
+    return done

@@ -230,6 +230,14 @@ def _columns_of(A):
     return np.repeat(np.arange(A.shape[1]), np.diff(A.indptr))
 
 
+def _same_memory(a, b) -> bool:
+    """Whether arrays a and b are views of the same memory (scipy keeps a view of the
+    index arrays it is given, not the arrays themselves). ``a`` is kept alive by the
+    caller, so no other array can have its address."""
+    return (a.shape == b.shape and a.dtype == b.dtype
+            and a.__array_interface__["data"][0] == b.__array_interface__["data"][0])
+
+
 def _same_matrix(a, b) -> bool:
     """The same CSC arrays bit for bit: pattern and values (-0.0 is not 0.0 here)."""
     return (_same_pattern(a, b)

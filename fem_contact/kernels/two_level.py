@@ -45,8 +45,13 @@ import numpy as np
 import scipy.sparse as sp
 
 from fem_contact.errors import SingularTangentError
-from fem_contact.kernels import krylov
-from fem_contact.kernels.newton import _SINGULAR_HINT, DirectSolver, SplitMatrix
+from fem_contact.kernels import dense_jit, krylov
+from fem_contact.kernels.newton import (
+    _SINGULAR_HINT,
+    DirectSolver,
+    SplitMatrix,
+    _same_memory,
+)
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +69,11 @@ MAX_ITERATIONS = 30
 # GMRES is then restarted from the true residual (iterative refinement with the two-level
 # solver), at most MAX_RESTARTS times, before the direct fallback.
 MAX_RESTARTS = 2
+
+
+# a new K_c that differs from the last in more than this fraction of its entries gets its
+# coarse products formed anew rather than refreshed where it changed
+CHANGED_MAX = 0.05
 
 
 # a coarse diagonal (P^T K P)_jj at most this fraction of sum_i P_ij^2 |K_ii| is singular.
@@ -157,10 +167,44 @@ class _CoarseProducts:
                                         ).astype(np.int32)
         self.ac_indices = (self.ac_keys % m).astype(np.int32)
         self.shape_kp, self.shape_ac = (n, m), (m, m)
+        # refresh(): the maps' patterns by columns and the rows' stamps, made on first use
+        self._cols = None
+        self._tick = 0
+        # the positions of K's diagonal entries in K.data (-1: none), for diagonal()
+        self.is_diag = e_row == e_col  # per entry of K
+
+    def diagonal(self, K, changed, d):
+        """``K.diagonal()`` of a K of this pattern (canonical: one entry per position) that
+        differs from the one whose diagonal ``d`` is (kept, changed in place) at the
+        entries ``changed`` only: the same values (``0.0 +`` each, as scipy sums them)."""
+        e = changed[self.is_diag[changed]]
+        if len(e):
+            d[np.searchsorted(self.indptr, e, side="right") - 1] = 0.0 + K.data[e]
+        return d
 
     def matches(self, K) -> bool:
         return (np.array_equal(K.indptr, self.indptr)
                 and np.array_equal(K.indices, self.indices))
+
+    def refresh(self, K, changed, KP, Ac) -> None:
+        """``KP`` and ``Ac`` (of this pattern, from :meth:`__call__`) made K's in place,
+        where K's values differ from theirs only at the entries ``changed``: the entries
+        of ``K P`` and ``P^T K P`` those reach are summed again (each as ``A1 @ K.data``
+        and ``A2 @ K.data`` sum it: the same bits as :meth:`__call__` on K), the others
+        kept. A tangent after a contact state change differs from the one before in a few
+        hundred of the 1250 condensed disks' 0.46 M contact entries."""
+        if self._cols is None:  # the maps by columns (which products an entry reaches)
+            A1c, A2c = self.A1.tocsc(), self.A2.tocsc()
+            self._cols = (A1c.indptr, A1c.indices, A2c.indptr, A2c.indices,
+                          np.zeros(self.A1.shape[0], dtype=np.int64),
+                          np.zeros(self.A2.shape[0], dtype=np.int64))
+        c1p, c1i, c2p, c2i, stamp1, stamp2 = self._cols
+        self._tick += 1
+        x = K.data
+        dense_jit.refresh_rows(c1p, c1i, changed, self.A1.indptr, self.A1.indices,
+                               self.A1.data, x, KP.data, stamp1, self._tick)
+        dense_jit.refresh_rows(c2p, c2i, changed, self.A2.indptr, self.A2.indices,
+                               self.A2.data, x, Ac.data, stamp2, self._tick)
 
     def __call__(self, K):
         """``(K P, P^T K P)``: CSR and CSC, canonical."""
@@ -246,8 +290,12 @@ class TwoLevelSolver:
         self._K = None  # the last matrix whose coarse matrix was formed
         self._products = None  # _CoarseProducts for the pattern of K_c
         self._Ac = None
+        self._KP = None
+        self._absKc = None  # |K_c| (the backward error's scale), kept with K_c
+        self._dc = None  # K_c's diagonal, kept with it
         self.n_factorisations = 0
         self.n_reuses = 0
+        self.n_refreshed = 0  # new coarse matrices made in place where K_c changed
         self.n_fallbacks = 0
         self.n_restarts = 0  # GMRES restarted from the true residual (MAX_RESTARTS)
         self.n_bordered = 0  # bordered systems solved in one run (solve_bordered)
@@ -269,8 +317,7 @@ class TwoLevelSolver:
 
     def forget(self) -> None:
         self._coarse.forget()
-        self._K = None
-        self._Ac = None
+        self._K = self._Ac = self._KP = self._absKc = None
         if self._direct is not None:
             self._direct.forget()
 
@@ -332,7 +379,19 @@ class TwoLevelSolver:
                 Kc = K
             else:
                 D = self._bodies_rest(K.bodies)
-                Kc = K.rest.copy() if D is None else (K.rest + D).tocsr()
+                if D is None:
+                    done = self._prepare_changed(K.rest)
+                    if done is not None:
+                        return done
+                    # K_c's own values; its index arrays are the scene's, shared by its
+                    # tangents while the contact pairs hold (canonical: never sorted in
+                    # place), so that the next K_c is known to have this pattern by them
+                    R = K.rest
+                    Kc = sp.csr_matrix((R.data.copy(), R.indices, R.indptr), shape=R.shape,
+                                       copy=False)
+                    Kc.has_canonical_format = R.has_canonical_format
+                else:
+                    Kc = (K.rest + D).tocsr()
         else:
             Kc = (K - self._S).tocsr() if self._S is not None else K
         if self._K is not None and _same_matrix(Kc, self._K):
@@ -344,10 +403,61 @@ class TwoLevelSolver:
         if self._products is None or not self._products.matches(Kc):
             self._products = _CoarseProducts(Kc, self.P)
         KP, Ac = self._products(Kc)
+        self._K = Kc if self._S is not None else K.copy()
+        self._absKc = None
+        return self._finish(Kc, KP, Ac, None)
+
+    def _prepare_changed(self, R):
+        """:meth:`_prepare` for a bodies' part that is all S (``K_c = R``, the rest of a
+        SplitMatrix) with the pattern of the last ``K_c`` (the same index arrays), or None:
+        the last ``K_c``, its coarse products and ``|K_c|`` made R's in place at the
+        entries whose bits differ (:meth:`_CoarseProducts.refresh`: the same bits as
+        forming them anew), instead of a copy of R, a comparison with the last ``K_c``,
+        both products and ``|K_c|`` over all entries (on the 1250 condensed disks, 0.46 M
+        entries: ~15 of the ~30 ms of a new tangent's preparation). The coarse matrix's
+        factors are the coarse DirectSolver's (its low-rank updates) as before."""
+        K0, pr = self._K, self._products
+        if (K0 is None or pr is None or self._KP is None or self._absKc is None
+                or self._dc is None
+                or R.shape != K0.shape or not R.has_canonical_format
+                or not (_same_memory(R.indptr, K0.indptr)
+                        and _same_memory(R.indices, K0.indices))):
+            return None
+        changed = np.flatnonzero(R.data.view(np.uint64) != K0.data.view(np.uint64))
+        if not len(changed):  # the same coarse matrix (as _same_matrix says)
+            self.n_reuses += 1
+            return self._K, self._Ac, self._KP
+        if len(changed) > CHANGED_MAX * len(R.data):
+            return None
+        self.n_factorisations += 1
+        K0.data[changed] = R.data[changed]
+        pr.refresh(K0, changed, self._KP, self._Ac)
+        self._absKc.data[changed] = np.abs(K0.data[changed])
+        self.n_refreshed += 1
+        return self._finish(K0, self._KP, self._Ac, changed)
+
+    def _finish(self, Kc, KP, Ac, changed):
+        """The rest of :meth:`_prepare` for a new ``K_c`` (``self._K``) and its products:
+        the singular coarse unknown's check, ``max K_ii``, ``|K_c|`` (when not kept) and
+        the coarse factors. ``changed``: the entries where K_c was made in place (its
+        diagonal kept there), None for a K_c formed anew."""
         # a coarse unknown whose stiffness is what cancellation leaves of its terms is a
         # free rigid mode (the equilibration of the coarse factorisation would hide it: it
         # scales every diagonal to 1); the terms' scale: sum_i P_ij^2 |K_ii|
-        diag = Kc.diagonal() if self._S is None else Kc.diagonal() + self._S_diag
+        try:
+            return self._finish_checked(Kc, KP, Ac, changed)
+        except BaseException:
+            # nothing of this K_c is kept (it may have been made in place): the next K is
+            # prepared from the start, as a new one
+            self._K = self._Ac = self._KP = self._absKc = self._dc = None
+            raise
+
+    def _finish_checked(self, Kc, KP, Ac, changed):
+        if changed is None:
+            self._dc = Kc.diagonal()
+        else:
+            self._products.diagonal(Kc, changed, self._dc)
+        diag = self._dc if self._S is None else self._dc + self._S_diag
         ref = self._P2T @ np.abs(diag)
         self._diag_max = float(np.abs(diag).max(initial=0.0))
         d = np.abs(Ac.diagonal())
@@ -358,11 +468,12 @@ class TwoLevelSolver:
                 f"singular tangent (two-level: coarse unknown {j} of {len(d)} has stiffness "
                 f"{d[j]:.2e}, {d[j] / ref[j] if ref[j] else 0.0:.1e} of its scale: a free "
                 "rigid-body mode): " + _SINGULAR_HINT)
-        self._K = Kc if self._S is not None else K.copy()
         self._Ac, self._KP = Ac, KP
-        # the backward error's scale (with |S|); abs() would copy the index arrays too
-        Kk = self._K
-        self._absKc = sp.csr_matrix((np.abs(Kk.data), Kk.indices, Kk.indptr), shape=Kk.shape)
+        if self._absKc is None:
+            # the backward error's scale (with |S|); abs() would copy the index arrays too
+            Kk = self._K
+            self._absKc = sp.csr_matrix((np.abs(Kk.data), Kk.indices, Kk.indptr),
+                                        shape=Kk.shape)
         self._coarse_solve = self._coarse.factors(Ac)
         return self._K, Ac, KP
 

@@ -51,6 +51,7 @@ from fem_contact.kernels.newton import (
     LazyTangent,
     NewtonOptions,
     SplitMatrix,
+    _same_memory,
     newton,
     newton_path,
 )
@@ -200,14 +201,6 @@ class _Converged:
     iterations: int
     converged: bool = True
     rows: list = field(default_factory=list)
-
-
-def _same_memory(a, b) -> bool:
-    """Whether arrays a and b are views of the same memory (scipy keeps a view of the
-    index arrays it is given, not the arrays themselves). ``a`` is kept alive by the
-    caller, so no other array can have its address."""
-    return (a.shape == b.shape and a.dtype == b.dtype
-            and a.__array_interface__["data"][0] == b.__array_interface__["data"][0])
 
 
 class _Blocks:
