@@ -536,6 +536,9 @@ def test_vtk_write_failure_keeps_previous_series(writer, monkeypatch):
 def _write_series(w: ResultWriter) -> None:
     for k in range(4):
         w.write_vtk("bodies", k, 0.5 * k, _bodies_grid(k))
+        w.append_newton_rows([{"step": k, "iteration": i, "residual": 0.1 ** i}
+                              for i in range(3)])
+        w.append_history({"step": k, "time": 0.5 * k, "force": 1.0 / (k + 1)})
         state = {"step": k, "U": np.arange(5.0) * k, "series": w.series_state()}
         w.write_checkpoint(state)
         state["U"][:] = -1.0  # the caller's state moves on: what was handed over is written
@@ -547,7 +550,7 @@ def test_background_writes_the_same_files(tmp_path):
     with ResultWriter(tmp_path / "bg", background=True) as w:
         _write_series(w)
         w.flush()
-        assert w.background_time[0] == 8  # 4 snapshots, 4 checkpoints
+        assert w.background_time[0] == 16  # 4 snapshots, 4 checkpoints, 8 table rewrites
     names = sorted(p.relative_to(tmp_path / "now") for p in (tmp_path / "now").rglob("*"))
     assert names == sorted(p.relative_to(tmp_path / "bg") for p in (tmp_path / "bg").rglob("*"))
     for n in names:
@@ -555,6 +558,64 @@ def test_background_writes_the_same_files(tmp_path):
             assert (tmp_path / "now" / n).read_bytes() == (tmp_path / "bg" / n).read_bytes(), n
     ck = output.read_checkpoint(tmp_path / "bg" / "checkpoint.npz")
     np.testing.assert_array_equal(ck["U"], np.arange(5.0) * 3)
+
+
+def test_background_tables_are_written_in_order_with_the_checkpoints(tmp_path, monkeypatch):
+    """With the background thread, a table's row returns before it is on disk; the thread
+    writes the files in the order they were handed over (the rows of a step before its
+    checkpoint); flush() lands them; after close() the rows are written at once again."""
+    order = []
+    real = output._atomic_write_bytes
+
+    def recording(final, write):
+        order.append(Path(final).name)
+        real(final, write)
+
+    monkeypatch.setattr(output, "_atomic_write_bytes", recording)
+    w = ResultWriter(tmp_path / "out", background=True)
+    gate = threading.Event()
+    w._background.submit(gate.wait)  # the thread waits: nothing is written yet
+    w.append_history({"step": 1, "x": 1.0})
+    w.append_newton({"step": 1, "iteration": 0, "residual": 1.0})
+    w.write_checkpoint({"step": 1})
+    assert not (w.out_dir / "history.csv").exists() and order == []
+    gate.set()
+    w.flush()
+    assert order == ["history.csv", "newton.csv", "checkpoint.npz"]
+    assert output.read_history(w.out_dir / "history.csv")["x"].tolist() == [1.0]
+    w.close()
+    w.append_history({"step": 2, "x": 2.0})  # at once
+    assert output.read_history(w.out_dir / "history.csv")["x"].tolist() == [1.0, 2.0]
+    assert not _tmp_files(w.out_dir)
+
+
+def test_background_table_failure_drops_its_rows(tmp_path, monkeypatch):
+    """A table's rewrite that fails in the background thread: raised by the next call or
+    flush; the table, on disk and in the writer, is as before that row (also without the
+    rows handed over after it, which the thread did not write); it goes on from there."""
+    w = ResultWriter(tmp_path / "out", background=True)
+    w.append_history({"step": 1, "x": 1.0})
+    w.flush()
+    before = (w.out_dir / "history.csv").read_bytes()
+    real = output._atomic_write_bytes
+
+    def full(final, write):
+        if Path(final).name == "history.csv":
+            raise OutputError("disk full: cannot write history.csv", path=final)
+        real(final, write)
+
+    monkeypatch.setattr(output, "_atomic_write_bytes", full)
+    w.append_history({"step": 2, "x": 2.0})  # returns: written in the background
+    with pytest.raises(OutputError, match="disk full"):
+        w.append_history({"step": 3, "x": 3.0})
+        w.flush()
+    monkeypatch.undo()
+    w.flush()  # raised once
+    assert (w.out_dir / "history.csv").read_bytes() == before
+    w.append_history({"step": 2, "x": 2.5})
+    w.close()
+    h = output.read_history(w.out_dir / "history.csv")
+    assert h["step"].tolist() == [1, 2] and h["x"].tolist() == [1.0, 2.5]
 
 
 def test_a_grid_made_in_the_writing_thread(tmp_path):

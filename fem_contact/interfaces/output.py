@@ -286,10 +286,13 @@ class _CsvLog:
     iteration.
     """
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, submit: Callable[..., None] | None = None):
         self.path = path
         self.columns: tuple[str, ...] | None = None
         self._data = bytearray()
+        # ``submit(write, undo)``: the rewrite handed to the writer's background thread
+        # (ResultWriter(background=True)), in order with its other files; None: now
+        self._submit = submit
 
     def append(self, row: Mapping[str, Any]) -> None:
         self.extend([row])
@@ -320,6 +323,22 @@ class _CsvLog:
         buf = io.StringIO()
         csv.writer(buf, lineterminator="\n").writerows(lines)
         added = buf.getvalue().encode("utf-8")
+        if self._submit is not None:
+            # the table's bytes as they are now, written by the background thread; if that
+            # write fails, the table is taken back to before these rows (the later rows'
+            # writes are not made: the thread stops at a failure), as on disk
+            old_len, old_columns = len(self._data), self.columns
+            self._data += added
+            self.columns = columns
+            content = bytes(self._data)
+
+            def undo() -> None:
+                del self._data[old_len:]
+                self.columns = old_columns
+
+            self._submit(lambda: _atomic_write_bytes(self.path, lambda fh: fh.write(content)),
+                         undo)
+            return
 
         def write(fh: IO[bytes]) -> None:
             fh.write(self._data)
@@ -330,7 +349,8 @@ class _CsvLog:
         self.columns = columns
 
     def close(self) -> None:
-        """Nothing to do: every row is on disk (fsynced) when :meth:`append` returns."""
+        """Nothing to do: every row is on disk (fsynced) when :meth:`append` returns, or,
+        with ``submit``, when the writer's background thread has written it."""
 
     def reopen(self, last_step: int) -> list[int]:
         """Take over the table on disk, keeping the header and the rows whose ``step`` is
@@ -959,20 +979,27 @@ class ResultWriter:
     appended a record at a time. Use the writer as a context manager or call :meth:`close`
     (kept for symmetry: the CSV files are complete on disk after every row).
 
-    ``background=True``: :meth:`write_vtk` and :meth:`write_checkpoint` hand their files to
-    one writing thread, in order (a checkpoint lands after the snapshots it lists), and
-    return; a failure is raised by the next of these calls, :meth:`flush` or :meth:`close`.
-    A run's 1250 condensed disks spent a fifth of their time compressing snapshots.
+    ``background=True``: :meth:`write_vtk`, :meth:`write_checkpoint` and the CSV tables'
+    rows hand their files to one writing thread, in order (a checkpoint lands after the
+    snapshots it lists and the rows of its step), and return; a failure is raised by the
+    next of these calls, :meth:`flush` or :meth:`close` (a table's rows from the failed one
+    on are then dropped from it, as they are not on disk). A run's 1250 condensed disks
+    spent a fifth of their time compressing snapshots.
     """
 
     def __init__(self, out_dir: str | os.PathLike, *, overwrite: bool = False,
                  resume: bool = False, background: bool = False):
         self.out_dir = Path(out_dir).absolute()
         self._prepare(overwrite, resume)
-        self._history = _CsvLog(self.out_dir / HISTORY)
-        self._newton = _CsvLog(self.out_dir / NEWTON)
         self._series: dict[str, dict[int, tuple[float, str]]] = {}
         self._background = _Background() if background else None
+        # with the background thread, the tables' rewrites go to it too (one FIFO: a
+        # checkpoint is never on disk before the rows of its step; the fsyncs of two tables
+        # and a checkpoint per step were ~5 % of the 1250 rigid disks' run)
+        # (through _write: after close, a table's rows are written at once again)
+        submit = self._write if background else None
+        self._history = _CsvLog(self.out_dir / HISTORY, submit)
+        self._newton = _CsvLog(self.out_dir / NEWTON, submit)
         self._background_done = (0, 0.0, 0.0)  # the counts of threads closed before
 
     def _write(self, write: Callable[[], None], undo: Callable[[], None] | None = None) -> None:
@@ -1296,6 +1323,7 @@ class ResultWriter:
         """Plot Newton residuals to ``out_dir/filename``, see :func:`render_newton`;
         ``newton`` defaults to this folder's ``newton.csv``."""
         if newton is None:
+            self.flush()  # its rows written by the background thread
             newton = self.out_dir / NEWTON
         return render_newton(self._png(filename), newton, residual=residual)
 

@@ -841,6 +841,7 @@ def _hertz(case, built, U):
 def _curve(case, writer):
     if not case.output.plots:
         return
+    writer.flush()  # the tables' rows written by the background thread
     if (writer.out_dir / "newton.csv").exists():
         writer.plot_newton()
     hist = writer.out_dir / "history.csv"
