@@ -589,6 +589,32 @@ def test_background_tables_are_written_in_order_with_the_checkpoints(tmp_path, m
     assert not _tmp_files(w.out_dir)
 
 
+def test_background_light_jobs_do_not_wait_for_the_heavy_ones():
+    """The thread's queue bounds the jobs that hold arrays (``depth`` heavy ones: a submit
+    waits while they are queued), not the tables' rewrites, which are queued at once."""
+    bg = output._Background(depth=1)
+    gate = threading.Event()
+    done = []
+    bg.submit(gate.wait)  # the thread takes it and waits
+    bg.submit(lambda: done.append("heavy"))  # one heavy job queued: depth reached
+
+    def light_then_heavy():
+        for k in range(20):
+            bg.submit(lambda k=k: done.append(k), heavy=False)
+        done.append("lights queued")
+        bg.submit(lambda: done.append("second heavy"))  # waits for the first to be taken
+
+    t = threading.Thread(target=light_then_heavy)
+    t.start()
+    t.join(timeout=5.0)
+    assert t.is_alive() and done == ["lights queued"]  # the lights did not wait
+    gate.set()
+    t.join(timeout=5.0)
+    assert not t.is_alive()
+    bg.close()
+    assert done == ["lights queued", "heavy", *range(20), "second heavy"]
+
+
 def test_background_table_failure_drops_its_rows(tmp_path, monkeypatch):
     """A table's rewrite that fails in the background thread: raised by the next call or
     flush; the table, on disk and in the writer, is as before that row (also without the

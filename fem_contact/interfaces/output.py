@@ -43,6 +43,7 @@ import csv
 import datetime as _dt
 import enum
 import errno
+import functools
 import io
 import json
 import logging
@@ -908,7 +909,12 @@ class _Background:
     is raised in the run's thread by the next :meth:`submit` or :meth:`flush`."""
 
     def __init__(self, depth: int = 8):
-        self._jobs: queue.Queue = queue.Queue(maxsize=depth)
+        # the queue itself is unbounded; ``depth`` bounds the jobs that hold arrays (the
+        # snapshots and checkpoints: ``heavy``). A table's rewrite holds its bytes only:
+        # counted with the others, the 1250 condensed disks' run waited for the thread at
+        # most steps (its checkpoints took 94 ms each instead of 5 ms)
+        self._jobs: queue.Queue = queue.Queue()
+        self._heavy = threading.BoundedSemaphore(depth)
         self._error: tuple[BaseException, Any] | None = None
         self.busy = 0.0  # seconds spent writing (wall time: with waits for the GIL)
         self.cpu = 0.0  # of which the thread's own CPU time
@@ -923,7 +929,9 @@ class _Background:
             try:
                 if job is None:
                     return
-                write, undo = job
+                write, undo, heavy = job
+                if heavy:
+                    self._heavy.release()
                 if self._error is None:
                     t0, c0 = time.perf_counter(), time.thread_time()
                     try:
@@ -944,10 +952,14 @@ class _Background:
                 undo()
             raise exc
 
-    def submit(self, write: Callable[[], None], undo: Callable[[], None] | None = None) -> None:
-        """Queue ``write`` (``undo`` runs in the caller's thread if it fails)."""
+    def submit(self, write: Callable[[], None], undo: Callable[[], None] | None = None,
+               heavy: bool = True) -> None:
+        """Queue ``write`` (``undo`` runs in the caller's thread if it fails); waits while
+        ``depth`` heavy jobs (``heavy``: it holds arrays until written) are queued."""
         self._raise()
-        self._jobs.put((write, undo))
+        if heavy:
+            self._heavy.acquire()
+        self._jobs.put((write, undo, heavy))
 
     def flush(self) -> None:
         """Wait until every job is written; raise the first failure."""
@@ -996,13 +1008,15 @@ class ResultWriter:
         # with the background thread, the tables' rewrites go to it too (one FIFO: a
         # checkpoint is never on disk before the rows of its step; the fsyncs of two tables
         # and a checkpoint per step were ~5 % of the 1250 rigid disks' run)
-        # (through _write: after close, a table's rows are written at once again)
-        submit = self._write if background else None
+        # (through _write: after close, a table's rows are written at once again; a
+        # rewrite holds only the table's bytes: not a heavy job)
+        submit = functools.partial(self._write, heavy=False) if background else None
         self._history = _CsvLog(self.out_dir / HISTORY, submit)
         self._newton = _CsvLog(self.out_dir / NEWTON, submit)
         self._background_done = (0, 0.0, 0.0)  # the counts of threads closed before
 
-    def _write(self, write: Callable[[], None], undo: Callable[[], None] | None = None) -> None:
+    def _write(self, write: Callable[[], None], undo: Callable[[], None] | None = None,
+               heavy: bool = True) -> None:
         """Run ``write`` now, or hand it to the background thread (``background=True``)."""
         if self._background is None:
             try:
@@ -1012,7 +1026,7 @@ class ResultWriter:
                     undo()
                 raise
         else:
-            self._background.submit(write, undo)
+            self._background.submit(write, undo, heavy)
 
     def flush(self) -> None:
         """Wait for the background writes (``background=True``) and raise the first that
