@@ -989,7 +989,8 @@ class ResultWriter:
     at every row: a kill at any moment leaves readable files. ``run.log`` (written by
     :func:`fem_contact.interfaces.runner.run_case`, not here) is the one exception: a log,
     appended a record at a time. Use the writer as a context manager or call :meth:`close`
-    (kept for symmetry: the CSV files are complete on disk after every row).
+    (the CSV files are complete on disk after every row, or, with ``background=True``,
+    once the writing thread has written it: :meth:`flush`).
 
     ``background=True``: :meth:`write_vtk`, :meth:`write_checkpoint` and the CSV tables'
     rows hand their files to one writing thread, in order (a checkpoint lands after the
