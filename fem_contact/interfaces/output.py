@@ -275,6 +275,16 @@ def _csv_cell(value: Any, column: str) -> str:
     raise TypeError(f"column {column!r}: a CSV value must be a scalar, not {type(value).__name__}")
 
 
+def _write_now(write: Callable[[], None], undo: Callable[[], None] | None = None) -> None:
+    """``write()``; if it fails, ``undo()`` and raise."""
+    try:
+        write()
+    except BaseException:
+        if undo is not None:
+            undo()
+        raise
+
+
 class _CsvLog:
     """A CSV table whose columns are fixed by its first row, replaced atomically on disk at
     every row (write then rename, like the other result files).
@@ -293,7 +303,7 @@ class _CsvLog:
         self._data = bytearray()
         # ``submit(write, undo)``: the rewrite handed to the writer's background thread
         # (ResultWriter(background=True)), in order with its other files; None: now
-        self._submit = submit
+        self._submit = submit or _write_now
 
     def append(self, row: Mapping[str, Any]) -> None:
         self.extend([row])
@@ -324,30 +334,23 @@ class _CsvLog:
         buf = io.StringIO()
         csv.writer(buf, lineterminator="\n").writerows(lines)
         added = buf.getvalue().encode("utf-8")
-        if self._submit is not None:
-            # the table's bytes as they are now, written by the background thread; if that
-            # write fails, the table is taken back to before these rows (the later rows'
-            # writes are not made: the thread stops at a failure), as on disk
-            old_len, old_columns = len(self._data), self.columns
-            self._data += added
-            self.columns = columns
-            content = bytes(self._data)
-
-            def undo() -> None:
-                del self._data[old_len:]
-                self.columns = old_columns
-
-            self._submit(lambda: _atomic_write_bytes(self.path, lambda fh: fh.write(content)),
-                         undo)
-            return
-
-        def write(fh: IO[bytes]) -> None:
-            fh.write(self._data)
-            fh.write(added)
-
-        _atomic_write_bytes(self.path, write)  # OutputError: nothing changed
+        # the table's bytes with these rows, written now or by the writer's background
+        # thread (``submit``); a write that fails takes the table back to before these
+        # rows (a background thread makes none of the later writes after a failure, so
+        # the rows appended since are dropped too), as on disk
+        old_len, old_columns = len(self._data), self.columns
         self._data += added
         self.columns = columns
+        content = bytes(self._data)
+
+        def undo() -> None:
+            del self._data[old_len:]
+            self.columns = old_columns
+
+        def write() -> None:
+            _atomic_write_bytes(self.path, lambda fh: fh.write(content))
+
+        self._submit(write, undo)
 
     def close(self) -> None:
         """Nothing to do: every row is on disk (fsynced) when :meth:`append` returns, or,
@@ -1020,12 +1023,7 @@ class ResultWriter:
                heavy: bool = True) -> None:
         """Run ``write`` now, or hand it to the background thread (``background=True``)."""
         if self._background is None:
-            try:
-                write()
-            except BaseException:
-                if undo is not None:
-                    undo()
-                raise
+            _write_now(write, undo)
         else:
             self._background.submit(write, undo, heavy)
 

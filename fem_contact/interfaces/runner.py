@@ -282,69 +282,45 @@ class _Observer:
             # 0.4 s per snapshot)
             self.w.write_vtk("bodies", step, t, functools.partial(_bodies_grid, sc, U.copy()))
         # the contact points and force chains, each interface's point data made once for
-        # both (and the contact nodes' displacements once). Made in the writing thread
-        # instead (from the step's evaluations, which later ones do not change), they took
-        # ~3 s of the 1250 rigid disks' compression out of the solver's thread, but the
-        # thread's numpy work held the GIL as long: 75.9 -> 80.4 and 76.5 -> 75.9 s wall in
-        # two pairs; not kept
-        snap = _ContactSnapshot(sc, self.b.contacts, U)
-        self.w.write_vtk("contacts", step, t, snap.points_grid())
-        for k, passes in enumerate(self.b.contacts.values()):
-            if _has_force_chain(sc, passes[0]):
-                self.w.write_vtk(f"force_chains_{k}" if k else "force_chains", step, t,
-                                 snap.chain_grid(passes[0]))
+        # both (in the writing thread instead, from the step's evaluations, they took ~3 s
+        # of the 1250 rigid disks' compression out of the solver's thread, but its numpy
+        # work held the GIL as long: docs/assemblies.md, eleventh session)
+        Uc = sc.contact_U(U)
+        passes = [p for ps in self.b.contacts.values() for p in ps]
+        pd = {id(p): p.point_data(Uc) for p in passes}
+        self.w.write_vtk("contacts", step, t, _points_grid([pd[id(p)] for p in passes]))
+        for k, ps in enumerate(self.b.contacts.values()):
+            chain = _force_chain(sc, ps[0], U, pd[id(ps[0])])
+            if chain is not None:
+                self.w.write_vtk(f"force_chains_{k}" if k else "force_chains", step, t, chain)
 
 
-class _ContactSnapshot:
-    """The contact interfaces' output at a converged step (their last evaluations and
-    histories, the displacements): the grids, each interface's point data made once for
-    both."""
-
-    def __init__(self, sc, contacts, U):
-        self.sc, self.U = sc, U
-        self.Uc = sc.contact_U(U)
-        self.passes = [p for passes in contacts.values() for p in passes]
-        self._pd = {}
-
-    def point_data(self, p):
-        if id(p) not in self._pd:
-            self._pd[id(p)] = p.point_data(self.Uc)
-        return self._pd[id(p)]
-
-    def points_grid(self):
-        parts = []
-        for p in self.passes:
-            pdict = self.point_data(p)
-            if pdict is not None:
-                d = {k: pdict[k] for k in ("gap", "sigma_n", "tau", "force", "flags")}
-                d.update(pdict["state"])  # the law's history (plastic strains, bonds)
-                parts.append((pdict["x"], d))
-        # every field on every point: a contact whose law lacks a history field gets NaN
-        names = sorted({k for _, d in parts for k in d} | {"gap", "sigma_n", "tau", "flags"})
-        if parts:
-            P = np.concatenate([x for x, _ in parts])
-            pdata = {}
-            for k in names:
-                cols = []
-                for x, d in parts:
-                    if k in d:
-                        cols.append(np.asarray(d[k], dtype=float))
-                    else:
-                        cols.append(np.full((len(x), 2) if k == "force" else len(x), np.nan))
-                pdata[k] = np.concatenate(cols)
-        else:
-            P = np.zeros((0, 2))
-            pdata = {k: np.zeros(0) for k in names}
-            pdata["force"] = np.zeros((0, 2))
-        return VtkGrid(P, [("vertex", np.arange(len(P)).reshape(-1, 1))], pdata)
-
-    def chain_grid(self, iface):
-        return _force_chain(self.sc, iface, self.U, self.point_data(iface), iface.state)
-
-
-def _has_force_chain(sc, iface) -> bool:
-    return (getattr(iface, "pairs", None) is not None
-            and any(getattr(b, "centres", None) is not None for b in sc.bodies))
+def _points_grid(pdicts):
+    """The contact points of the interfaces' point data ``pdicts`` (None: no pairs) in one
+    grid: every field on every point, NaN where an interface's law lacks a history field."""
+    parts = []
+    for pdict in pdicts:
+        if pdict is not None:
+            d = {k: pdict[k] for k in ("gap", "sigma_n", "tau", "force", "flags")}
+            d.update(pdict["state"])  # the law's history (plastic strains, bonds)
+            parts.append((pdict["x"], d))
+    names = sorted({k for _, d in parts for k in d} | {"gap", "sigma_n", "tau", "flags"})
+    if parts:
+        P = np.concatenate([x for x, _ in parts])
+        pdata = {}
+        for k in names:
+            cols = []
+            for x, d in parts:
+                if k in d:
+                    cols.append(np.asarray(d[k], dtype=float))
+                else:
+                    cols.append(np.full((len(x), 2) if k == "force" else len(x), np.nan))
+            pdata[k] = np.concatenate(cols)
+    else:
+        P = np.zeros((0, 2))
+        pdata = {k: np.zeros(0) for k in names}
+        pdata["force"] = np.zeros((0, 2))
+    return VtkGrid(P, [("vertex", np.arange(len(P)).reshape(-1, 1))], pdata)
 
 
 def _bodies_grid(sc, U):
@@ -367,11 +343,11 @@ def _bodies_grid(sc, U):
     return merge_grids(grids)
 
 
-def _force_chain(sc, iface, U, pd, state):
+def _force_chain(sc, iface, U, pd):
     """An assembly's contact pairs as lines between the disks' centres (deformed), with the
     pair's normal force (compression positive) and shear force [N] and the broken fraction
-    of its bond: the force chains, for ParaView (``pd``: the interface's point data,
-    ``state``: its history, at U). None for other interfaces."""
+    of its bond: the force chains, for ParaView (``pd``: the interface's point data at U).
+    None for other interfaces."""
     pairs = getattr(iface, "pairs", None)
     group = next((b for b in sc.bodies if getattr(b, "centres", None) is not None), None)
     if pairs is None or group is None:
@@ -389,10 +365,10 @@ def _force_chain(sc, iface, U, pd, state):
         ft = np.bincount(grp, weights=f[:, 0] * -e[grp, 1] + f[:, 1] * e[grp, 0],
                          minlength=P)
     broken = np.zeros(P)
-    if "broken" in state and iface.bonded.any():
+    if "broken" in iface.state and iface.bonded.any():
         b = iface.bonded
         nb = np.bincount(iface.slave_group[b], minlength=P)
-        nbr = np.bincount(iface.slave_group[b], weights=state["broken"][b], minlength=P)
+        nbr = np.bincount(iface.slave_group[b], weights=iface.state["broken"][b], minlength=P)
         broken = np.where(nb > 0, nbr / np.maximum(nb, 1), np.nan)
     pts = C + group.centre_displacements(U[sc.body_dofs(group.name)])
     return VtkGrid(pts, [("line", pairs)], {},

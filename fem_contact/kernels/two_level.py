@@ -50,6 +50,7 @@ from fem_contact.kernels.newton import (
     _SINGULAR_HINT,
     DirectSolver,
     SplitMatrix,
+    _same_matrix,
     _same_memory,
 )
 
@@ -370,8 +371,6 @@ class TwoLevelSolver:
     def _prepare(self, K):
         """``(Kc, Ac, KP)``: K's part ``K_c = K - S`` (K itself when not split), the coarse
         matrix of K and ``K P = K_c P``, formed again only for a new K."""
-        from fem_contact.kernels.newton import _same_matrix
-
         # K_c is made here (no copy needed to recognise the next K); S is constant
         if isinstance(K, SplitMatrix):  # the bodies' part apart: K_c = rest + (bodies - S)
             if self._S is None:
@@ -417,9 +416,8 @@ class TwoLevelSolver:
         entries: ~15 of the ~30 ms of a new tangent's preparation). The coarse matrix's
         factors are the coarse DirectSolver's (its low-rank updates) as before."""
         K0, pr = self._K, self._products
-        if (K0 is None or pr is None or self._KP is None or self._absKc is None
-                or self._dc is None
-                or R.shape != K0.shape or not R.has_canonical_format
+        # (K_c, its products, |K_c| and its diagonal are kept or dropped together)
+        if (K0 is None or pr is None or R.shape != K0.shape or not R.has_canonical_format
                 or not (_same_memory(R.indptr, K0.indptr)
                         and _same_memory(R.indices, K0.indices))):
             return None
@@ -440,15 +438,11 @@ class TwoLevelSolver:
         """The rest of :meth:`_prepare` for a new ``K_c`` (``self._K``) and its products:
         the singular coarse unknown's check, ``max K_ii``, ``|K_c|`` (when not kept) and
         the coarse factors. ``changed``: the entries where K_c was made in place (its
-        diagonal kept there), None for a K_c formed anew."""
-        # a coarse unknown whose stiffness is what cancellation leaves of its terms is a
-        # free rigid mode (the equilibration of the coarse factorisation would hide it: it
-        # scales every diagonal to 1); the terms' scale: sum_i P_ij^2 |K_ii|
+        diagonal kept there), None for a K_c formed anew. If any of it fails, nothing of
+        this K_c is kept (it may have been made in place): the next K is prepared anew."""
         try:
             return self._finish_checked(Kc, KP, Ac, changed)
         except BaseException:
-            # nothing of this K_c is kept (it may have been made in place): the next K is
-            # prepared from the start, as a new one
             self._K = self._Ac = self._KP = self._absKc = self._dc = None
             raise
 
@@ -458,6 +452,9 @@ class TwoLevelSolver:
         else:
             self._products.diagonal(Kc, changed, self._dc)
         diag = self._dc if self._S is None else self._dc + self._S_diag
+        # a coarse unknown whose stiffness is what cancellation leaves of its terms is a
+        # free rigid mode (the equilibration of the coarse factorisation would hide it: it
+        # scales every diagonal to 1); the terms' scale: sum_i P_ij^2 |K_ii|
         ref = self._P2T @ np.abs(diag)
         self._diag_max = float(np.abs(diag).max(initial=0.0))
         d = np.abs(Ac.diagonal())
