@@ -95,3 +95,30 @@ def test_low_rank_updates_do_not_depend_on_the_blas_thread_count(tmp_path):
     assert "low-rank updates of kept factors" in log
     for f in ("history.csv", "newton.csv"):
         assert (outs[0] / f).read_bytes() == (outs[1] / f).read_bytes(), f
+
+
+def test_condensed_results_do_not_depend_on_the_blas_thread_count(tmp_path):
+    """12 x 24 condensed disks of the macro compression, 8 path steps, in two processes with
+    OpenBLAS on 1 and on 2 threads: the same files bit for bit. The two-level solver's
+    products and Gram-Schmidt go through BLAS, whose calls above a size round by the split
+    of their work between threads: the history differed from the first path step on until a
+    run held BLAS to one thread (kernels/newton.py: blas_on_one_thread)."""
+    from fem_contact.interfaces.bench_specimen import specimen_overrides
+
+    sets = specimen_overrides(12, 24) + ['bodies.specimen.model="condensed"',
+                                         "solver.path.max_steps=8", "output.vtk=false",
+                                         "output.plots=false"]
+    case_path = REPO / "cases" / "tuff_macro_compression.toml"
+    outs = []
+    for threads in ("1", "2"):
+        out = tmp_path / threads
+        p = subprocess.run([sys.executable, "-m", "fem_contact.interfaces.cli", "run",
+                            str(case_path), "--out", str(out), "--quiet",
+                            *[x for o in sets for x in ("--set", o)]],
+                           capture_output=True, text=True, cwd=tmp_path, timeout=600,
+                           env=dict(os.environ, OPENBLAS_NUM_THREADS=threads))
+        assert p.returncode in (0, 1), p.stderr  # 1: stopped at max_steps, as asked
+        outs.append(out)
+    assert "two-level" in (outs[0] / "run.log").read_text()
+    for f in ("history.csv", "newton.csv"):
+        assert (outs[0] / f).read_bytes() == (outs[1] / f).read_bytes(), f

@@ -47,6 +47,7 @@ from fem_contact.interfaces.output import (
     read_history,
 )
 from fem_contact.kernels.laws import FLAG_BROKEN, FLAG_CLOSED, FLAG_SLIP, FLAG_YIELD_N
+from fem_contact.kernels.newton import blas_on_one_thread
 from fem_contact.orchestration.build import build
 from fem_contact.orchestration.stepping import Stepper
 from fem_contact.orchestration.verification import hertz_check
@@ -590,7 +591,10 @@ def run_case(case, out_dir, *, overwrite=False, progress=None, log_file=True,
     try:
         if point is not None and point.ended:
             return _finish_ended(case, point, capture, t_start)
-        return _run(case, out_dir, overwrite, progress, capture, t_start, point, checkpoint)
+        # the same bits on any number of cores (kernels/newton.py: blas_on_one_thread)
+        with blas_on_one_thread():
+            return _run(case, out_dir, overwrite, progress, capture, t_start, point,
+                        checkpoint)
     finally:
         capture.close()
 

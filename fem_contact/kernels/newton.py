@@ -333,6 +333,20 @@ def _one_blas_thread():
     return _THREADS.limit(limits=1, user_api="blas")
 
 
+def blas_on_one_thread():
+    """A context for a whole run in which OpenBLAS and BLIS (numpy's and scipy's BLAS) use
+    one thread, so that its results do not depend on the machine's core count: their calls
+    above a size split the work between threads and round by the split (measured: the 1250
+    condensed disks' history differed at 5e-11 of the peak stress between 1 and 2 threads,
+    from the first path step on: the two-level solver's products and Gram-Schmidt go
+    through BLAS; 60 path steps took as long on one thread, 37.2 / 34.6 s against 37.6 /
+    36.3 s in two runs each; the rigid compression 59.1 s against 60.2 s). MKL is left
+    alone (PARDISO's threads are its own); numba's threads are not BLAS's (the compiled
+    kernels are written not to depend on their number)."""
+    from threadpoolctl import ThreadpoolController
+    return ThreadpoolController().select(internal_api=["openblas", "blis"]).limit(limits=1)
+
+
 class _Columns:
     """Columns of ``K0^-1`` (``solve``: b -> K0^-1 b with K0's factors) for the unknowns
     asked so far, computed once each, in blocks; stored as rows of ``ZT`` (capacity doubled
