@@ -732,43 +732,6 @@ def test_the_bonds_compiled_pass_is_the_numpy_evaluation_bit_for_bit():
     assert flags & FLAG_YIELD_N and flags & FLAG_SLIP and flags & FLAG_BROKEN
 
 
-def test_the_bonds_compiled_pass_does_not_depend_on_the_thread_count():
-    """The compiled pass shares the pairs out among numba's threads
-    (``elastoplastic_jit.bonds``): on 1 thread and on 2 the residual, the tangent and the
-    trial history are the same bits, at motions that make bonds yield, soften and break."""
-    import numba
-
-    from fem_contact.interfaces.bench_specimen import MACRO, elastic_state, specimen_overrides
-    from fem_contact.kernels import elastoplastic_jit as jit
-
-    if not jit.AVAILABLE or numba.config.NUMBA_NUM_THREADS < 2:
-        pytest.skip("needs numba and 2 threads")
-    case = load_case(MACRO, specimen_overrides(6, 12) + ["output.vtk=false"])
-    sc, free, U_el, _ = elastic_state(case)
-    spec = [i for i in sc.interfaces if i.name == "specimen.contacts"][0]
-    assert spec._fused(spec.law) and len(spec._tied_pairs().idx) > 2 * jit.SPANS
-    U = U_el.copy()
-    U[free] += 2e-9 * np.random.default_rng(11).standard_normal(len(free))
-    flags0 = sc.last_flags()
-    out = []
-    prev = numba.get_num_threads()
-    try:
-        for threads in (1, 2):
-            numba.set_num_threads(threads)
-            sc.set_last_flags(flags0)
-            R, K, info = sc.residual(U)
-            K = K.tocsr()
-            out.append((R.view(np.uint64).tolist(), K.data.view(np.uint64).tolist(),
-                        info["changes"], {k: v.view(np.uint64).tolist()
-                                          for k, v in spec._trial_state.items()}))
-    finally:
-        numba.set_num_threads(prev)
-    assert out[0] == out[1]
-    from fem_contact.kernels.laws import FLAG_BROKEN
-
-    assert np.count_nonzero(spec.last.law.flags & FLAG_BROKEN) > 0  # bonds broke
-
-
 def test_bench_residual_table_times_compiled_and_numpy():
     """`fem-contact bench residual` on 6 x 12 rigid disks: both evaluations timed, the
     compiled one counted in the contact time."""

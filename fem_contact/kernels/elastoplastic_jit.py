@@ -70,18 +70,6 @@ def _jit_entry(f):
     return numba.njit(cache=True, error_model="numpy")(f)
 
 
-def _jit_parallel(f):
-    """An entry whose loop over pairs is shared out among numba's threads (``prange``): each
-    pair writes only its own outputs, so the result is the serial loop's bit for bit
-    whatever the number of threads (``NUMBA_NUM_THREADS``; 1 runs it serially)."""
-    if numba is None:  # pragma: no cover
-        return f
-    return numba.njit(cache=True, error_model="numpy", parallel=True)(f)
-
-
-prange = numba.prange if numba is not None else range
-
-
 @_jit_inline
 def _fmax(a, b):
     """``np.maximum`` of two floats: NaN if either is NaN."""
@@ -398,28 +386,31 @@ def _gap_slip(U, pdofs, dg, ds, p):
 
 
 @_jit_inline
-def _residual(res, dg, ds, p, w, sn, t):
-    """Pair ``p``'s residual vector ``w (-sigma_n dg + tau ds)`` into ``res[p]``."""
+def _residual(res, rc, scatter, pdofs, dg, ds, p, w, sn, t):
+    """Pair ``p``'s residual vector ``w (-sigma_n dg + tau ds)`` into ``res[p]``, and added
+    into ``rc`` at its DOFs when ``scatter``."""
     for j in range(6):
-        res[p, j] = w * (-sn * dg[p, j] + t * ds[p, j])
+        r = w * (-sn * dg[p, j] + t * ds[p, j])
+        res[p, j] = r
+        if scatter:
+            rc[pdofs[p, j]] += r
 
 
-@_jit_inline
-def _scatter(rc, pdofs, res):
-    """The pairs' residual vectors added into ``rc`` at their DOFs, pair after pair
-    (``np.bincount``'s order)."""
+@_jit_entry
+def bonds(U, pdofs, l_n, l_t, idx, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm,
+          apex_break, E_lin, G_lin, weights, dg, ds, gd, sd, sigma_n, tau, D, flags,
+          failed, nb, tb, lin, res, t_etp, t_epsnp, t_ac, t_atn, t_as, t_broken, t_eps_t,
+          scatter, rc):
+    """The bonded pairs of a contact interface in one pass, from the displacements ``U``:
+    pair ``p`` (DOFs ``pdofs[p]``, slave ``i = idx[p]``, history read from the
+    interface's arrays at ``i``) gets its gap change and slip ``gd[p] = dg[p] . u``,
+    ``sd[p] = ds[p] . u`` (``u = U[pdofs[p]]``, summed left to right: :func:`dot_rows`),
+    its strains ``-gd / l_n``, ``sd / l_t`` through :func:`_point`, its trial history
+    written into the ``t_*`` arrays at ``i``, its residual vector ``res[p] = w (-sigma_n
+    dg + tau ds)`` (``nts.element_vectors``' expression) and ``lin[p]``: its tangent is
+    the linear one (``D == diag(E_lin, G_lin)``). ``scatter``: the residual vectors are also
+    added into ``rc`` at their DOFs, pair after pair (``np.bincount``'s order)."""
     for p in range(pdofs.shape[0]):
-        for j in range(6):
-            rc[pdofs[p, j]] += res[p, j]
-
-
-@_jit
-def _bonds_span(lo, hi, U, pdofs, l_n, l_t, idx, epsnp0, etp0, ac0, atn0, as0, bonded,
-                broken0, prm, apex_break, E_lin, G_lin, weights, dg, ds, gd, sd, sigma_n,
-                tau, D, flags, failed, nb, tb, lin, res, t_etp, t_epsnp, t_ac, t_atn, t_as,
-                t_broken, t_eps_t):
-    """:func:`bonds` for the pairs ``lo <= p < hi``, without the scatter."""
-    for p in range(lo, hi):
         i = idx[p]
         g, s = _gap_slip(U, pdofs, dg, ds, p)
         gd[p] = g
@@ -447,49 +438,7 @@ def _bonds_span(lo, hi, U, pdofs, l_n, l_t, idx, epsnp0, etp0, ac0, atn0, as0, b
         t_as[i] = a_s
         t_broken[i] = brk
         t_eps_t[i] = et
-        _residual(res, dg, ds, p, weights[p], sn, t)
-
-
-#: the pairs of :func:`bonds` are shared out among the threads in this many spans of equal
-#: length (numba's schedule gives each thread a run of them: many spans make the runs
-#: equal whatever the thread count; measured on the 1250-disk specimen, 2 threads: 15
-#: spans split 8 / 7 took ~20 % longer than 2, 16 or 64)
-SPANS = 64
-
-
-@_jit_parallel
-def bonds(U, pdofs, l_n, l_t, idx, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm,
-          apex_break, E_lin, G_lin, weights, dg, ds, gd, sd, sigma_n, tau, D, flags,
-          failed, nb, tb, lin, res, t_etp, t_epsnp, t_ac, t_atn, t_as, t_broken, t_eps_t,
-          scatter, rc):
-    """The bonded pairs of a contact interface in one pass, from the displacements ``U``:
-    pair ``p`` (DOFs ``pdofs[p]``, slave ``i = idx[p]``, history read from the
-    interface's arrays at ``i``) gets its gap change and slip ``gd[p] = dg[p] . u``,
-    ``sd[p] = ds[p] . u`` (``u = U[pdofs[p]]``, summed left to right: :func:`dot_rows`),
-    its strains ``-gd / l_n``, ``sd / l_t`` through :func:`_point`, its trial history
-    written into the ``t_*`` arrays at ``i``, its residual vector ``res[p] = w (-sigma_n
-    dg + tau ds)`` (``nts.element_vectors``' expression) and ``lin[p]``: its tangent is
-    the linear one (``D == diag(E_lin, G_lin)``). ``scatter``: the residual vectors are also
-    added into ``rc`` at their DOFs, pair after pair (``np.bincount``'s order), once every
-    pair's is made.
-
-    The pairs are shared out among numba's threads in :data:`SPANS` spans
-    (:func:`_bonds_span`, compiled on its own: a parallel loop around the inlined law
-    compiled in ~40 s the first time, against ~13 s more than the serial pass this way);
-    the slaves ``idx`` are distinct, so each pair writes its own entries and the result is
-    the serial loop's bit for bit whatever the number of threads. The scatter into ``rc``
-    stays serial. Measured on the 1250-disk rigid specimen (15042 pairs, 2 threads,
-    medians of 400 interleaved): 3.2 ms serial, 2.0 ms the spans, 2.6 ms with the
-    scatter."""
-    n = pdofs.shape[0]
-    k = min(n, SPANS)
-    for c in prange(k):
-        _bonds_span(c * n // k, (c + 1) * n // k, U, pdofs, l_n, l_t, idx, epsnp0, etp0,
-                    ac0, atn0, as0, bonded, broken0, prm, apex_break, E_lin, G_lin, weights,
-                    dg, ds, gd, sd, sigma_n, tau, D, flags, failed, nb, tb, lin, res, t_etp,
-                    t_epsnp, t_ac, t_atn, t_as, t_broken, t_eps_t)
-    if scatter:
-        _scatter(rc, pdofs, res)
+        _residual(res, rc, scatter, pdofs, dg, ds, p, weights[p], sn, t)
 
 
 @_jit_entry
@@ -524,9 +473,7 @@ def tied(U, pdofs, l_n, l_t, idx, bonded, E_n, E_t, weights, dg, ds, gd, sd, sig
         lin[p] = Dnn == E_n and Dtt == E_t
         t_eps_t[i] = et
         t_etp[i] = 0.0 if b else et
-        _residual(res, dg, ds, p, weights[p], sn, t)
-    if scatter:
-        _scatter(rc, pdofs, res)
+        _residual(res, rc, scatter, pdofs, dg, ds, p, weights[p], sn, t)
 
 
 @_jit_entry
