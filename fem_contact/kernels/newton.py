@@ -339,10 +339,9 @@ def blas_on_one_thread():
     above a size split the work between threads and round by the split (measured: the 1250
     condensed disks' history differed at 5e-11 of the peak stress between 1 and 2 threads,
     from the first path step on: the two-level solver's products and Gram-Schmidt go
-    through BLAS; 60 path steps took as long on one thread, 37.2 / 34.6 s against 37.6 /
-    36.3 s in two runs each; the rigid compression 59.1 s against 60.2 s). MKL is left
-    alone (PARDISO's threads are its own); numba's threads are not BLAS's (the compiled
-    kernels are written not to depend on their number)."""
+    through BLAS; and its whole compression, back to back: linear solve 229.5 s on two
+    threads, 198.4 s on one). MKL is left
+    alone (PARDISO's threads are its own); the compiled kernels (numba) are serial."""
     from threadpoolctl import ThreadpoolController
     return ThreadpoolController().select(internal_api=["openblas", "blis"]).limit(limits=1)
 
