@@ -68,17 +68,10 @@ def test_same_case_same_outputs(name, tmp_path):
     assert sa["status"] == "completed"
 
 
-def test_low_rank_updates_do_not_depend_on_the_blas_thread_count(tmp_path):
-    """6 x 12 disks of the macro compression through the peak, with the low-rank updates
-    (on by default) taken: the same files bit for bit with OpenBLAS on 1 and on 2 threads.
-    BLAS calls above a size split their work between threads and round by the split;
-    with them in the updates, the micro compression differed from step 14 on between 1
-    and 2 threads, and so did a run resumed in a fresh process from the uninterrupted one
-    (tests/test_resume.py)."""
-    from fem_contact.interfaces.bench_specimen import specimen_overrides
-
-    sets = specimen_overrides(6, 12) + ["solver.path.max_steps=22", "output.vtk=false",
-                                        "output.plots=false"]
+def _same_on_one_and_two_threads(tmp_path, sets, in_log):
+    """The macro compression with ``sets`` in two processes, OpenBLAS (and OpenMP) on 1
+    and on 2 threads: ``in_log`` in the first's run.log, the same history and newton.csv
+    bit for bit."""
     case_path = REPO / "cases" / "tuff_macro_compression.toml"
     outs = []
     for threads in ("1", "2"):
@@ -91,10 +84,23 @@ def test_low_rank_updates_do_not_depend_on_the_blas_thread_count(tmp_path):
                                     OMP_NUM_THREADS=threads))
         assert p.returncode in (0, 1), p.stderr  # 1: stopped at max_steps, as asked
         outs.append(out)
-    log = (outs[0] / "run.log").read_text()
-    assert "low-rank updates of kept factors" in log
+    assert in_log in (outs[0] / "run.log").read_text()
     for f in ("history.csv", "newton.csv"):
         assert (outs[0] / f).read_bytes() == (outs[1] / f).read_bytes(), f
+
+
+def test_low_rank_updates_do_not_depend_on_the_blas_thread_count(tmp_path):
+    """6 x 12 disks of the macro compression through the peak, with the low-rank updates
+    (on by default) taken: the same files bit for bit with OpenBLAS on 1 and on 2 threads.
+    BLAS calls above a size split their work between threads and round by the split;
+    with them in the updates, the micro compression differed from step 14 on between 1
+    and 2 threads, and so did a run resumed in a fresh process from the uninterrupted one
+    (tests/test_resume.py)."""
+    from fem_contact.interfaces.bench_specimen import specimen_overrides
+
+    sets = specimen_overrides(6, 12) + ["solver.path.max_steps=22", "output.vtk=false",
+                                        "output.plots=false"]
+    _same_on_one_and_two_threads(tmp_path, sets, "low-rank updates of kept factors")
 
 
 def test_condensed_results_do_not_depend_on_the_blas_thread_count(tmp_path):
@@ -108,17 +114,4 @@ def test_condensed_results_do_not_depend_on_the_blas_thread_count(tmp_path):
     sets = specimen_overrides(12, 24) + ['bodies.specimen.model="condensed"',
                                          "solver.path.max_steps=8", "output.vtk=false",
                                          "output.plots=false"]
-    case_path = REPO / "cases" / "tuff_macro_compression.toml"
-    outs = []
-    for threads in ("1", "2"):
-        out = tmp_path / threads
-        p = subprocess.run([sys.executable, "-m", "fem_contact.interfaces.cli", "run",
-                            str(case_path), "--out", str(out), "--quiet",
-                            *[x for o in sets for x in ("--set", o)]],
-                           capture_output=True, text=True, cwd=tmp_path, timeout=600,
-                           env=dict(os.environ, OPENBLAS_NUM_THREADS=threads))
-        assert p.returncode in (0, 1), p.stderr  # 1: stopped at max_steps, as asked
-        outs.append(out)
-    assert "two-level" in (outs[0] / "run.log").read_text()
-    for f in ("history.csv", "newton.csv"):
-        assert (outs[0] / f).read_bytes() == (outs[1] / f).read_bytes(), f
+    _same_on_one_and_two_threads(tmp_path, sets, "two-level")
