@@ -339,9 +339,10 @@ def blas_on_one_thread():
     above a size split the work between threads and round by the split (measured: the 1250
     condensed disks' history differed at 5e-11 of the peak stress between 1 and 2 threads,
     from the first path step on: the two-level solver's products and Gram-Schmidt go
-    through BLAS; and its whole compression, back to back: linear solve 229.5 s on two
-    threads, 198.4 s on one). MKL is left
-    alone (PARDISO's threads are its own); the compiled kernels (numba) are serial."""
+    through BLAS; and its whole compression, back to back: linear solve 254.5 s on two
+    threads, 200.1 s on one). MKL is left alone, so that PARDISO keeps its threads
+    (:func:`_one_blas_thread`, around the block solves only, holds MKL too); the compiled
+    kernels (numba) are serial."""
     from threadpoolctl import ThreadpoolController
     return ThreadpoolController().select(internal_api=["openblas", "blis"]).limit(limits=1)
 
