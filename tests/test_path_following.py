@@ -245,6 +245,67 @@ def test_newton_path_offers_the_cycle_iterate_too():
     assert acc.info["t"] == 1.0
 
 
+def _uphill(calls):
+    """R(u) = u - 1 with a tangent of the wrong sign: every Newton correction climbs, and
+    the line search (no trial below the start) takes its shortest trial, a little higher.
+    From u = 1.5 (|R| = 0.5) the iterates rise by 1/256 of |R| per iteration, with no
+    contact state change: the line search stalls."""
+    import scipy.sparse as sp
+
+    def fun(u, tangent=True):
+        calls.append(float(u[0]))
+        K = sp.csr_matrix([[-1.0]]) if tangent else None
+        return np.array([u[0] - 1.0]), K, {"signature": 0, "changes": 0}
+
+    return fun
+
+
+@pytest.mark.parametrize("ref, offered", [(0.501e5, True), (0.499e5, False)])
+def test_a_stalled_line_search_offers_its_iterate_that_meets_the_tolerance(ref, offered):
+    """ls_stall = 2: the attempt fails after two short line-search steps, as before. With a
+    tolerance rtol * ref = 0.501 the start (|R| = 0.5) met it (not the energy criterion:
+    no correction was made yet) and the result offers it; accepting evaluates it last and
+    returns it converged. With 0.499 no iterate met it and nothing is offered."""
+    calls = []
+    opts = NewtonOptions(rtol=1e-5, ls_stall=2)
+    res = newton(_uphill(calls), np.array([1.5]), opts, ref_norm=ref)
+    assert not res.converged and res.reason.startswith("line search stalled")
+    assert res.iterations == 2
+    assert ("kink_accept" in res.info) == offered
+    if offered:
+        acc = res.info["kink_accept"]()
+        assert acc.converged and "the line search stalled" in acc.reason
+        assert acc.u[0] == 1.5 and calls[-1] == 1.5
+
+
+def test_stagnation_offers_its_iterate_that_meets_the_tolerance_in_path_newton():
+    """newton_path: the same climb without ls_stall stagnates (no decrease in 5 iterations,
+    judged from the 10th), and offers, of its last four iterates that met the tolerance
+    (set between the 9th, |R| = 0.5 (1 + 1/256)^9, and the 10th), the one of smallest
+    residual (the 7th), with its load factor."""
+    from fem_contact.kernels.newton import newton_path
+
+    calls = []
+    base = _uphill(calls)
+
+    def fun(u, t, tangent=True):
+        R, K, info = base(u, tangent)
+        return R, K, (np.zeros(1) if tangent else None), info
+
+    def constraint(u, t):  # the load factor is held
+        return t - 1.0, np.zeros(1), 1.0
+
+    opts = NewtonOptions(rtol=1e-5)
+    tol = 0.5 * (1 + 1 / 256) ** 9.5
+    res = newton_path(fun, constraint, np.array([1.5]), 1.0, opts, ref_norm=tol / 1e-5)
+    assert not res.converged and res.reason.startswith("stagnated")
+    assert res.iterations == 10
+    acc = res.info["kink_accept"]()
+    assert acc.converged and "Newton stagnated" in acc.reason
+    assert acc.u[0] - 1.0 == pytest.approx(0.5 * (1 + 1 / 256) ** 7, rel=1e-12)
+    assert calls[-1] == acc.u[0] and acc.info["t"] == 1.0
+
+
 @pytest.mark.slow
 def test_the_macro_compression_completes_where_a_step_cycles_at_a_kink(tmp_path):
     """The 1250-disk rigid compression with solver.growth = 1.25: at step 189 every attempt
@@ -261,6 +322,26 @@ def test_the_macro_compression_completes_where_a_step_cycles_at_a_kink(tmp_path)
     case, summary, code, h = _run(tmp_path / "off", case_file,
                                   sets + ["solver.cycle_accept=false"])
     assert code == 1 and "active-set cycling" in summary["message"]
+
+
+@pytest.mark.slow
+def test_the_macro_tension_completes_where_a_line_search_stalls_at_its_peak(tmp_path):
+    """The 1250-disk rigid tension with solver.growth = 1.1: at step 42, on its peak, every
+    attempt's line search stalls with the residual hovering at the tolerance (9.2e-6 to
+    1.1e-5 of the reactions, rtol 1e-5), down to the smallest step, and the run failed
+    (measured, 2026-12-21); as a last resort an iterate of the last attempt that met the
+    tolerance is accepted and the run reaches half the peak. Without it (cycle_accept =
+    false) it fails there as before."""
+    case_file = REPO / "cases" / "tuff_macro_tension.toml"
+    sets = ["solver.growth=1.1", "output.vtk=false"]
+    case, summary, code, h = _run(tmp_path / "on", case_file, sets)
+    assert code == 0, summary["message"]
+    assert summary["kink_accepts"] >= 1
+    assert any("the line search stalled" in w for w in summary["warnings"])
+    assert summary["specimen"]["final_over_peak"] <= 0.5
+    case, summary, code, h = _run(tmp_path / "off", case_file,
+                                  sets + ["solver.cycle_accept=false"])
+    assert code == 1 and "line search stalled" in summary["message"]
 
 
 def test_newton_path_traces_an_analytic_snap_back():

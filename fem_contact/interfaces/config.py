@@ -601,8 +601,8 @@ class Solver(_Model):
     ls_stall: _I(ge=0) = 0
     # with ls_stall: a line search with no trial below the start by 1/16 stops there
     ls_giveup: StrictBool = False
-    # a step about to fail by an active-set cycle with an iterate that met the tolerance:
-    # accept that iterate (a contact at the kink of its law; docs/solver.md)
+    # a step about to fail (an active-set cycle, a stalled line search or stagnation) with
+    # an iterate that met the residual tolerance: accept that iterate (docs/solver.md)
     cycle_accept: StrictBool = True
     max_cutbacks: _I(ge=0) = 10
     growth: _F(gt=1) = 1.5

@@ -773,6 +773,39 @@ def _kink_reason(R) -> str:
             f"iterate within the residual tolerance taken (|R| = {np.linalg.norm(R):.3e})")
 
 
+#: how an attempt that offers its iterate within the tolerance ended (``_offer_iterate``)
+_ACCEPT_HOW = {
+    "cycling": None,  # _kink_reason
+    "stall": "the line search stalled (every correction from there crosses kinks)",
+    "stagnation": "Newton stagnated",
+}
+
+
+def _accept_reason(how: str, R) -> str:
+    if _ACCEPT_HOW[how] is None:
+        return _kink_reason(R)
+    return (f"converged at the residual tolerance: {_ACCEPT_HOW[how]}; the iterate within "
+            f"the residual tolerance taken (|R| = {np.linalg.norm(R):.3e})")
+
+
+def _offer_iterate(info: dict, recent, evaluate, it: int, rows: list, how: str) -> dict:
+    """``info`` of a failed attempt, with ``info["kink_accept"]`` when one of its last
+    iterates met the residual tolerance (:func:`_kink_point`): a function that evaluates
+    that iterate again (``evaluate(u, t)`` -> ``(R, info)``, so that the contacts' trial
+    state is its own) and returns it as a converged result, for the stepper's last resort
+    (``solver.cycle_accept``). ``how``: "cycling" (a cycle at a kink), "stall" (a stalled
+    line search) or "stagnation"."""
+    kink = _kink_point(recent)
+    if kink is None:
+        return info
+
+    def accept(u_k=kink[0], t_k=kink[1]):
+        R_k, info_k = evaluate(u_k, t_k)
+        return NewtonResult(u_k, True, it, _accept_reason(how, R_k), rows, info_k)
+
+    return {**info, "kink_accept": accept}
+
+
 CYCLE = 4  # iterates an A B A B cycle spans
 
 
@@ -853,6 +886,11 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
             rows.append(row)
             return NewtonResult(u, True, it, "converged", rows, info)
         hist = [r["residual"] for r in rows] + [rn]
+
+        def evaluate(u_k, t_k):
+            R_k, _, info_k = fun(u_k, False)  # the contacts' trial state: its own
+            return R_k, info_k
+
         w = opts.stall_window
         if it >= opts.stall_after and len(hist) > w and min(hist[-w:]) > 0.5 * min(hist[:-w]):
             rows.append(row)
@@ -861,21 +899,18 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
                                     "round-off)", rows, info)
             return NewtonResult(u, False, it, f"stagnated: no residual decrease in {w} "
                                 f"iterations (|R| = {rn:.3e}; contact states changing: "
-                                f"{info.get('changes', 0)})", rows, info)
+                                f"{info.get('changes', 0)})", rows,
+                                _offer_iterate(info, recent, evaluate, it, rows, "stagnation"))
         cyc = _cycling(sigs, hist, info.get("changes", 0))
         if cyc and not res_ok:
             rows.append(row)
-            kink = _kink_point(recent)
-            if kink is not None:
-                def accept(u_k=kink[0], it=it, rows=rows):
-                    R_k, _, info_k = fun(u_k, False)  # the contacts' trial state: its own
-                    return NewtonResult(u_k, True, it, _kink_reason(R_k), rows, info_k)
-                info = {**info, "kink_accept": accept}
-            return NewtonResult(u, False, it, cyc, rows, info)
+            return NewtonResult(u, False, it, cyc, rows,
+                                _offer_iterate(info, recent, evaluate, it, rows, "cycling"))
         short = _ls_short(opts, rows, info, short)
         if opts.ls_stall and short >= opts.ls_stall and not res_ok:
             rows.append(row)
-            return NewtonResult(u, False, it, _ls_stall_reason(opts, rn, info), rows, info)
+            return NewtonResult(u, False, it, _ls_stall_reason(opts, rn, info), rows,
+                                _offer_iterate(info, recent, evaluate, it, rows, "stall"))
         if it == opts.max_iterations:
             rows.append(row)
             break
@@ -1040,6 +1075,11 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
             rows.append(row)
             return NewtonResult(u, True, it, "converged", rows, {**info, "t": t})
         hist = [r["residual"] + scale * abs(r["constraint"]) for r in rows] + [merit(R, g)]
+
+        def evaluate(u_k, t_k):
+            R_k, _, _, info_k = fun(u_k, t_k, False)  # the contacts' trial state
+            return R_k, {**info_k, "t": t_k}
+
         w = opts.stall_window
         if it >= opts.stall_after and len(hist) > w and min(hist[-w:]) > 0.5 * min(hist[:-w]):
             rows.append(row)
@@ -1048,24 +1088,21 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
                                     "round-off)", rows, {**info, "t": t})
             return NewtonResult(u, False, it, f"stagnated: no residual decrease in {w} "
                                 f"iterations (|R| = {rn:.3e}; contact states changing: "
-                                f"{info.get('changes', 0)})", rows, {**info, "t": t})
+                                f"{info.get('changes', 0)})", rows,
+                                _offer_iterate({**info, "t": t}, recent, evaluate, it, rows,
+                                               "stagnation"))
         cyc = _cycling(sigs, hist, info.get("changes", 0))
         if cyc and not res_ok:
             rows.append(row)
-            kink = _kink_point(recent)
-            out = {**info, "t": t}
-            if kink is not None:
-                def accept(u_k=kink[0], t_k=kink[1], it=it, rows=rows):
-                    R_k, _, _, info_k = fun(u_k, t_k, False)  # the contacts' trial state
-                    return NewtonResult(u_k, True, it, _kink_reason(R_k), rows,
-                                        {**info_k, "t": t_k})
-                out["kink_accept"] = accept
-            return NewtonResult(u, False, it, cyc, rows, out)
+            return NewtonResult(u, False, it, cyc, rows,
+                                _offer_iterate({**info, "t": t}, recent, evaluate, it, rows,
+                                               "cycling"))
         short = _ls_short(opts, rows, info, short)
         if opts.ls_stall and short >= opts.ls_stall and not res_ok:
             rows.append(row)
             return NewtonResult(u, False, it, _ls_stall_reason(opts, rn, info), rows,
-                                {**info, "t": t})
+                                _offer_iterate({**info, "t": t}, recent, evaluate, it, rows,
+                                               "stall"))
         if it == opts.max_iterations:
             rows.append(row)
             break

@@ -103,7 +103,8 @@ class StepOptions:
     jump_tolerance: float = 0.25  # fraction of the peak driving force; 0 disables
     jump_refinements: int = 3
     # a step about to fail (its last cut-back) whose last attempt cycled between two active
-    # sets, one iterate meeting the tolerance: that iterate is accepted (newton._kink_point)
+    # sets, or whose line search stalled, or which stagnated, one of its last iterates
+    # meeting the residual tolerance: that iterate is accepted (newton._offer_iterate)
     cycle_accept: bool = True
 
 
@@ -580,8 +581,10 @@ class Stepper:
         raise ValueError(f"saved stepper state has an unknown mode {mode!r}")
 
     def _last_resort(self, nr):
-        """A step about to fail: the converged result at the kink its last attempt cycled
-        about (NewtonResult ``info["kink_accept"]``, newton._kink_point), or None."""
+        """A step about to fail: the converged result at the iterate within the residual
+        tolerance that its last attempt offers (NewtonResult ``info["kink_accept"]``,
+        newton._offer_iterate: the kink it cycled about, or where its line search stalled or
+        it stagnated), or None."""
         accept = (nr.info.get("kink_accept") if nr is not None and self.sopts.cycle_accept
                   else None)
         if accept is None:
