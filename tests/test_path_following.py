@@ -431,6 +431,8 @@ def test_a_retried_path_step_reuses_its_predictor_and_changes_nothing(tmp_path, 
     macro = REPO / "cases" / "tuff_macro_compression.toml"
     sets = specimen_overrides(6, 12) + ["solver.path.max_steps=22", "output.vtk=false",
                                         "output.plots=false"]
+    # (the predictor a hair along the last increment, evaluated: not Newton's last tangent)
+    monkeypatch.setattr(Stepper, "NEWTON_PREDICTOR", False)
     runs = {}
     for low_rank in (False, True):
         for reuse in (True, False):
@@ -452,6 +454,41 @@ def test_a_retried_path_step_reuses_its_predictor_and_changes_nothing(tmp_path, 
     assert ev[False, True]["tangents"] < ev[False, False]["tangents"]
     # the stepper's evaluation of each converged state is Newton's last one, not made again
     assert ev[False, True]["repeated"] >= runs[False, True]["steps"]
+
+
+def test_the_predictor_takes_newtons_last_tangent_and_the_path_is_the_same(tmp_path,
+                                                                          monkeypatch):
+    """6 x 12 disks of the macro compression through its peak: a path step's predictor
+    solved with the last Newton tangent of the step before (NEWTON_PREDICTOR) instead of a
+    tangent evaluated a hair along the last increment: the same steps, the same contact
+    states step by step, the curve to 1e-9 of the peak, with fewer tangents and residual
+    evaluations. Its retries start as its first attempt: taking the first attempt's
+    predictor or not gives the same files bit for bit (without low-rank updates)."""
+    from fem_contact.interfaces.bench_specimen import specimen_overrides
+    from fem_contact.orchestration.stepping import Stepper
+
+    macro = REPO / "cases" / "tuff_macro_compression.toml"
+    sets = specimen_overrides(6, 12) + ["solver.path.max_steps=22", "output.vtk=false",
+                                        "output.plots=false", "solver.low_rank_updates=false"]
+    runs = {}
+    for newton_pred, reuse in [(False, True), (True, True), (True, False)]:
+        monkeypatch.setattr(Stepper, "NEWTON_PREDICTOR", newton_pred)
+        monkeypatch.setattr(Stepper, "REUSE_PREDICTOR", reuse)
+        out = tmp_path / f"{newton_pred}{reuse}"
+        runs[newton_pred, reuse] = run_case(load_case(macro, sets), out, log_file=False)[0]
+    old, new = runs[False, True], runs[True, True]
+    assert new["cutbacks"] + new["jump_refinements"] >= 5  # retries happen
+    assert new["steps"] == old["steps"]
+    assert new["evaluations"]["tangents"] < old["evaluations"]["tangents"]
+    assert new["evaluations"]["residuals"] < old["evaluations"]["residuals"]
+    h = {k: read_history(tmp_path / f"{k[0]}{k[1]}" / "history.csv") for k in runs}
+    s0, s1 = (np.asarray(h[k]["specimen.stress"]) for k in [(False, True), (True, True)])
+    assert np.abs(s1 - s0).max() <= 1e-9 * np.abs(s0).max()
+    for col in ("specimen.contacts.yield_n", "specimen.contacts.broken"):
+        assert np.array_equal(h[False, True][col], h[True, True][col])
+    for f in ("history.csv", "newton.csv"):
+        assert ((tmp_path / "TrueTrue" / f).read_bytes()
+                == (tmp_path / "TrueFalse" / f).read_bytes())
 
 
 def test_a_lazy_tangent_is_made_only_for_a_solve():

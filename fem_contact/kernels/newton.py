@@ -1031,7 +1031,9 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
     to round-off after a few iterations). The line search backtracks on ``|R| + F |g|``
     (``F``: the current force scale over the constraint's scale, so that both count).
 
-    Returns a :class:`NewtonResult` whose ``info["t"]`` is the converged load factor.
+    Returns a :class:`NewtonResult` whose ``info["t"]`` is the converged load factor; a
+    converged one's ``info["solved"]`` is the matrix K of its last solve (None if it made
+    none): the stepper's next predictor (stepping.Stepper._next_predictor).
     """
     solver = solver or DirectSolver(opts.linear_solver)
     u = np.array(u0, dtype=float)
@@ -1045,6 +1047,7 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
     ref = max(ref_norm, float(np.linalg.norm(R)))
     sigs: list = []
     recent: list = []  # the last CYCLE iterates, (merit, residual and constraint met, u, t)
+    solved = None  # the tangent K of the last solve (info["solved"] on convergence)
 
     def merit(R_, g_):
         return float(np.linalg.norm(R_)) + scale * abs(g_)
@@ -1073,7 +1076,8 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
                                 or rn <= max(opts.atol, info.get("noise_floor", 0.0))
                                 or rn == 0.0):
             rows.append(row)
-            return NewtonResult(u, True, it, "converged", rows, {**info, "t": t})
+            return NewtonResult(u, True, it, "converged", rows,
+                                {**info, "t": t, "solved": solved})
         hist = [r["residual"] + scale * abs(r["constraint"]) for r in rows] + [merit(R, g)]
 
         def evaluate(u_k, t_k):
@@ -1108,6 +1112,7 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
             break
         if isinstance(K, LazyTangent):
             K, q = K.get()
+        solved = K
         dt = None
         pre = None  # (dt, R, K, q, info) evaluated while choosing a root
         bordered = None

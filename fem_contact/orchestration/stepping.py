@@ -374,6 +374,7 @@ class Stepper:
         """``(K_ff, q)`` of the tangent K at load factor t, ``q = dR_f/dt``."""
         dUd, dF = self._rates(t, direction)
         Kff, Kfd = self._blocks.split(K)
+        self._last_split = (Kff, Kfd)  # (for _next_predictor: Newton's last solve's K_fd)
         return Kff, Kfd @ dUd - dF[self.free]
 
     def _path_tangent(self, U, t, direction):
@@ -387,6 +388,34 @@ class Stepper:
 
     # the predictor's tangent is taken a hair along the last increment (this fraction of it)
     DIRECTIONAL_EPS = 1e-6
+
+    # indirect path following: a step's predictor is solved with the tangent of the last
+    # Newton solve of the step before, where it made one (_next_predictor); off only to
+    # measure and test it against the tangent a hair along the last increment
+    NEWTON_PREDICTOR = True
+
+    def _next_predictor(self, nr, t):
+        """``(step, v)``: the next path step's predictor ``K_ff v = -q`` at the converged
+        state (U, t) just accepted (step ``step`` done), with the tangent of this step's last
+        Newton solve (``nr.info["solved"]``, its ``K_fd`` from the split that made it), or
+        None (Newton made no solve, or the tangent is not the last split). That tangent is
+        the one a hair along the step's own increment that :meth:`_path_predictor_tangent`
+        evaluates anew: the bonds that yielded in the step's last iterations are yielding
+        in it, the others elastic. It is already formed and its factors made (measured on
+        the 1250-disk rigid compression: the same 311 steps and the same history to
+        1.3e-11 of the peak; 3623 -> 3395 residual evaluations). Solved here, before the
+        step's checkpoint, which keeps it: a resumed run takes the same predictor."""
+        K = nr.info.get("solved")
+        last = self._last_split
+        if K is None or last is None or last[0] is not K:
+            return None
+        dUd, dF = self._rates(t, 1.0)
+        q = last[1] @ dUd - dF[self.free]
+        try:
+            v = self.solver.solve(K, -q)
+        except SingularTangentError:
+            return None  # the next step evaluates its predictor's tangent and says why
+        return self._ctr["step"], v
 
     def _path_predictor_tangent(self, U, t, fun, uf_n):
         """(K_ff, q) for the path predictor at the converged state (U, t), *in the direction
@@ -460,6 +489,7 @@ class Stepper:
         self._solver_step = None  # the step whose start the solver was told (_begin_attempt)
         self._solver_state = None  # the solver's state_dict at the last step boundary
         self._last_inc = None  # last converged increment of all DOFs
+        self._last_split = None  # (K_ff, K_fd) of the last tangent split for path following
         self._R_last = None
         self._boundary = None
         method = s.path.method if s.path is not None else None
@@ -819,9 +849,12 @@ class Stepper:
         flipped, flip_sign = False, 1.0
         start_step = c["step"]
         pred = None  # (step, frozen), the predictor's v and the flags after its evaluation
+        nxt = None  # (step, v): the next step's predictor, solved at the end of the last
         if resume is not None:
             dl[0], dl0, csign = resume["dl"], resume["dl0"], resume["csign"]
             n_path, start_step = int(resume["n_path"]), int(resume["start_step"])
+            if resume.get("pred_v") is not None:
+                nxt = (int(resume["pred_step"]), np.array(resume["pred_v"], dtype=float))
         while t < s.end_time * (1 - 1e-12):
             if n_path >= po.max_steps:
                 res.status = "failed"
@@ -844,6 +877,17 @@ class Stepper:
                 # changes against the predictor's, as in the first attempt
                 v = pred[1]
                 scene.set_last_flags(pred[2])
+            elif (method == "indirect" and nxt is not None and nxt[0] == c["step"]
+                  and not self._frozen):
+                # solved with Newton's last tangent at the end of the step before; a retry
+                # (REUSE_PREDICTOR or not) starts from the contact flags of the first
+                # attempt's start, as from those after the predictor's evaluation above
+                v = nxt[1]
+                if len(nxt) == 2:
+                    nxt = (*nxt, scene.last_flags())
+                else:
+                    scene.set_last_flags(nxt[2])
+                pred = (key, v, nxt[2])
             else:
                 try:
                     if method == "indirect":
@@ -997,6 +1041,8 @@ class Stepper:
             if stop:
                 res.message = f"stopped at t={t:.6g}: {stop}"
                 break
+            nxt = (self._next_predictor(nr, t)
+                   if method == "indirect" and self.NEWTON_PREDICTOR else None)
             if nr.iterations <= s.easy_iterations:
                 # bounded by loading.max_step in the load factor (above), and here by a
                 # generous multiple of the first step
@@ -1006,8 +1052,9 @@ class Stepper:
                 res.message = f"path following ran back past t = {-s.end_time:g}"
                 break
             if t < s.end_time * (1 - 1e-12):
+                more = {} if nxt is None else {"pred_step": nxt[0], "pred_v": nxt[1]}
                 self._checkpoint(U, t, "path", method=method, dl=dl[0], dl0=dl0, csign=csign,
-                                 n_path=n_path, start_step=start_step)
+                                 n_path=n_path, start_step=start_step, **more)
         log.info("path following: %d steps from step %d", n_path, start_step + 1)
         return U, t
 
