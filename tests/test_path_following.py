@@ -79,6 +79,33 @@ def test_snap_back_of_a_softening_block_is_traced_exactly(tmp_path, path):
         assert times == [float(int(f)) for f in files]
 
 
+def test_a_path_step_whose_driving_force_jumps_is_refined(tmp_path):
+    """Indirect control of the softening block from 4 ramp steps: path steps so long that
+    the stress falls by 0.4 of its peak in one. A path step whose driving force falls by
+    more than solver.jump_tolerance (0.25) of its peak is refined, as under displacement
+    control: no step falls by more, and the curve is still the exact series-spring path.
+    Without refinements the jump is kept and reported; with jump_tolerance = 0 (off) it is
+    neither refined nor reported."""
+    path = 'solver.path={method="indirect",control={"glue.opening"=1.0}}'
+    sets = [*SOFT, path, "loading.steps=4"]
+
+    def largest_drop(h):
+        s = np.asarray(h["specimen.stress"])
+        return float((-np.diff(s)).max() / s.max())
+
+    case, summary, code, h = _run(tmp_path, BLOCK, sets, "on")
+    assert code == 0, summary["message"]
+    assert summary["jump_refinements"] >= 1 and not summary["warnings"]
+    assert largest_drop(h) <= 0.25
+    assert _law_deviation(case, h) < 1e-8
+    case, summary, code, h = _run(tmp_path, BLOCK, sets + ["solver.jump_refinements=0"], "kept")
+    assert code == 0 and largest_drop(h) > 0.3
+    assert any("unstable jump" in w for w in summary["warnings"])
+    case, summary, code, h = _run(tmp_path, BLOCK, sets + ["solver.jump_tolerance=0"], "off")
+    assert code == 0 and largest_drop(h) > 0.3
+    assert summary["jump_refinements"] == 0 and not summary["warnings"]
+
+
 def test_displacement_control_stops_at_the_snap_back_with_a_reason(tmp_path):
     case = load_case(BLOCK, SOFT, drop=["solver.path"])
     summary, code = run_case(case, tmp_path / "out")

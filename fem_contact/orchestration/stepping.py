@@ -850,6 +850,7 @@ class Stepper:
         start_step = c["step"]
         pred = None  # (step, frozen), the predictor's v and the flags after its evaluation
         nxt = None  # (step, v): the next step's predictor, solved at the end of the last
+        jumps = 0  # refinements of this step for a jump of the driving force
         if resume is not None:
             dl[0], dl0, csign = resume["dl"], resume["dl0"], resume["csign"]
             n_path, start_step = int(resume["n_path"]), int(resume["start_step"])
@@ -1033,6 +1034,31 @@ class Stepper:
                              c["step"] + 1, dl[0], started)
                     dl[0] *= 0.5
                     continue
+            # a jump: the driving force (the reaction conjugate to the prescribed motion) falls
+            # by more than jump_tolerance of its peak in one path step, as under displacement
+            # control: refined, then reported (the curve across it is not a traced path)
+            dUd_dir, _ = self._rates(t_new, 1.0)
+            P_new = abs(self._driving_force(R, dUd_dir))
+            P_old = abs(self._driving_force(self._R_last, dUd_dir))
+            drop = P_old - P_new
+            if (s.jump_tolerance > 0 and c["pmax"] > 0 and self._R_last is not None
+                    and drop > s.jump_tolerance * c["pmax"]):
+                if jumps < s.jump_refinements and dl[0] * 0.5 >= po.min_factor * dl0:
+                    jumps += 1
+                    c["refine"] += 1
+                    log.info("path step %d (dl=%.3g): the driving force drops by %.0f%% of "
+                             "its peak in one step; refining", c["step"] + 1, dl[0],
+                             100 * drop / c["pmax"])
+                    dl[0] *= 0.5
+                    continue
+                msg = (f"path step {c['step'] + 1} (t={t_new:.6g}): the driving force fell "
+                       f"from {P_old:.4g} to {P_new:.4g} in one step (refined {jumps} "
+                       "times): an unstable jump; the curve across it is not a traced path")
+                log.warning(msg)
+                res.warnings.append(msg)
+            jumps = 0
+            self._R_last = R
+            c["pmax"] = max(c["pmax"], P_new)
             self._last_inc = U_new - U
             U, t = U_new, t_new
             consecutive = 0
