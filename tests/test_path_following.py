@@ -250,18 +250,24 @@ def test_a_cycle_at_a_kink_offers_its_iterate_that_meets_the_tolerance(ref, offe
         assert acc.u[0] == pytest.approx(0.375) and calls[-1] == pytest.approx(0.375)
 
 
-def test_newton_path_offers_the_cycle_iterate_too():
-    from fem_contact.kernels.newton import newton_path
-
-    calls = []
-    base = _kink(calls)
-
+def _held(base):
+    """``(fun, constraint)`` for newton_path from a newton residual ``base``: no load term,
+    and a constraint that holds the load factor at 1."""
     def fun(u, t, tangent=True):
         R, K, info = base(u, tangent)
         return R, K, (np.zeros(1) if tangent else None), info
 
-    def constraint(u, t):  # the load factor is held
+    def constraint(u, t):
         return t - 1.0, np.zeros(1), 1.0
+
+    return fun, constraint
+
+
+def test_newton_path_offers_the_cycle_iterate_too():
+    from fem_contact.kernels.newton import newton_path
+
+    calls = []
+    fun, constraint = _held(_kink(calls))
 
     opts = NewtonOptions(line_search=False, rtol=1e-5)
     res = newton_path(fun, constraint, np.array([0.0]), 1.0, opts, ref_norm=1e5)
@@ -313,14 +319,7 @@ def test_stagnation_offers_its_iterate_that_meets_the_tolerance_in_path_newton()
     from fem_contact.kernels.newton import newton_path
 
     calls = []
-    base = _uphill(calls)
-
-    def fun(u, t, tangent=True):
-        R, K, info = base(u, tangent)
-        return R, K, (np.zeros(1) if tangent else None), info
-
-    def constraint(u, t):  # the load factor is held
-        return t - 1.0, np.zeros(1), 1.0
+    fun, constraint = _held(_uphill(calls))
 
     opts = NewtonOptions(rtol=1e-5)
     tol = 0.5 * (1 + 1 / 256) ** 9.5
