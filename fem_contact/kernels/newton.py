@@ -862,6 +862,11 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
     ref = max(ref_norm, float(np.linalg.norm(R)))
     sigs: list = []
     recent: list = []  # the last CYCLE iterates, (|R|, residual met, u, None)
+
+    def evaluate(u_k, t_k):  # an offered iterate again (_offer_iterate)
+        R_k, _, info_k = fun(u_k, False)  # the contacts' trial state: its own
+        return R_k, info_k
+
     for it in range(opts.max_iterations + 1):
         rn = float(np.linalg.norm(R))
         sigs.append(info.get("signature"))
@@ -886,11 +891,6 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
             rows.append(row)
             return NewtonResult(u, True, it, "converged", rows, info)
         hist = [r["residual"] for r in rows] + [rn]
-
-        def evaluate(u_k, t_k):
-            R_k, _, info_k = fun(u_k, False)  # the contacts' trial state: its own
-            return R_k, info_k
-
         w = opts.stall_window
         if it >= opts.stall_after and len(hist) > w and min(hist[-w:]) > 0.5 * min(hist[:-w]):
             rows.append(row)
@@ -1052,6 +1052,10 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
     def merit(R_, g_):
         return float(np.linalg.norm(R_)) + scale * abs(g_)
 
+    def evaluate(u_k, t_k):  # an offered iterate again (_offer_iterate)
+        R_k, _, _, info_k = fun(u_k, t_k, False)  # the contacts' trial state
+        return R_k, {**info_k, "t": t_k}
+
     for it in range(opts.max_iterations + 1):
         rn = float(np.linalg.norm(R))
         sigs.append(info.get("signature"))
@@ -1079,11 +1083,6 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
             return NewtonResult(u, True, it, "converged", rows,
                                 {**info, "t": t, "solved": solved})
         hist = [r["residual"] + scale * abs(r["constraint"]) for r in rows] + [merit(R, g)]
-
-        def evaluate(u_k, t_k):
-            R_k, _, _, info_k = fun(u_k, t_k, False)  # the contacts' trial state
-            return R_k, {**info_k, "t": t_k}
-
         w = opts.stall_window
         if it >= opts.stall_after and len(hist) > w and min(hist[-w:]) > 0.5 * min(hist[:-w]):
             rows.append(row)

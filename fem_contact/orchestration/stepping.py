@@ -395,7 +395,7 @@ class Stepper:
     NEWTON_PREDICTOR = True
 
     def _next_predictor(self, nr, t):
-        """``(step, v)``: the next path step's predictor ``K_ff v = -q`` at the converged
+        """``(step, v, None)``: the next path step's predictor ``K_ff v = -q`` at the converged
         state (U, t) just accepted (step ``step`` done), with the tangent of this step's last
         Newton solve (``nr.info["solved"]``, its ``K_fd`` from the split that made it), or
         None (Newton made no solve, or the tangent is not the last split). That tangent is
@@ -403,8 +403,9 @@ class Stepper:
         evaluates anew: the bonds that yielded in the step's last iterations are yielding
         in it, the others elastic. It is already formed and its factors made (measured on
         the 1250-disk rigid compression: the same 311 steps and the same history to
-        1.3e-11 of the peak; 3623 -> 3395 residual evaluations). Solved here, before the
-        step's checkpoint, which keeps it: a resumed run takes the same predictor."""
+        3.9e-11 of the peak; 3623 -> 3400 residual evaluations). Solved here, before the
+        step's checkpoint, which keeps it: a resumed run takes the same predictor. (The
+        third entry: the contact flags at the next step's start, set when it is taken.)"""
         K = nr.info.get("solved")
         last = self._last_split
         if K is None or last is None or last[0] is not K:
@@ -415,7 +416,7 @@ class Stepper:
             v = self.solver.solve(K, -q)
         except SingularTangentError:
             return None  # the next step evaluates its predictor's tangent and says why
-        return self._ctr["step"], v
+        return self._ctr["step"], v, None
 
     def _path_predictor_tangent(self, U, t, fun, uf_n):
         """(K_ff, q) for the path predictor at the converged state (U, t), *in the direction
@@ -849,13 +850,13 @@ class Stepper:
         flipped, flip_sign = False, 1.0
         start_step = c["step"]
         pred = None  # (step, frozen), the predictor's v and the flags after its evaluation
-        nxt = None  # (step, v): the next step's predictor, solved at the end of the last
+        nxt = None  # (step, v, flags): the next step's predictor, solved at the end of the last
         jumps = 0  # refinements of this step for a jump of the driving force
         if resume is not None:
             dl[0], dl0, csign = resume["dl"], resume["dl0"], resume["csign"]
             n_path, start_step = int(resume["n_path"]), int(resume["start_step"])
             if resume.get("pred_v") is not None:
-                nxt = (int(resume["pred_step"]), np.array(resume["pred_v"], dtype=float))
+                nxt = (int(resume["pred_step"]), np.array(resume["pred_v"], dtype=float), None)
         while t < s.end_time * (1 - 1e-12):
             if n_path >= po.max_steps:
                 res.status = "failed"
@@ -884,8 +885,8 @@ class Stepper:
                 # (REUSE_PREDICTOR or not) starts from the contact flags of the first
                 # attempt's start, as from those after the predictor's evaluation above
                 v = nxt[1]
-                if len(nxt) == 2:
-                    nxt = (*nxt, scene.last_flags())
+                if nxt[2] is None:  # the first attempt
+                    nxt = (nxt[0], v, scene.last_flags())
                 else:
                     scene.set_last_flags(nxt[2])
                 pred = (key, v, nxt[2])
