@@ -370,6 +370,27 @@ def test_the_macro_tension_completes_where_a_line_search_stalls_at_its_peak(tmp_
     assert code == 1 and "line search stalled" in summary["message"]
 
 
+@pytest.mark.slow
+def test_the_condensed_macro_tension_is_traced_to_half_its_peak(tmp_path):
+    """The 1250 condensed disks in tension with the case's defaults: at the session start
+    (2026-12-21) the run failed on its peak (step 35, every attempt's line search stalled
+    at the residual tolerance) and, given that step, jumped in its last one from 0.55 to
+    0.058 of the peak. With the stalled line search's last resort and the path's jump
+    refinement it is traced down to half its peak. Its peak is the rigid disks' (0.206979
+    MPa) to 2e-4: measured +1.1e-4, the fourth session's condensed run +1e-4 (the grains'
+    own compliance, ~1 % of a contact's, docs/assemblies.md)."""
+    case_file = REPO / "cases" / "tuff_macro_tension.toml"
+    sets = ['bodies.specimen.model="condensed"', "output.vtk=false"]
+    case, summary, code, h = _run(tmp_path, case_file, sets)
+    assert code == 0, summary["message"]
+    assert summary["kink_accepts"] >= 1
+    sp = summary["specimen"]
+    assert 0.45 <= sp["final_over_peak"] <= 0.5
+    assert sp["peak_stress"] == pytest.approx(0.206979e6, rel=2e-4)
+    s = np.asarray(h["specimen.stress"])
+    assert (-np.diff(s)).max() <= 0.25 * s.max()
+
+
 def test_newton_path_traces_an_analytic_snap_back():
     """Kernel level: a smoothly softening spring f(u) = k1 u exp(-u/u0) in series with a
     linear spring k pulled at its end t. Equilibrium t = u + f(u)/k turns back where
