@@ -85,7 +85,8 @@ def test_a_path_step_whose_driving_force_jumps_is_refined(tmp_path):
     more than solver.jump_tolerance (0.25) of its peak is refined, as under displacement
     control: no step falls by more, and the curve is still the exact series-spring path.
     Without refinements the jump is kept and reported; with jump_tolerance = 0 (off) it is
-    neither refined nor reported."""
+    neither refined nor reported. The same for the last step to end_time, made under load
+    control."""
     path = 'solver.path={method="indirect",control={"glue.opening"=1.0}}'
     sets = [*SOFT, path, "loading.steps=4"]
 
@@ -104,6 +105,18 @@ def test_a_path_step_whose_driving_force_jumps_is_refined(tmp_path):
     case, summary, code, h = _run(tmp_path, BLOCK, sets + ["solver.jump_tolerance=0"], "off")
     assert code == 0 and largest_drop(h) > 0.3
     assert summary["jump_refinements"] == 0 and not summary["warnings"]
+    # the last step to end_time (load control, from t = 0.35, still elastic, with steps
+    # of up to the whole ramp): it went through the peak and the whole softening in one
+    # step (the stress 0.54 MPa -> 0, the peak never sampled); now the path goes on first
+    last = [*SOFT, path, "solver.growth=4", "loading.max_step=1.0"]
+    case, summary, code, h = _run(tmp_path, BLOCK, last, "last")
+    assert code == 0 and summary["jump_refinements"] >= 1 and not summary["warnings"]
+    assert largest_drop(h) <= 0.25 and np.max(h["specimen.stress"]) > 0.9 * SIGMA_Y
+    assert _law_deviation(case, h) < 1e-8
+    case, summary, code, h = _run(tmp_path, BLOCK, last + ["solver.jump_tolerance=0"],
+                                  "last_off")
+    assert code == 0 and largest_drop(h) == pytest.approx(1.0)
+    assert np.max(h["specimen.stress"]) < 0.5 * SIGMA_Y
 
 
 def test_displacement_control_stops_at_the_snap_back_with_a_reason(tmp_path):

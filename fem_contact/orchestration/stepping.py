@@ -253,6 +253,10 @@ class _Blocks:
         return tuple(out)
 
 
+# _final_control_step's answer when its driving force jumped: a shorter path step first
+_REFINE = object()
+
+
 class Stepper:
     """Drive a scene through a loading programme.
 
@@ -852,6 +856,7 @@ class Stepper:
         pred = None  # (step, frozen), the predictor's v and the flags after its evaluation
         nxt = None  # (step, v, flags): the next step's predictor, solved at the end of the last
         jumps = 0  # refinements of this step for a jump of the driving force
+        final_jumps = 0  # ... and of the last step to end_time (_final_control_step)
         if resume is not None:
             dl[0], dl0, csign = resume["dl"], resume["dl0"], resume["csign"]
             n_path, start_step = int(resume["n_path"]), int(resume["start_step"])
@@ -941,7 +946,11 @@ class Stepper:
                 # the last step ends exactly at end_time, under plain load control (beyond
                 # end_time the amplitudes are constant: the path constraint would not
                 # control the load factor there)
-                done = self._final_control_step(U, t)
+                done = self._final_control_step(U, t, final_jumps)
+                if done is _REFINE:  # the driving force jumped in it: a shorter path step
+                    final_jumps += 1
+                    dl[0] *= 0.5
+                    continue
                 if done is not None:
                     U, t = done
                     break
@@ -1038,25 +1047,18 @@ class Stepper:
             # a jump: the driving force (the reaction conjugate to the prescribed motion) falls
             # by more than jump_tolerance of its peak in one path step, as under displacement
             # control: refined, then reported (the curve across it is not a traced path)
-            dUd_dir, _ = self._rates(t_new, 1.0)
-            P_new = abs(self._driving_force(R, dUd_dir))
-            P_old = abs(self._driving_force(self._R_last, dUd_dir))
-            drop = P_old - P_new
-            if (s.jump_tolerance > 0 and c["pmax"] > 0 and self._R_last is not None
-                    and drop > s.jump_tolerance * c["pmax"]):
+            P_old, P_new, jumped = self._jump(R, self._rates(t_new, 1.0)[0])
+            if jumped:
                 if jumps < s.jump_refinements and dl[0] * 0.5 >= po.min_factor * dl0:
                     jumps += 1
                     c["refine"] += 1
                     log.info("path step %d (dl=%.3g): the driving force drops by %.0f%% of "
                              "its peak in one step; refining", c["step"] + 1, dl[0],
-                             100 * drop / c["pmax"])
+                             100 * (P_old - P_new) / c["pmax"])
                     dl[0] *= 0.5
                     continue
-                msg = (f"path step {c['step'] + 1} (t={t_new:.6g}): the driving force fell "
-                       f"from {P_old:.4g} to {P_new:.4g} in one step (refined {jumps} "
-                       "times): an unstable jump; the curve across it is not a traced path")
-                log.warning(msg)
-                res.warnings.append(msg)
+                self._report_path_jump(f"path step {c['step'] + 1}", t_new, P_old, P_new,
+                                       jumps)
             jumps = 0
             self._R_last = R
             c["pmax"] = max(c["pmax"], P_new)
@@ -1085,8 +1087,29 @@ class Stepper:
         log.info("path following: %d steps from step %d", n_path, start_step + 1)
         return U, t
 
-    def _final_control_step(self, U, t):
-        """One load-controlled step from (U, t) to end_time; (U, t) or None if it fails."""
+    def _jump(self, R, direction):
+        """``(P_old, P_new, jumped)``: the driving force along ``direction`` at the last
+        accepted step and at R, and whether it fell by more than ``jump_tolerance`` of its
+        peak (path following and its last step)."""
+        P_new = abs(self._driving_force(R, direction))
+        P_old = abs(self._driving_force(self._R_last, direction))
+        c, s = self._ctr, self.sopts
+        jumped = (s.jump_tolerance > 0 and c["pmax"] > 0 and self._R_last is not None
+                  and P_old - P_new > s.jump_tolerance * c["pmax"])
+        return P_old, P_new, jumped
+
+    def _report_path_jump(self, where, t, P_old, P_new, refined):
+        msg = (f"{where} (t={t:.6g}): the driving force fell from {P_old:.4g} to "
+               f"{P_new:.4g} in one step (refined {refined} times): an unstable jump; the "
+               "curve across it is not a traced path")
+        log.warning(msg)
+        self._res.warnings.append(msg)
+
+    def _final_control_step(self, U, t, refined=0):
+        """One load-controlled step from (U, t) to end_time; (U, t), None if it fails, or
+        ``_REFINE`` when its driving force jumps (:meth:`_jump`) and it has been refined
+        fewer than ``jump_refinements`` times (``refined``): then the path goes on with a
+        shorter step first (after as many refinements, it is kept and reported)."""
         s, c = self.sopts, self._ctr
         t_new = s.end_time
         Ud = self.prescribed_values(t_new)
@@ -1104,6 +1127,17 @@ class Stepper:
         U_new[self.fixed] = Ud
         U_new[self.free] = nr.u
         R, _, _ = self.scene.residual(U_new, tangent=False, reuse=True)
+        P_old, P_new, jumped = self._jump(R, Ud - U[self.fixed])
+        if jumped:
+            if refined < s.jump_refinements:
+                c["refine"] += 1
+                log.info("the last step to end_time from t=%.6g: the driving force drops by "
+                         "%.0f%% of its peak; a shorter path step first", t,
+                         100 * (P_old - P_new) / c["pmax"])
+                self.scene.begin_step(U)
+                return _REFINE
+            self._report_path_jump(f"step {c['step'] + 1}, the last to end_time", t_new,
+                                   P_old, P_new, refined)
         self._last_inc = U_new - U
         stop = self._accept(U_new, t_new, R, nr)
         if stop:
