@@ -346,41 +346,33 @@ def test_stagnation_offers_its_iterate_that_meets_the_tolerance_in_path_newton()
 
 
 @pytest.mark.slow
-def test_the_macro_compression_completes_where_a_step_cycles_at_a_kink(tmp_path):
+@pytest.mark.parametrize("case_name, sets, why", [
+    ("tuff_macro_compression", ["solver.growth=1.25", "solver.path.max_steps=1500"],
+     "active-set cycling"),
+    ("tuff_macro_tension", ["solver.growth=1.1"], "line search stalled"),
+])
+def test_the_macro_cases_complete_where_a_step_would_fail_at_the_tolerance(tmp_path,
+                                                                          case_name, sets,
+                                                                          why):
     """The 1250-disk rigid compression with solver.growth = 1.25: at step 189 every attempt
     cycles about a bond at its yield point, down to a 3.7e-15 m step, and the run failed
-    (measured, 2026-12-17); as a last resort the cycle's iterate that meets the tolerance is
-    accepted, and the run reaches half the peak. Without it (cycle_accept = false) it fails
-    there as before."""
-    case_file = REPO / "cases" / "tuff_macro_compression.toml"
-    sets = ["solver.growth=1.25", "solver.path.max_steps=1500", "output.vtk=false"]
+    (measured, 2026-12-17). The rigid tension with solver.growth = 1.1: at step 42, on its
+    peak, every attempt's line search stalls with the residual hovering at the tolerance
+    (9.2e-6 to 1.1e-5 of the reactions, rtol 1e-5), down to the smallest step, and the run
+    failed (measured, 2026-12-21). As a last resort the iterate of the last attempt that
+    met the tolerance is accepted, and each run reaches half the peak. Without it
+    (cycle_accept = false) each fails there as before."""
+    case_file = REPO / "cases" / f"{case_name}.toml"
+    sets = sets + ["output.vtk=false"]
     case, summary, code, h = _run(tmp_path / "on", case_file, sets)
     assert code == 0, summary["message"]
     assert summary["kink_accepts"] >= 1
+    if why == "line search stalled":
+        assert any("the line search stalled" in w for w in summary["warnings"])
     assert summary["specimen"]["final_over_peak"] <= 0.5
     case, summary, code, h = _run(tmp_path / "off", case_file,
                                   sets + ["solver.cycle_accept=false"])
-    assert code == 1 and "active-set cycling" in summary["message"]
-
-
-@pytest.mark.slow
-def test_the_macro_tension_completes_where_a_line_search_stalls_at_its_peak(tmp_path):
-    """The 1250-disk rigid tension with solver.growth = 1.1: at step 42, on its peak, every
-    attempt's line search stalls with the residual hovering at the tolerance (9.2e-6 to
-    1.1e-5 of the reactions, rtol 1e-5), down to the smallest step, and the run failed
-    (measured, 2026-12-21); as a last resort an iterate of the last attempt that met the
-    tolerance is accepted and the run reaches half the peak. Without it (cycle_accept =
-    false) it fails there as before."""
-    case_file = REPO / "cases" / "tuff_macro_tension.toml"
-    sets = ["solver.growth=1.1", "output.vtk=false"]
-    case, summary, code, h = _run(tmp_path / "on", case_file, sets)
-    assert code == 0, summary["message"]
-    assert summary["kink_accepts"] >= 1
-    assert any("the line search stalled" in w for w in summary["warnings"])
-    assert summary["specimen"]["final_over_peak"] <= 0.5
-    case, summary, code, h = _run(tmp_path / "off", case_file,
-                                  sets + ["solver.cycle_accept=false"])
-    assert code == 1 and "line search stalled" in summary["message"]
+    assert code == 1 and why in summary["message"]
 
 
 @pytest.mark.slow
