@@ -44,6 +44,7 @@ from fem_contact.interfaces.output import read_history
 from fem_contact.interfaces.runner import run_case
 from fem_contact.kernels.elastoplastic import drive_path
 from fem_contact.model import contact as contact_mod
+from fem_contact.model.packing import strength_scatter
 from fem_contact.orchestration.build import build, make_law
 
 REPO = Path(__file__).resolve().parents[1]
@@ -543,6 +544,118 @@ def test_unbonded_nodes_apart_at_the_step_start_are_not_searched(monkeypatch):
     assert iface.skipped == 0
 
 
+# ------------------------------------------------------------------ 4b: bond quadrature
+def _bond_moments(iface, centre_of, tangent_of, key):
+    """{bond: (sum w, sum w s, sum w s^2)} of the bonded slaves, ``s`` their distance along
+    the bond's tangent from its centre (``centre_of(bond)``, ``tangent_of(bond)``)."""
+    out = {}
+    X = iface.X[iface.slaves]
+    for b in np.unique(key[iface.bonded]):
+        sel = iface.bonded & (key == b)
+        s_ = (X[sel] - centre_of(b)) @ tangent_of(b)
+        w = iface.weights[sel]
+        out[int(b)] = (w.sum(), (w * s_).sum(), (w * s_ ** 2).sum())
+    return out
+
+
+@pytest.mark.parametrize("h_contact", [4.0e-5, 5.0e-5])
+def test_bonds_integrate_exactly_to_their_second_moment(h_contact):
+    """Every disk-disk and disk-platen bond of the macro lattice (bond scatter on, a contact
+    mesh whose nodes fall inside the bond and one with nodes on its edges) has the area
+    2 lambda t, first moment 0 and second moment (2 lambda)^3 t / 12 about its centre: its
+    elastic force and moment under any rigid relative motion are the continuous bond's.
+    The tributary weights cut at the bond's edge hold the area only: second moments
+    -3 % .. +15 % off for these meshes, and the macro peak moved by ~1 % between contact
+    meshes (docs/assemblies.md, "Bond quadrature")."""
+    case = load_case(MACRO, [*_macro_sets(), "bodies.specimen.contact.bond_scatter=0.05",
+                             f"bodies.specimen.h_contact={h_contact!r}"])
+    b = case.bodies["specimen"]
+    R, t = b.radius, case.model.thickness
+    built = build(case)
+    sc = built.scene
+    group = sc.bodies[sc.body_index("specimen")]
+    C = group.centres
+    it = built.contacts["specimen.contacts"][0]
+    # the bond sizes' scatter as the build draws it (orchestration.build._make_assembly)
+    lam = 0.2 * R * strength_scatter(len(it.pairs), 0.05, b.seed + 1)
+    e = C[it.pairs[:, 1]] - C[it.pairs[:, 0]]
+    d = np.linalg.norm(e, axis=1)
+    cpt = C[it.pairs[:, 0]] + R * e / d[:, None]
+    tang = np.stack([-e[:, 1], e[:, 0]], axis=1) / d[:, None]
+    mom = _bond_moments(it, lambda k: cpt[k], lambda k: tang[k], it.bond_id)
+    assert len(mom) == len(it.pairs)
+    for k, (m0, m1, m2) in mom.items():
+        A, L = 2 * lam[k] * t, 2 * lam[k]
+        assert m0 == pytest.approx(A, rel=1e-12)
+        assert abs(m1) <= 1e-12 * A * lam[k]
+        assert m2 == pytest.approx(L ** 3 * t / 12.0, rel=1e-10)
+    # the tributary weights (bond.weights = "tributary") do not hold the second moment
+    trib = build(load_case(MACRO, [*_macro_sets(), "bodies.specimen.contact.bond_scatter=0.05",
+                                   f"bodies.specimen.h_contact={h_contact!r}",
+                                   'bodies.specimen.contact.bond.weights="tributary"']))
+    it_t = trib.contacts["specimen.contacts"][0]
+    m2_t = _bond_moments(it_t, lambda k: cpt[k], lambda k: tang[k], it_t.bond_id)
+    dev = [m2_t[k][2] / ((2 * lam[k]) ** 3 * t / 12.0) - 1 for k in m2_t]
+    assert np.max(np.abs(dev)) > 0.05, (min(dev), max(dev))  # measured: -3 .. +15 %
+    # (nor is their area exact where the nodes' tributary lengths are not centred on them:
+    # measured 2.2 % off for a few of these bonds)
+    off = int(sc.node_offset[sc.body_index("specimen")])
+    for name, ny in (("base", -1.0), ("cap", 1.0)):
+        ip = built.contacts[name][0]
+        disk = (ip.slaves - off) // group.n_local
+        mom = _bond_moments(ip, lambda k, ny=ny: C[k] + np.array([0.0, ny * R]),
+                            lambda k: np.array([1.0, 0.0]), disk)
+        assert len(mom) == NX
+        for m0, m1, m2 in mom.values():
+            A, L = 2 * 0.2 * R * t, 2 * 0.2 * R
+            assert m0 == pytest.approx(A, rel=1e-12)
+            assert abs(m1) <= 1e-12 * A * L
+            assert m2 == pytest.approx(L ** 3 * t / 12.0, rel=1e-10)
+
+
+def test_bond_weights_fall_back_where_the_nodes_cannot_hold_the_moments():
+    """_moment_weights: nodes that can hold all three moments with positive weights get
+    them; else area and centroid (two nodes; three bunched at the ends); a bond that cannot
+    have even these with positive weights (every node on one side) keeps its own."""
+    from fem_contact.model.assembly import _moment_weights
+
+    t, lam = 1.0e-3, 1.0e-4
+    s = np.array([-0.9e-4, -0.3e-4, 0.35e-4, 0.95e-4,    # bond 0: four nodes
+                  -0.6e-4, 0.5e-4,                       # bond 1: two
+                  -0.99e-4, -0.98e-4, 0.9e-4,            # bond 2: three, bunched
+                  -0.9e-4, -0.5e-4, -0.1e-4])            # bond 3: all on one side
+    bond = np.repeat([0, 1, 2, 3], [4, 2, 3, 3])
+    X = np.stack([s, np.zeros_like(s)], axis=1)
+    cen, tan = np.zeros((len(s), 2)), np.tile([1.0, 0.0], (len(s), 1))
+    w0 = np.full(len(s), 0.5e-4 * t)
+    lam_r = np.full(len(s), lam)
+    w = _moment_weights(X, cen, tan, w0, np.ones(len(s), bool), bond, t, lam_r)
+    A, I = 2 * lam * t, (2 * lam) ** 3 * t / 12
+
+    def moments(k):
+        b = bond == k
+        return np.array([w[b].sum(), (w[b] * s[b]).sum(), (w[b] * s[b] ** 2).sum()])
+
+    def held(m, second=True):
+        return (abs(m[0] / A - 1) <= 1e-12 and abs(m[1]) <= 1e-12 * A * lam
+                and (not second or abs(m[2] / I - 1) <= 1e-10))
+
+    assert np.all(w[bond < 3] > 0)
+    assert held(moments(0))
+    for k in (1, 2):
+        assert held(moments(k), second=False)
+    assert abs(moments(2)[2] / I - 1) > 0.1  # the second moment not held
+    assert np.array_equal(w[bond == 3], w0[bond == 3])
+    # an unbonded node keeps its weight and counts in no moment (bond 0's other three,
+    # -0.3, 0.35 and 0.95 of lambda, hold area and centroid)
+    bonded = np.ones(len(s), bool)
+    bonded[0] = False
+    w = _moment_weights(X, cen, tan, w0, bonded, bond, t, lam_r)
+    assert w[0] == w0[0]
+    b = (bond == 0) & bonded
+    assert held([w[b].sum(), (w[b] * s[b]).sum(), (w[b] * s[b] ** 2).sum()], second=False)
+
+
 # ------------------------------------------------------------------ 5: rigid node map
 def test_rigid_node_map():
     built = build(load_case(LATTICE, ['bodies.specimen.model="rigid"']))
@@ -628,6 +741,17 @@ def test_bad_input_names_the_key(sets, key, words):
         load_case(LATTICE, sets)
     assert exc.value.key == key, str(exc.value)
     assert words in str(exc.value)
+
+
+def test_moment_weights_are_refused_where_a_bond_has_tributary_weights():
+    """``bond.weights = "moments"`` is for assemblies' bonds: on the micro case's FE disks
+    it is an error naming the key, not silently the tributary weights."""
+    case = load_case(REPO / "cases" / "tuff_micro_tension.toml",
+                     ['contacts.bond.bond.weights="moments"'])
+    with pytest.raises(CaseError) as exc:
+        build(case)
+    assert exc.value.key == "contacts.bond.bond.weights", str(exc.value)
+    assert "assemblies" in str(exc.value)
 
 
 def test_limits_themselves_are_accepted():

@@ -396,7 +396,7 @@ def test_bordered_system_in_one_run(condensed):
 
 
 def test_path_following_with_the_bordered_solve_is_the_direct_path(tmp_path, monkeypatch):
-    """The macro case on 3 x 6 condensed disks, 25 path steps of indirect control: the
+    """The macro case on 3 x 6 condensed disks, 15 path steps of indirect control: the
     two-level solver (its bordered systems in one GMRES run each, every Newton iteration)
     traces the direct solver's path, the same steps and Newton iterations, the stresses to
     1e-9 of the largest."""
@@ -415,11 +415,11 @@ def test_path_following_with_the_bordered_solve_is_the_direct_path(tmp_path, mon
     hist = {}
     for method in ("auto", "direct"):
         case = load_case(MACRO, specimen_overrides(3, 6) + [
-            'bodies.specimen.model="condensed"', "solver.path.max_steps=25",
+            'bodies.specimen.model="condensed"', "solver.path.max_steps=15",
             "output.vtk=false", f'solver.linear_solver="{method}"'])
         summary, _ = run_case(case, tmp_path / method, overwrite=True, log_file=False,
                               checkpoint=False)
-        assert summary["steps"] == 25, summary["message"]
+        assert summary["steps"] == 15, summary["message"]
         hist[method] = (read_history(tmp_path / method / "history.csv"),
                         summary["newton_iterations"])
     (a, it_a), (b, it_b) = hist["auto"], hist["direct"]

@@ -479,6 +479,12 @@ class Bond(_Model):
 
     radius_factor: Positive = 1.0
     tolerance: NonNegative = 0.0
+    # the bonded nodes' weights: "tributary" (default), each node's length along the
+    # surface cut at the bond's edge (about the area; the macro peak moved by ~1 % between
+    # contact meshes); "moments", for assemblies' bonds (disk-disk and disk-platen): each
+    # bond integrated exactly to its second moment (area, centroid and bending as the
+    # continuous bond's whatever the contact mesh: docs/assemblies.md, "Bond quadrature")
+    weights: Literal["moments", "tributary"] = "tributary"
 
 
 class Specimen(_Model):

@@ -525,14 +525,67 @@ def _rigid_fan(template: DiskTemplate):
 # ---------------------------------------------------------------------------------- contacts
 def _bond_fraction(Xs, centre, weights, thickness, lam_r):
     """Fraction of each slave node's tributary length inside the bond (half-width lam_r
-    about ``centre``): the bonded area is 2 lam_r t whatever the mesh."""
+    about ``centre``): the bonded area is about 2 lam_r t whatever the mesh (exactly where
+    the tributary lengths are centred on their nodes; measured up to 2.2 % off on the macro
+    lattice's meshes otherwise: :func:`_moment_weights` then makes it exact)."""
     dist = np.linalg.norm(Xs - centre, axis=1)
     L = weights / thickness
     return np.clip((lam_r - (dist - 0.5 * L)) / L, 0.0, 1.0)
 
 
+def _moment_weights(Xs, centre, tangent, weights, bonded, bond, thickness, lam_r):
+    """The bonded nodes' weights ``w`` (S,) such that each bond (nodes of one ``bond`` id)
+    integrates exactly to its second moment: area ``2 lam t``, first moment 0 and second
+    moment ``(2 lam)^3 t / 12`` about its centre along its tangent (``s``: a node's distance
+    along it from ``centre``; ``lam``: the bond's half-width ``lam_r``). Then a bond's
+    elastic force and moment under any rigid relative motion of its two sides (a linear
+    gap along it) are the continuous bond's, whatever the contact mesh.
+
+    The least-squares change of the given (tributary) weights that does so, ``w + a + b s
+    + c s^2`` per bond. A bond that cannot hold all three with positive weights (fewer than
+    three nodes, or nodes bunched at one end) holds area and centroid (``w + a + b s``);
+    one that cannot hold even these keeps its weights. Unbonded nodes keep theirs."""
+    w = np.array(weights, dtype=float)
+    idx = np.nonzero(bonded)[0]
+    if len(idx) == 0:
+        return w
+    _, inv = np.unique(np.asarray(bond)[idx], return_inverse=True)
+    nb = int(inv.max()) + 1
+    lam = np.zeros(nb)
+    lam[inv] = np.asarray(lam_r, dtype=float)[idx]
+    # dimensionless: x = s / lam, weights in units of lam t (a well-scaled Gram matrix)
+    x = np.einsum("ij,ij->i", Xs[idx] - centre[idx], tangent[idx]) / lam[inv]
+    unit = lam[inv] * thickness
+    px = x[:, None] ** np.arange(5)[None, :]
+    G = np.stack([np.bincount(inv, weights=px[:, k], minlength=nb) for k in range(5)], 1)
+    have = np.stack([np.bincount(inv, weights=w[idx] / unit * px[:, k], minlength=nb)
+                     for k in range(3)], axis=1)
+    want = np.array([2.0, 0.0, 2.0 / 3.0])  # int_{-1}^{1} x^k dx
+    count = np.bincount(inv, minlength=nb)
+    done = np.zeros(nb, dtype=bool)
+    held = {}
+    for m in (3, 2):  # the second moment too where the nodes allow, else area and centroid
+        gram = np.stack([G[:, j:j + m] for j in range(m)], axis=1)  # (nb, m, m)
+        ok = ~done & (count >= m)
+        ok[ok] = np.linalg.cond(gram[ok]) < 1e10
+        if not ok.any():
+            continue
+        coef = np.zeros((nb, m))
+        coef[ok] = np.linalg.solve(gram[ok], (want[:m] - have[ok, :m])[..., None])[..., 0]
+        new = w[idx] + unit * (coef[inv] * px[:, :m]).sum(axis=1)
+        neg = np.bincount(inv, weights=(new <= 0).astype(float), minlength=nb) > 0
+        keep = ok & ~neg
+        w[idx] = np.where(keep[inv], new, w[idx])
+        done |= keep
+        held[m] = int(keep.sum())
+    log.debug("bond weights: of %d bonds %d hold their second moment, %d area and centroid "
+              "only", nb, held.get(3, 0), held.get(2, 0))
+    return w
+
+
 def pair_contacts(name, group: DiskGroup, node_offset: int, X_table, dofs_table, pairs, law,
-                  *, algorithm="modified", bond=None, bond_scale=None, search_distance=None):
+                  *, algorithm="modified", bond=None, bond_scale=None, search_distance=None,
+                  moments=True):
     """One interface for all disk pairs ``pairs`` (P, 2) (i < j): disk i's window nodes
     toward j are slaves against disk j's window segments toward i; contact group = pair.
     Each disk takes its own class's ring and window (unequal disks: their own angles).
@@ -541,7 +594,9 @@ def pair_contacts(name, group: DiskGroup, node_offset: int, X_table, dofs_table,
     ``|c_i - c_j| - R_i - R_j`` is within the tolerance is bonded over
     ``radius_factor * min(R_i, R_j)`` about its contact point (``R_i + gap / 2`` from
     ``c_i`` on the line of centres; scaled per pair by ``bond_scale`` (P,), the bond-size
-    scatter). Returns the interface (bonds set).
+    scatter). ``moments``: the bonded nodes' weights integrate each bond exactly to its
+    second moment (:func:`_moment_weights`), else the tributary lengths cut at the bond's
+    edge. Returns the interface (bonds set).
     """
     rt = group.ring_tables()
     C = group.centres
@@ -592,6 +647,11 @@ def pair_contacts(name, group: DiskGroup, node_offset: int, X_table, dofs_table,
         frac = _bond_fraction(X_table[slaves], cpt[sp_], w, group.thickness, lam[sp_])
         bonded = (frac > 0.0) & closed[sp_]
         iface.weights = np.where(bonded, w * frac, w)
+        if moments:
+            tang = np.stack([-e[:, 1], e[:, 0]], axis=1) / dist[:, None]
+            iface.weights = _moment_weights(X_table[slaves], cpt[sp_], tang[sp_],
+                                            iface.weights, bonded, sp_, group.thickness,
+                                            lam[sp_])
         iface.bond_id = sp_
         iface.bond_frame = -(e / dist[:, None])[sp_]  # master j's outward normal toward i
         iface.set_bonds(bonded)
@@ -601,12 +661,13 @@ def pair_contacts(name, group: DiskGroup, node_offset: int, X_table, dofs_table,
 
 
 def platen_contacts(name, group: DiskGroup, node_offset: int, X_table, dofs_table, platens,
-                    law, *, algorithm="one_pass", bond=None, search_distance=None):
+                    law, *, algorithm="one_pass", bond=None, search_distance=None,
+                    moments=True):
     """One interface for disks against rigid platens: ``platens`` is a list of
     (platen table nodes (2,), outward normal of the platen (2,), disks (k,)); the slaves
     are those disks' window nodes facing the platen (contact group = platen). A bond is
     made for a disk whose circle touches the platen's line within the tolerance, over
-    ``radius_factor * R`` of that disk."""
+    ``radius_factor * R`` of that disk; ``moments`` as for :func:`pair_contacts`."""
     rt = group.ring_tables()
     C = group.centres
     cl = group.classes
@@ -658,8 +719,13 @@ def platen_contacts(name, group: DiskGroup, node_offset: int, X_table, dofs_tabl
         cpt = C[dsk] - R[:, None] * nvec
         frac = _bond_fraction(X_table[slaves], cpt, w, group.thickness, radius_factor * R)
         bonded = (frac > 0.0) & (gap <= tol)
+        bond_id = dsk * len(platens) + grp
         iface.weights = np.where(bonded, w * frac, w)
-        iface.bond_id = dsk * len(platens) + grp
+        if moments:
+            tang = np.stack([-nvec[:, 1], nvec[:, 0]], axis=1)
+            iface.weights = _moment_weights(X_table[slaves], cpt, tang, iface.weights, bonded,
+                                            bond_id, group.thickness, radius_factor * R)
+        iface.bond_id = bond_id
         iface.bond_frame = nvec  # the platen's normal
         iface.set_bonds(bonded)
     return iface

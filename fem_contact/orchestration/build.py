@@ -339,7 +339,8 @@ def _assembly_pairs(case, scene, name, group, packing):
     iface = pair_contacts(f"{name}.contacts", group, int(scene.node_offset[scene.body_index(
         name)]), scene.X, scene.dofs, pairs, law, algorithm=c.algorithm,
         bond=None if c.bond is None else (c.bond.radius_factor, c.bond.tolerance),
-        bond_scale=scale, search_distance=c.search_distance or 0.25 * R)
+        bond_scale=scale, search_distance=c.search_distance or 0.25 * R,
+        moments=c.bond is not None and c.bond.weights == "moments")
     scene.interfaces.append(iface)
     log.info("bodies.%s: %d contact pairs, %d bonded, %d slave nodes", name, len(pairs),
              getattr(iface, "n_bonds", 0), len(iface.slaves))
@@ -370,7 +371,8 @@ def _assembly_platen(case, scene, cname, c, law, group, packing):
                             algorithm="one_pass" if c.algorithm == "two_pass" else c.algorithm,
                             bond=None if c.bond is None else (c.bond.radius_factor,
                                                               c.bond.tolerance),
-                            search_distance=c.search_distance or 0.25 * R)
+                            search_distance=c.search_distance or 0.25 * R,
+                            moments=c.bond is not None and c.bond.weights == "moments")
     g = iface.initial_gaps()
     if c.bond is not None and not iface.bonded.any():
         raise CaseError(f"no disk of {c.slave} touches platen {c.master_ref.name!r} at the "
@@ -519,6 +521,10 @@ def _contact_points(Xs, g, seeds, radius):
 def _bond(case, scene, iface, bond, key):
     """Bond seeds (initial gap <= tolerance) and, for disk slaves, every slave node within
     ``radius_factor * R`` of a seed: the bond's extent is geometric, not a mesh property."""
+    if bond.weights == "moments":
+        raise CaseError("bond weights \"moments\" are for the bonds of assemblies (disk-disk "
+                        "and disk-platen); this contact's bond has tributary weights",
+                        key=f"{key}.weights")
     g = iface.initial_gaps()
     seeds = g <= bond.tolerance
     if not seeds.any():
