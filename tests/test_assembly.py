@@ -922,3 +922,24 @@ def test_the_glue_compiled_pass_is_the_tied_law_bit_for_bit():
     assert bits(t_eps_t[idx]) == bits(out.state["eps_t"])
     assert bits(t_etp[idx]) == bits(out.state["eps_t_p"])
     assert 0 < lin.sum() < m and (sig > 0).any() and (sig < 0).any() and (sig == 0).any()
+
+
+def test_contact_mesh_bench_measures_against_the_finest():
+    """``bench contact_mesh``'s measures on synthetic curves: the post-peak strains where
+    the stress first falls below each fraction of its peak (NaN where it does not), the
+    ascending branch's deviation, and the table's row against the finest mesh."""
+    from fem_contact.interfaces import bench_specimen as bs
+
+    eps = np.linspace(0.0, 2.0, 201)
+    sig = np.where(eps <= 1.0, eps, 2.0 - eps)  # peak 1 at 1, then down to 0
+    post = bs.post_peak_strains(eps, sig, (0.855, 0.505))
+    assert post[0] == pytest.approx(1.15, abs=1e-9) and post[1] == pytest.approx(1.50, abs=1e-9)
+    assert np.isnan(bs.post_peak_strains(eps[:120], sig[:120], (0.5,))[0])
+    assert bs.ascending_deviation(eps, sig, eps, sig) == 0.0
+    assert bs.ascending_deviation(eps, 1.01 * sig, eps, sig) == pytest.approx(0.0095, rel=1e-2)
+    row = {"h": 4e-5, "nodes": {"base": 150, "specimen.contacts": 15750}, "status": "completed",
+           "wall": 30.0, "steps": 300, "iterations": 1000, "peak": 0.2019e6,
+           "peak_dev": 3e-4, "eps_peak_dev": 5e-4, "branch_dev": 0.0, "post": post,
+           "post_dev": 0.1}
+    line = bs.contact_mesh_table([row]).splitlines()[-1]
+    assert "| 4e-05 | 15750 | completed | 30.0 | 300 | 1000 | 0.20190 | +0.03% |" in line

@@ -456,6 +456,13 @@ def main(args) -> int:
         from fem_contact.interfaces import bench_specimen as bs
 
         text = bs.bench_stall(*((6, 12) if args.quick else (10, 20)))
+    elif args.name == "contact_mesh":
+        from fem_contact.interfaces import bench_specimen as bs
+
+        case = args.case or "tuff_macro_compression"
+        model = args.models or "rigid"
+        values = bs.CONTACT_MESH[:4] if args.quick else bs.CONTACT_MESH
+        text = bs.contact_mesh_table(bs.bench_contact_mesh(case, model, values))
     elif args.name in ("scaling", "specimen", "models"):
         from fem_contact.interfaces import bench_specimen as bs
 

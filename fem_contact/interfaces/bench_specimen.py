@@ -225,6 +225,16 @@ def _curve(out_dir):
             np.array([float(r["specimen.stress"]) for r in rows]))
 
 
+def ascending_deviation(eps, sig, eps_ref, sig_ref):
+    """Largest stress difference of two curves' ascending branches on a common strain
+    grid (50 points up to 95 % of the earlier peak strain), over the reference's peak."""
+    i, i_ref = int(np.argmax(sig)), int(np.argmax(sig_ref))
+    grid = np.linspace(0.0, 0.95 * min(eps[i], eps_ref[i_ref]), 50)
+    a = np.interp(grid, eps[: i + 1], sig[: i + 1])
+    b = np.interp(grid, eps_ref[: i_ref + 1], sig_ref[: i_ref + 1])
+    return float(np.max(np.abs(a - b)) / sig_ref[i_ref])
+
+
 MODEL_VARIANTS = (
     ("rigid", ['bodies.specimen.model="rigid"']),
     ("condensed P1", ['bodies.specimen.model="condensed"']),
@@ -254,16 +264,12 @@ def bench_models(nx=10, ny=20, variants=MODEL_VARIANTS, extra=()):
         i = int(np.argmax(r["sig"]))
         peak, peak_ref = r["sig"][i], ref["sig"][i_ref]
         # ascending branch on a common strain grid (up to 95 % of the earlier peak strain)
-        e_hi = 0.95 * min(r["eps"][i], ref["eps"][i_ref])
-        grid = np.linspace(0.0, e_hi, 50)
-        a = np.interp(grid, r["eps"][: i + 1], r["sig"][: i + 1])
-        b = np.interp(grid, ref["eps"][: i_ref + 1], ref["sig"][: i_ref + 1])
         rows.append({"label": r["label"], "dofs": s.get("dofs"), "status": s["status"],
                      "wall": s.get("wall_time"), "steps": s.get("steps"),
                      "iterations": s.get("newton_iterations"), "rss": r["rss"],
                      "peak": peak, "peak_dev": peak / peak_ref - 1.0,
                      "eps_peak_dev": r["eps"][i] / ref["eps"][i_ref] - 1.0,
-                     "branch_dev": float(np.max(np.abs(a - b)) / peak_ref),
+                     "branch_dev": ascending_deviation(r["eps"], r["sig"], ref["eps"], ref["sig"]),
                      "min_after_peak": float(r["sig"][i:].min() / peak)})
     return rows
 
@@ -279,6 +285,79 @@ def models_table(rows) -> str:
                    f"{r['peak'] * 1e-6:.5f} | {r['peak_dev']:+.2%} | "
                    f"{r['eps_peak_dev']:+.2%} | {r['branch_dev']:.2%} | "
                    f"{r['min_after_peak']:.2f} |")
+    return "\n".join(out)
+
+
+CONTACT_MESH = (1.0e-4, 6.67e-5, 5.0e-5, 4.0e-5, 2.86e-5, 2.0e-5)
+FRACTIONS = (0.9, 0.8, 0.7, 0.6, 0.5)
+
+
+def post_peak_strains(eps, sig, fractions=FRACTIONS):
+    """The strain where the stress first falls below ``f`` times its peak after the peak,
+    for each fraction ``f`` (NaN where it does not)."""
+    i = int(np.argmax(sig))
+    out = []
+    for f in fractions:
+        below = np.nonzero(sig[i:] < f * sig[i])[0]
+        out.append(float(eps[i + below[0]]) if len(below) else float("nan"))
+    return np.array(out)
+
+
+def bench_contact_mesh(case="tuff_macro_compression", model="rigid", values=CONTACT_MESH,
+                       extra=()):
+    """Speed against error of the contact mesh (``bodies.specimen.h_contact``: the element
+    size at the contact points, hence the slave nodes per bond, each a point of the law)
+    on a shipped macro case, each value in a subprocess, VTK off; deviations against the
+    finest (the smallest value). Rows: h_contact, slave nodes, status, wall, steps,
+    iterations, peak, its deviation, the strain at the peak's, the ascending branch's, and
+    the post-peak strains at :data:`FRACTIONS` of the peak (largest relative deviation)."""
+    path = ROOT / "cases" / f"{case}.toml"
+    res = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for h in values:
+            out = Path(tmp) / f"h_{h:.3g}"
+            ov = [f'bodies.specimen.model="{model}"', f"bodies.specimen.h_contact={h!r}",
+                  "output.vtk=false", *extra]
+            s, rss, _ = run_in_subprocess(path, ov, out)
+            eps, sig = _curve(out) if (out / "history.csv").is_file() else (None, None)
+            res.append({"h": h, "summary": s, "rss": rss, "eps": eps, "sig": sig})
+            log.info("contact mesh %g: %s in %.1f s", h, s["status"], s.get("wall_time", 0))
+    ref = min(res, key=lambda r: r["h"])
+    i_ref = int(np.argmax(ref["sig"]))
+    post_ref = post_peak_strains(ref["eps"], ref["sig"])
+    rows = []
+    for r in res:
+        s = r["summary"]
+        i = int(np.argmax(r["sig"]))
+        post = post_peak_strains(r["eps"], r["sig"])
+        rows.append({"h": r["h"], "nodes": s.get("contact_slave_nodes"),
+                     "status": s["status"], "wall": s.get("wall_time"),
+                     "steps": s.get("steps"), "iterations": s.get("newton_iterations"),
+                     "rss": r["rss"], "peak": r["sig"][i],
+                     "peak_dev": r["sig"][i] / ref["sig"][i_ref] - 1.0,
+                     "eps_peak_dev": r["eps"][i] / ref["eps"][i_ref] - 1.0,
+                     "branch_dev": ascending_deviation(r["eps"], r["sig"], ref["eps"],
+                                                       ref["sig"]),
+                     "post": post, "post_dev": float(np.nanmax(np.abs(post / post_ref - 1.0)))
+                     if np.isfinite(post).any() else float("nan")})
+    return rows
+
+
+def contact_mesh_table(rows) -> str:
+    out = ["| h_contact [m] | slave nodes | status | wall [s] | steps | Newton it. | "
+           "peak [MPa] | peak dev. | strain at peak dev. | ascending branch dev. | "
+           "post-peak strain at " + " / ".join(f"{f:g}" for f in FRACTIONS)
+           + " of the peak [1e-7] | largest post-peak dev. |",
+           "| ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: |"]
+    for r in rows:
+        nodes = r["nodes"]
+        if isinstance(nodes, dict):  # the specimen's own interface (not the platens')
+            nodes = nodes.get("specimen.contacts", sum(nodes.values()))
+        out.append(f"| {r['h']:.3g} | {nodes} | {r['status']} | {r['wall']:.1f} | "
+                   f"{r['steps']} | {r['iterations']} | {r['peak'] * 1e-6:.5f} | "
+                   f"{r['peak_dev']:+.2%} | {r['eps_peak_dev']:+.2%} | {r['branch_dev']:.2%} | "
+                   + " / ".join(f"{x * 1e7:.3f}" for x in r["post"])
+                   + f" | {r['post_dev']:.1%} |")
     return "\n".join(out)
 
 
@@ -304,15 +383,11 @@ def bench_stall(nx=10, ny=20, values=(0, 2)):
     for r in rows:
         s = r["summary"]
         i = int(np.argmax(r["sig"]))
-        e_hi = 0.95 * min(r["eps"][i], ref["eps"][i_ref])
-        grid = np.linspace(0.0, e_hi, 50)
-        a = np.interp(grid, r["eps"][: i + 1], r["sig"][: i + 1])
-        b = np.interp(grid, ref["eps"][: i_ref + 1], ref["sig"][: i_ref + 1])
         out.append(f"| {r['ls_stall']} | {s['status']} | {s['wall_time']:.1f} | {s['steps']} | "
                    f"{s['newton_iterations']} | {s['cutbacks']} | "
                    f"{s['time_split']['contact']:.1f} | {r['sig'][i] * 1e-6:.5f} | "
                    f"{r['sig'][i] / ref['sig'][i_ref] - 1:+.4%} | "
-                   f"{np.max(np.abs(a - b)) / ref['sig'][i_ref]:.2e} |")
+                   f"{ascending_deviation(r['eps'], r['sig'], ref['eps'], ref['sig']):.2e} |")
     return "\n".join(out)
 
 

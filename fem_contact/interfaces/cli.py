@@ -119,16 +119,19 @@ def _parser():
     b = sub.add_parser("bench", help="benchmarks (speed against error)")
     b.add_argument("name", choices=["hertz", "tuff", "nts", "hard", "predictor", "solvers",
                                     "scaling", "specimen", "models", "stall", "residual",
-                                    "two_level", "updates", "triangular"],
+                                    "two_level", "updates", "triangular", "contact_mesh"],
                    help="which benchmark (scaling, specimen, models, stall, residual, "
                         "two_level: disk assemblies; stall: solver.ls_stall on the macro "
                         "lattice; residual: one residual and tangent of the macro specimen; "
                         "two_level: its linear solver on the condensed specimen; updates: "
                         "low-rank updates of kept factors on the rigid specimen's tangent; "
                         "triangular: SuperLU's solve against the compiled block solve with "
-                        "its factors)")
+                        "its factors; contact_mesh: the macro case's h_contact against the "
+                        "finest)")
     b.add_argument("--models", default=None, metavar="M1,M2",
                    help="scaling/specimen: body models (default rigid,condensed)")
+    b.add_argument("--case", default=None, metavar="NAME",
+                   help="contact_mesh: the shipped case (default tuff_macro_compression)")
     b.add_argument("--repeat", type=int, default=3)
     b.add_argument("--out", type=Path, default=None, help="also write the table (Markdown)")
     b.add_argument("--quick", action="store_true", help="fewer refinements")
