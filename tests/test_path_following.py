@@ -345,11 +345,18 @@ def test_stagnation_offers_its_iterate_that_meets_the_tolerance_in_path_newton()
     assert calls[-1] == acc.u[0] and acc.info["t"] == 1.0
 
 
+# the macro cases as they were measured to fail, with the bonds' tributary weights (the
+# cases now set bond.weights = "moments", and on their path the tension at growth 1.1
+# completes without the last resort: docs/assemblies.md, "Bond quadrature")
+TRIBUTARY = ['bodies.specimen.contact.bond.weights="tributary"',
+             'contacts.base.bond.weights="tributary"', 'contacts.cap.bond.weights="tributary"']
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("case_name, sets, why", [
-    ("tuff_macro_compression", ["solver.growth=1.25", "solver.path.max_steps=1500"],
-     "active-set cycling"),
-    ("tuff_macro_tension", ["solver.growth=1.1"], "line search stalled"),
+    ("tuff_macro_compression", ["solver.growth=1.25", "solver.path.max_steps=1500",
+                                *TRIBUTARY], "active-set cycling"),
+    ("tuff_macro_tension", ["solver.growth=1.1", *TRIBUTARY], "line search stalled"),
 ])
 def test_the_macro_cases_complete_where_a_step_would_fail_at_the_tolerance(tmp_path,
                                                                           case_name, sets,
@@ -383,9 +390,12 @@ def test_the_condensed_macro_tension_is_traced_to_half_its_peak(tmp_path):
     0.058 of the peak. With the stalled line search's last resort and the path's jump
     refinement it is traced down to half its peak. Its peak is the rigid disks' (0.206979
     MPa) to 2e-4: measured +1.1e-4, the fourth session's condensed run +1e-4 (the grains'
-    own compliance, ~1 % of a contact's, docs/assemblies.md)."""
+    own compliance, ~1 % of a contact's, docs/assemblies.md). With the bonds' tributary
+    weights, as measured (with the case's exact moments the condensed peak is 0.207136 MPa,
+    +0.42 % from the rigid disks' 0.20626, and +0.03 % at h_contact 2.86e-5: docs/assemblies.md,
+    "Bond quadrature")."""
     case_file = REPO / "cases" / "tuff_macro_tension.toml"
-    sets = ['bodies.specimen.model="condensed"', "output.vtk=false"]
+    sets = ['bodies.specimen.model="condensed"', "output.vtk=false", *TRIBUTARY]
     case, summary, code, h = _run(tmp_path, case_file, sets)
     assert code == 0, summary["message"]
     assert summary["kink_accepts"] >= 1
