@@ -345,11 +345,13 @@ def test_stagnation_offers_its_iterate_that_meets_the_tolerance_in_path_newton()
     assert calls[-1] == acc.u[0] and acc.info["t"] == 1.0
 
 
-# the macro cases as they were measured to fail, with the bonds' tributary weights (the
-# cases now set bond.weights = "moments", and on their path the tension at growth 1.1
-# completes without the last resort: docs/assemblies.md, "Bond quadrature")
+# the macro cases as they were measured to fail: the bonds' tributary weights on the
+# contact mesh of then (the cases now set bond.weights = "moments" and h_contact = 6.67e-5,
+# and on their path the tension at growth 1.1 completes without the last resort:
+# docs/assemblies.md, "Bond quadrature")
 TRIBUTARY = ['bodies.specimen.contact.bond.weights="tributary"',
-             'contacts.base.bond.weights="tributary"', 'contacts.cap.bond.weights="tributary"']
+             'contacts.base.bond.weights="tributary"', 'contacts.cap.bond.weights="tributary"',
+             "bodies.specimen.h_contact=4.0e-5"]
 
 
 @pytest.mark.slow

@@ -51,7 +51,10 @@ def test_pattern_tangent_equals_direct_assembly(model):
 
 
 def test_pattern_is_built_again_when_the_pairs_change():
-    case = load_case(MACRO, specimen_overrides(2, 3) + ['bodies.specimen.model="rigid"'])
+    # a contact mesh with window nodes outside the bonds (at the case's 6.67e-5 every window
+    # node is bonded, and no pair changes)
+    case = load_case(MACRO, specimen_overrides(2, 3) + ['bodies.specimen.model="rigid"',
+                                                         "bodies.specimen.h_contact=4.0e-5"])
     sc = build(case).scene
     U = np.zeros(sc.n_dofs)
     builds = []
