@@ -263,7 +263,6 @@ def bench_models(nx=10, ny=20, variants=MODEL_VARIANTS, extra=()):
         s = r["summary"]
         i = int(np.argmax(r["sig"]))
         peak, peak_ref = r["sig"][i], ref["sig"][i_ref]
-        # ascending branch on a common strain grid (up to 95 % of the earlier peak strain)
         rows.append({"label": r["label"], "dofs": s.get("dofs"), "status": s["status"],
                      "wall": s.get("wall_time"), "steps": s.get("steps"),
                      "iterations": s.get("newton_iterations"), "rss": r["rss"],

@@ -585,7 +585,7 @@ def _moment_weights(Xs, centre, tangent, weights, bonded, bond, thickness, lam_r
 
 def pair_contacts(name, group: DiskGroup, node_offset: int, X_table, dofs_table, pairs, law,
                   *, algorithm="modified", bond=None, bond_scale=None, search_distance=None,
-                  moments=True):
+                  moments=False):
     """One interface for all disk pairs ``pairs`` (P, 2) (i < j): disk i's window nodes
     toward j are slaves against disk j's window segments toward i; contact group = pair.
     Each disk takes its own class's ring and window (unequal disks: their own angles).
@@ -662,7 +662,7 @@ def pair_contacts(name, group: DiskGroup, node_offset: int, X_table, dofs_table,
 
 def platen_contacts(name, group: DiskGroup, node_offset: int, X_table, dofs_table, platens,
                     law, *, algorithm="one_pass", bond=None, search_distance=None,
-                    moments=True):
+                    moments=False):
     """One interface for disks against rigid platens: ``platens`` is a list of
     (platen table nodes (2,), outward normal of the platen (2,), disks (k,)); the slaves
     are those disks' window nodes facing the platen (contact group = platen). A bond is
