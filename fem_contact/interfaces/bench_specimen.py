@@ -318,7 +318,7 @@ def bench_contact_mesh(case="tuff_macro_compression", model="rigid", values=CONT
             ov = [f'bodies.specimen.model="{model}"', f"bodies.specimen.h_contact={h!r}",
                   "output.vtk=false", *extra]
             s, rss, _ = run_in_subprocess(path, ov, out)
-            eps, sig = _curve(out) if (out / "history.csv").is_file() else (None, None)
+            eps, sig = _curve(out)  # (a failed run writes its history too)
             res.append({"h": h, "summary": s, "rss": rss, "eps": eps, "sig": sig})
             log.info("contact mesh %g: %s in %.1f s", h, s["status"], s.get("wall_time", 0))
     ref = min(res, key=lambda r: r["h"])

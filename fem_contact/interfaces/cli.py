@@ -129,7 +129,8 @@ def _parser():
                         "its factors; contact_mesh: the macro case's h_contact against the "
                         "finest)")
     b.add_argument("--models", default=None, metavar="M1,M2",
-                   help="scaling/specimen: body models (default rigid,condensed)")
+                   help="scaling/specimen: body models (default rigid,condensed); "
+                        "contact_mesh: one (default rigid)")
     b.add_argument("--case", default=None, metavar="NAME",
                    help="contact_mesh: the shipped case (default tuff_macro_compression)")
     b.add_argument("--repeat", type=int, default=3)
