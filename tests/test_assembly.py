@@ -868,6 +868,25 @@ def test_bench_residual_table_times_compiled_and_numpy():
         assert float(r[5]) > 0 and float(r[9]) > 0 and float(r[10]) > 0
 
 
+def test_bench_snapshot_stores_the_condensed_displacements():
+    """`fem-contact bench snapshot` on 6 x 12 disks: a row per model, file and threshold;
+    at the shipped threshold the condensed disks' bodies file stores its padded
+    displacements (a larger file than at 0.9, where they were compressed); the rigid
+    disks' bodies file (no padded float field that fills it) is the same size at both."""
+    from fem_contact.interfaces import vtu
+    from fem_contact.interfaces.bench_specimen import bench_snapshot
+
+    text = bench_snapshot(("rigid", "condensed"), 6, 12, repeat=1,
+                          thresholds=(0.9, vtu.INCOMPRESSIBLE))
+    rows = [r.strip("|").split("|") for r in text.splitlines()[2:]]
+    assert len(rows) == 8
+    size = {(r[0].strip(), r[1].strip(), float(r[3])): float(r[6]) for r in rows}
+    assert all(float(r[4]) > 0 and float(r[5]) > 0 for r in rows)
+    th = float(f"{vtu.INCOMPRESSIBLE:.2f}")
+    assert size["condensed", "bodies", th] > 1.1 * size["condensed", "bodies", 0.9]
+    assert size["rigid", "bodies", th] == pytest.approx(size["rigid", "bodies", 0.9], rel=0.02)
+
+
 def test_the_glue_compiled_pass_is_the_tied_law_bit_for_bit():
     """``elastoplastic_jit.tied`` (the glued platens' bonds in one pass) against
     ``TiedPenalty.update`` and ``nts.element_vectors``' residual on random pairs, bonded and

@@ -468,6 +468,50 @@ def test_a_repeated_mesh_is_compressed_once(tmp_path, monkeypatch):
     assert vtu._ENCODINGS.hits == 0
 
 
+def test_padded_vectors_are_stored_and_meshes_compressed(tmp_path):
+    """A 2-D vector field padded to three components (VTK's vectors) compresses to ~69 %
+    (its zeros only) at the cost of compressing its mantissas: stored (vtu.INCOMPRESSIBLE);
+    a mesh's points and connectivity compress to well under half and are compressed. Both
+    read back exactly (meshio)."""
+    import base64
+    import zlib
+
+    import meshio
+
+    from fem_contact.interfaces import vtu
+
+    rng = np.random.default_rng(5)
+    n = 20000  # 480 kB per padded field: 15 blocks
+    u = np.zeros((n, 3))
+    u[:, :2] = 1e-9 * rng.standard_normal((n, 2))
+    raw = u.tobytes()
+    ratio = len(zlib.compress(raw[:vtu.BLOCK], vtu.LEVEL)) / vtu.BLOCK
+    assert vtu.INCOMPRESSIBLE < ratio < 0.75, ratio  # what the threshold is for
+
+    def stored_size(b):  # the blocks' size as written (the encoding's header)
+        enc = vtu._compressed(memoryview(b), vtu.LEVEL)
+        n_blocks = -(-len(b) // vtu.BLOCK)
+        head = len(base64.b64encode(np.zeros(3 + n_blocks, "<u4").tobytes()))
+        header = np.frombuffer(base64.b64decode(enc[:head]), "<u4")
+        assert header[0] == n_blocks
+        return int(header[3:].sum())
+
+    assert stored_size(raw) > len(raw)  # stored: level 0, a few bytes per block more
+    side = int(np.sqrt(n))
+    x, y = np.meshgrid(np.arange(side) * 1e-4, np.arange(side) * 1e-4)
+    pts = np.column_stack([x.ravel(), y.ravel(), np.zeros(side * side)])
+    tri = np.column_stack([np.arange(side * side - side - 1), np.arange(1, side * side - side),
+                           np.arange(side, side * side - 1)])
+    for a in (pts, tri):
+        assert stored_size(a.tobytes()) < 0.5 * a.nbytes  # compressed
+    with open(tmp_path / "a.vtu", "wb") as fh:
+        vtu.write_vtu(fh, pts, [("triangle", tri)], {"u": u[:len(pts)]})
+    m = meshio.read(tmp_path / "a.vtu")
+    np.testing.assert_array_equal(m.points, pts)
+    np.testing.assert_array_equal(m.cells[0].data, tri)
+    np.testing.assert_array_equal(m.point_data["u"], u[:len(pts)])
+
+
 def test_empty_contacts_grid_in_series(writer):
     import pyvista as pv
 

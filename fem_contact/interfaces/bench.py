@@ -452,6 +452,12 @@ def main(args) -> int:
 
         text = bs.bench_triangular(*((10, 20) if args.quick else (25, 50)),
                                    repeat=max(args.repeat, 30))
+    elif args.name == "snapshot":
+        from fem_contact.interfaces import bench_specimen as bs
+
+        models = tuple(args.models.split(",")) if args.models else ("rigid", "condensed")
+        text = bs.bench_snapshot(models, *((10, 20) if args.quick else (25, 50)),
+                                 repeat=max(args.repeat, 5))
     elif args.name == "stall":
         from fem_contact.interfaces import bench_specimen as bs
 

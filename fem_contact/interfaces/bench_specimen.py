@@ -662,3 +662,78 @@ def bench_triangular(nx=25, ny=50, columns=(1, 2, 4, 16, 64), repeat=30):
                    f"{1e3 * q['jit']:.3f} | {1e3 * q['jit'] / q['k']:.3f} | "
                    f"{q['jit'] / q['lu']:.2f} | {q['diff']:.1e} | {q['res']:.1e} |")
     return "\n".join(out)
+
+
+SNAPSHOT_THRESHOLDS = (0.9, 0.6)  # vtu.INCOMPRESSIBLE: before the fifteenth session, now
+
+
+def bench_snapshot(models=("rigid", "condensed"), nx=25, ny=50, repeat=5,
+                   thresholds=SNAPSHOT_THRESHOLDS):
+    """One VTK snapshot of the macro specimen (its bodies and its contact points, as ``run``
+    writes them every ``output.vtk_every`` steps) at an elastic state, for each body model
+    and each ``vtu.INCOMPRESSIBLE`` (an array whose first block zlib shrinks to more than it
+    is stored): the time to make the grids and to encode and write each file, median of
+    ``repeat`` snapshots (each of new displacements, 1 + 1e-3 k times the elastic ones, so
+    that only the mesh's encodings are reused, as in a run), and the files' size. Written
+    in this thread alone: in a run the output thread shares the machine with the solver
+    (the condensed compression's thread spent 46 s of CPU at 0.9, 19 s at 0.6)."""
+    from fem_contact.interfaces import runner, vtu
+    from fem_contact.interfaces.config import load_case
+    from fem_contact.interfaces.output import _pad3
+
+    def padded(g):
+        return (_pad3(g.points), list(g.cells), {k: _pad3(v) for k, v in g.point_data.items()},
+                {k: [_pad3(a) for a in v] for k, v in g.cell_data.items()})
+
+    rows = []
+    old = vtu.INCOMPRESSIBLE
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "snapshot.vtu"
+        for model in models:
+            case = load_case(MACRO, specimen_overrides(nx, ny)
+                             + [f'bodies.specimen.model="{model}"'])
+            sc, _, U_el, _ = elastic_state(case)
+            passes = [it for it in sc.interfaces]
+            for th in thresholds:
+                vtu.INCOMPRESSIBLE = th
+                vtu._ENCODINGS = vtu._Encodings()  # nothing kept from another threshold
+                make = {"bodies": [], "contacts": []}
+                write = {"bodies": [], "contacts": []}
+                size = {}
+                try:
+                    for k in range(repeat + 2):  # two first: the mesh's encodings kept
+                        U = (1.0 + 1e-3 * k) * U_el
+                        sc.residual(U, tangent=False)
+                        Uc = sc.contact_U(U)
+                        t0 = time.perf_counter()
+                        grids = {"bodies": runner._bodies_grid(sc, U)}
+                        t1 = time.perf_counter()
+                        grids["contacts"] = runner._points_grid(
+                            [p.point_data(Uc) for p in passes])
+                        t2 = time.perf_counter()
+                        times = {"bodies": t1 - t0, "contacts": t2 - t1}
+                        for name, g in grids.items():
+                            t3 = time.perf_counter()
+                            with open(path, "wb") as fh:
+                                vtu.write_vtu(fh, *padded(g))
+                            dt = time.perf_counter() - t3
+                            if k >= 2:
+                                make[name].append(times[name])
+                                write[name].append(dt)
+                            size[name] = path.stat().st_size
+                finally:
+                    vtu.INCOMPRESSIBLE = old
+                    vtu._ENCODINGS = vtu._Encodings()
+                for name in ("bodies", "contacts"):
+                    g = grids[name]
+                    rows.append({"model": model, "file": name, "threshold": th,
+                                 "points": g.n_points,
+                                 "make_ms": 1e3 * statistics.median(make[name]),
+                                 "write_ms": 1e3 * statistics.median(write[name]),
+                                 "MB": size[name] / 1e6})
+    out = ["| body model | file | points | stored above | grids [ms] | encode + write [ms] "
+           "| size [MB] |", "| --- | --- | ---: | ---: | ---: | ---: | ---: |"]
+    for r in rows:
+        out.append(f"| {r['model']} | {r['file']} | {r['points']} | {r['threshold']:.2f} | "
+                   f"{r['make_ms']:.1f} | {r['write_ms']:.1f} | {r['MB']:.2f} |")
+    return "\n".join(out)

@@ -119,7 +119,8 @@ def _parser():
     b = sub.add_parser("bench", help="benchmarks (speed against error)")
     b.add_argument("name", choices=["hertz", "tuff", "nts", "hard", "predictor", "solvers",
                                     "scaling", "specimen", "models", "stall", "residual",
-                                    "two_level", "updates", "triangular", "contact_mesh"],
+                                    "two_level", "updates", "triangular", "contact_mesh",
+                                    "snapshot"],
                    help="which benchmark (scaling, specimen, models, stall, residual, "
                         "two_level: disk assemblies; stall: solver.ls_stall on the macro "
                         "lattice; residual: one residual and tangent of the macro specimen; "
@@ -127,9 +128,9 @@ def _parser():
                         "low-rank updates of kept factors on the rigid specimen's tangent; "
                         "triangular: SuperLU's solve against the compiled block solve with "
                         "its factors; contact_mesh: the macro case's h_contact against the "
-                        "finest)")
+                        "finest; snapshot: one VTK snapshot of the macro specimen)")
     b.add_argument("--models", default=None, metavar="M1,M2",
-                   help="scaling/specimen: body models (default rigid,condensed); "
+                   help="scaling/specimen/snapshot: body models (default rigid,condensed); "
                         "contact_mesh: one (default rigid)")
     b.add_argument("--case", default=None, metavar="NAME",
                    help="contact_mesh: the shipped case (default tuff_macro_compression)")

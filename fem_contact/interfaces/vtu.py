@@ -129,8 +129,12 @@ def _encoded(a: np.ndarray, level: int) -> bytes:
 
 # an array whose first block zlib shrinks to more than this fraction is stored (level 0):
 # float fields of a snapshot hardly compress (1250 condensed disks: displacements and
-# stresses, 17.7 MB, to 93 %, at 0.4 s a snapshot; stored, 0.02 s)
-INCOMPRESSIBLE = 0.9
+# stresses, 17.7 MB, to 93 %, at 0.4 s a snapshot; stored, 0.02 s). A 2-D vector padded to
+# three components (VTK's vectors: the displacement) shrinks to 67 .. 70 %, its zeros only,
+# and zlib spends as long on its random mantissas: the 1250 condensed disks' displacement,
+# 4.26 MB, took 120 ms at level 1 (170 ms in the run, beside the solver) to save 1.3 MB;
+# stored, 6 ms. Meshes (points, connectivity: to 22 .. 42 %) are compressed.
+INCOMPRESSIBLE = 0.6
 
 
 def _compressed(raw: memoryview, level: int) -> bytes:
