@@ -398,6 +398,12 @@ class Stepper:
     # measure and test it against the tangent a hair along the last increment
     NEWTON_PREDICTOR = True
 
+    # indirect path following: a step that converged at its predictor (no Newton
+    # iteration, no contact state change) passes that predictor on to the next step, when
+    # the prescribed rates are the same: the tangent it came from is the one the next step
+    # would form anew (the same contact states). Off only to measure and test it.
+    REPEAT_PREDICTOR = True
+
     def _next_predictor(self, nr, t):
         """``(step, v, None)``: the next path step's predictor ``K_ff v = -q`` at the converged
         state (U, t) just accepted (step ``step`` done), with the tangent of this step's last
@@ -421,6 +427,16 @@ class Stepper:
         except SingularTangentError:
             return None  # the next step evaluates its predictor's tangent and says why
         return self._ctr["step"], v, None
+
+    def _same_rates(self, dUd, dF, t) -> bool:
+        """Whether the prescribed rates at t are ``(dUd, dF)`` (to 1e-9 of their size: the
+        rates are difference quotients, the same to round-off within a linear piece)."""
+        dUd1, dF1 = self._rates(t, 1.0)
+        for a, b in ((dUd, dUd1), (dF, dF1)):
+            scale = max(float(np.abs(a).max(initial=0.0)), float(np.abs(b).max(initial=0.0)))
+            if scale > 0 and float(np.abs(a - b).max()) > 1e-9 * scale:
+                return False
+        return True
 
     def _path_predictor_tangent(self, U, t, fun, uf_n):
         """(K_ff, q) for the path predictor at the converged state (U, t), *in the direction
@@ -907,7 +923,7 @@ class Stepper:
                     res.message = f"path following at t={t:.6g}: {exc}"
                     break
                 pred = (key, v, scene.last_flags())
-            dUd, _ = self._rates(t, 1.0)
+            dUd, dF_rate = self._rates(t, 1.0)
             V = np.zeros(scene.n_dofs)
             V[free], V[fixed] = v, dUd
             if method == "indirect":
@@ -1072,6 +1088,10 @@ class Stepper:
                 break
             nxt = (self._next_predictor(nr, t)
                    if method == "indirect" and self.NEWTON_PREDICTOR else None)
+            if (nxt is None and method == "indirect" and self.REPEAT_PREDICTOR
+                    and nr.iterations == 0 and nr.rows and nr.rows[0]["changes"] == 0
+                    and self._same_rates(dUd, dF_rate, t)):
+                nxt = (c["step"], v, None)
             if nr.iterations <= s.easy_iterations:
                 # bounded by loading.max_step in the load factor (above), and here by a
                 # generous multiple of the first step
