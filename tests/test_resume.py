@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import shutil
 import signal
 import subprocess
@@ -121,9 +122,12 @@ def _rows(out: Path) -> dict:
 
 
 def _interrupt(cmd, cwd, out: Path, ready, sig) -> subprocess.CompletedProcess:
-    """Start ``cmd``, send ``sig`` as soon as ``ready(history columns)`` holds."""
+    """Start ``cmd``, send ``sig`` as soon as ``ready(history columns)`` holds. The run at
+    a lower priority than this poller: on CI's two cores, beside the other test worker, a
+    resumed run of 31 steps (5.45 s) once ended before the poller saw the rows it waited
+    for, and the signal found no run to interrupt."""
     proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True, preexec_fn=lambda: os.nice(10))
     try:
         while True:
             if proc.poll() is not None:
