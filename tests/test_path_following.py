@@ -520,6 +520,37 @@ def test_a_retried_path_step_reuses_its_predictor_and_changes_nothing(tmp_path, 
     assert ev[False, True]["repeated"] >= runs[False, True]["steps"]
 
 
+def _predictor_variants(tmp_path, monkeypatch, flag):
+    """6 x 12 disks of the macro compression through its peak (22 path steps, no low-rank
+    updates), with the Stepper switch ``flag`` off and on (REUSE_PREDICTOR on), and on
+    with REUSE_PREDICTOR off: ``(runs, histories)`` keyed ``(flag, reuse)``. Checks what
+    both predictor tests ask of the switch: the same steps and contact states step by step,
+    the curve to 1e-9 of the peak, and that a retry starts as its first attempt (taking the
+    first attempt's predictor or not: the same files bit for bit)."""
+    from fem_contact.interfaces.bench_specimen import specimen_overrides
+    from fem_contact.orchestration.stepping import Stepper
+
+    macro = REPO / "cases" / "tuff_macro_compression.toml"
+    sets = specimen_overrides(6, 12) + ["solver.path.max_steps=22", "output.vtk=false",
+                                        "output.plots=false", "solver.low_rank_updates=false"]
+    runs = {}
+    for on, reuse in [(False, True), (True, True), (True, False)]:
+        monkeypatch.setattr(Stepper, flag, on)
+        monkeypatch.setattr(Stepper, "REUSE_PREDICTOR", reuse)
+        out = tmp_path / f"{on}{reuse}"
+        runs[on, reuse] = run_case(load_case(macro, sets), out, log_file=False)[0]
+    h = {k: read_history(tmp_path / f"{k[0]}{k[1]}" / "history.csv") for k in runs}
+    assert runs[True, True]["steps"] == runs[False, True]["steps"]
+    s0, s1 = (np.asarray(h[k]["specimen.stress"]) for k in [(False, True), (True, True)])
+    assert np.abs(s1 - s0).max() <= 1e-9 * np.abs(s0).max()
+    for col in ("specimen.contacts.yield_n", "specimen.contacts.broken"):
+        assert np.array_equal(h[False, True][col], h[True, True][col])
+    for f in ("history.csv", "newton.csv"):
+        assert ((tmp_path / "TrueTrue" / f).read_bytes()
+                == (tmp_path / "TrueFalse" / f).read_bytes())
+    return runs, h
+
+
 def test_the_predictor_takes_newtons_last_tangent_and_the_path_is_the_same(tmp_path,
                                                                           monkeypatch):
     """6 x 12 disks of the macro compression through its peak: a path step's predictor
@@ -528,31 +559,11 @@ def test_the_predictor_takes_newtons_last_tangent_and_the_path_is_the_same(tmp_p
     states step by step, the curve to 1e-9 of the peak, with fewer tangents and residual
     evaluations. Its retries start as its first attempt: taking the first attempt's
     predictor or not gives the same files bit for bit (without low-rank updates)."""
-    from fem_contact.interfaces.bench_specimen import specimen_overrides
-    from fem_contact.orchestration.stepping import Stepper
-
-    macro = REPO / "cases" / "tuff_macro_compression.toml"
-    sets = specimen_overrides(6, 12) + ["solver.path.max_steps=22", "output.vtk=false",
-                                        "output.plots=false", "solver.low_rank_updates=false"]
-    runs = {}
-    for newton_pred, reuse in [(False, True), (True, True), (True, False)]:
-        monkeypatch.setattr(Stepper, "NEWTON_PREDICTOR", newton_pred)
-        monkeypatch.setattr(Stepper, "REUSE_PREDICTOR", reuse)
-        out = tmp_path / f"{newton_pred}{reuse}"
-        runs[newton_pred, reuse] = run_case(load_case(macro, sets), out, log_file=False)[0]
+    runs, _ = _predictor_variants(tmp_path, monkeypatch, "NEWTON_PREDICTOR")
     old, new = runs[False, True], runs[True, True]
     assert new["cutbacks"] + new["jump_refinements"] >= 5  # retries happen
-    assert new["steps"] == old["steps"]
     assert new["evaluations"]["tangents"] < old["evaluations"]["tangents"]
     assert new["evaluations"]["residuals"] < old["evaluations"]["residuals"]
-    h = {k: read_history(tmp_path / f"{k[0]}{k[1]}" / "history.csv") for k in runs}
-    s0, s1 = (np.asarray(h[k]["specimen.stress"]) for k in [(False, True), (True, True)])
-    assert np.abs(s1 - s0).max() <= 1e-9 * np.abs(s0).max()
-    for col in ("specimen.contacts.yield_n", "specimen.contacts.broken"):
-        assert np.array_equal(h[False, True][col], h[True, True][col])
-    for f in ("history.csv", "newton.csv"):
-        assert ((tmp_path / "TrueTrue" / f).read_bytes()
-                == (tmp_path / "TrueFalse" / f).read_bytes())
 
 
 def test_a_step_converged_at_its_predictor_passes_it_on(tmp_path, monkeypatch):
@@ -562,34 +573,14 @@ def test_a_step_converged_at_its_predictor_passes_it_on(tmp_path, monkeypatch):
     tangent for it: the same steps and contact states step by step, the curve to 1e-9 of
     the peak, fewer tangents and solves. Retries start as their first attempt: taking the
     first attempt's predictor or not gives the same files bit for bit."""
-    from fem_contact.interfaces.bench_specimen import specimen_overrides
-    from fem_contact.orchestration.stepping import Stepper
-
-    macro = REPO / "cases" / "tuff_macro_compression.toml"
-    sets = specimen_overrides(6, 12) + ["solver.path.max_steps=22", "output.vtk=false",
-                                        "output.plots=false", "solver.low_rank_updates=false"]
-    runs = {}
-    for repeat, reuse in [(False, True), (True, True), (True, False)]:
-        monkeypatch.setattr(Stepper, "REPEAT_PREDICTOR", repeat)
-        monkeypatch.setattr(Stepper, "REUSE_PREDICTOR", reuse)
-        out = tmp_path / f"{repeat}{reuse}"
-        runs[repeat, reuse] = run_case(load_case(macro, sets), out, log_file=False)[0]
+    runs, h = _predictor_variants(tmp_path, monkeypatch, "REPEAT_PREDICTOR")
     old, new = runs[False, True], runs[True, True]
-    h = {k: read_history(tmp_path / f"{k[0]}{k[1]}" / "history.csv") for k in runs}
     at_predictor = int(np.sum(np.asarray(h[True, True]["iterations"]) == 0))
     assert at_predictor >= 5
     assert new["cutbacks"] + new["jump_refinements"] >= 3  # retries happen
-    assert new["steps"] == old["steps"]
     # one tangent and one solve fewer for (nearly) every step after one at its predictor
     assert new["evaluations"]["tangents"] <= old["evaluations"]["tangents"] - at_predictor + 2
     assert new["evaluations"]["linear_solves"] < old["evaluations"]["linear_solves"]
-    s0, s1 = (np.asarray(h[k]["specimen.stress"]) for k in [(False, True), (True, True)])
-    assert np.abs(s1 - s0).max() <= 1e-9 * np.abs(s0).max()
-    for col in ("specimen.contacts.yield_n", "specimen.contacts.broken"):
-        assert np.array_equal(h[False, True][col], h[True, True][col])
-    for f in ("history.csv", "newton.csv"):
-        assert ((tmp_path / "TrueTrue" / f).read_bytes()
-                == (tmp_path / "TrueFalse" / f).read_bytes())
 
 
 def test_a_lazy_tangent_is_made_only_for_a_solve():

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import shutil
 import signal
 import subprocess
@@ -122,12 +121,14 @@ def _rows(out: Path) -> dict:
 
 
 def _interrupt(cmd, cwd, out: Path, ready, sig) -> subprocess.CompletedProcess:
-    """Start ``cmd``, send ``sig`` as soon as ``ready(history columns)`` holds. The run at
-    a lower priority than this poller: on CI's two cores, beside the other test worker, a
-    resumed run of 31 steps (5.45 s) once ended before the poller saw the rows it waited
-    for, and the signal found no run to interrupt."""
+    """Start ``cmd``, send ``sig`` as soon as ``ready(history columns)`` holds. The run
+    starts with SIGINT at its default action: pytest started as a background job (``cmd &``
+    in a shell without job control) ignores SIGINT, its children inherit that, Python then
+    installs no KeyboardInterrupt handler, and the run went on to its end (measured: exit
+    status 0 instead of 130)."""
     proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, preexec_fn=lambda: os.nice(10))
+                            text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         while True:
             if proc.poll() is not None:
