@@ -468,12 +468,66 @@ def test_a_repeated_mesh_is_compressed_once(tmp_path, monkeypatch):
     assert vtu._ENCODINGS.hits == 0
 
 
+def _random_small_grids(rng, count):
+    for _ in range(count):
+        n, m = int(rng.integers(1, 60)), int(rng.integers(1, 20))
+        pts = np.column_stack([rng.random((n, 2)), np.zeros(n)])
+        fields = {f"f{k}": rng.random(n) if k % 2 else np.zeros((n, 3))
+                  for k in range(int(rng.integers(0, 8)))}
+        yield pts, rng.integers(0, n, (m, 3)), fields
+
+
+def _meshio_reads_back(path, pts, tri, fields) -> bool:
+    import meshio
+
+    try:
+        m = meshio.read(path)
+    except BaseException:  # meshio exits (SystemExit) on what it cannot read
+        return False
+    return (np.array_equal(m.points, pts) and np.array_equal(m.cells[0].data, tri)
+            and all(np.array_equal(m.point_data[k], v) for k, v in fields.items()))
+
+
+def test_appended_raw_files_read_back_with_meshio_and_vtk(tmp_path, monkeypatch):
+    """The raw appended layout: 300 random small grids (a few to tens of points and
+    triangles, zero to seven fields) read back exactly with meshio and with VTK (pyvista).
+    meshio finds an array by its raw offset after rewriting the earlier ones' (multiples of
+    4): the writer makes every raw offset after the first 1 modulo 4 (vtu._Appended).
+    Without that padding some of the same grids are misread or not read at all."""
+    import pyvista as pv
+
+    from fem_contact.interfaces import vtu
+
+    path = tmp_path / "g.vtu"
+    for pts, tri, fields in _random_small_grids(np.random.default_rng(0), 300):
+        with open(path, "wb") as fh:
+            vtu.write_vtu(fh, pts, [("triangle", tri)], fields)
+        assert _meshio_reads_back(path, pts, tri, fields)
+        g = pv.read(path)
+        np.testing.assert_array_equal(np.asarray(g.points), pts)
+        for k, v in fields.items():
+            np.testing.assert_array_equal(np.asarray(g.point_data[k]), v)
+
+    def unpadded(self, data):
+        off = self.offset
+        self.parts.append(data)
+        self.offset += len(data)
+        return off
+
+    monkeypatch.setattr(vtu._Appended, "add", unpadded)
+    misread = 0
+    for pts, tri, fields in _random_small_grids(np.random.default_rng(0), 300):
+        with open(path, "wb") as fh:
+            vtu.write_vtu(fh, pts, [("triangle", tri)], fields)
+        misread += not _meshio_reads_back(path, pts, tri, fields)
+    assert misread >= 1
+
+
 def test_padded_vectors_are_stored_and_meshes_compressed(tmp_path):
     """A 2-D vector field padded to three components (VTK's vectors) compresses to ~69 %
     (its zeros only) at the cost of compressing its mantissas: stored (vtu.INCOMPRESSIBLE);
     a mesh's points and connectivity compress to well under half and are compressed. Both
     read back exactly (meshio)."""
-    import base64
     import zlib
 
     import meshio
@@ -490,10 +544,11 @@ def test_padded_vectors_are_stored_and_meshes_compressed(tmp_path):
 
     def stored_size(b):  # the blocks' size as written (the encoding's header)
         enc = vtu._compressed(memoryview(b), vtu.LEVEL)
-        n_blocks = -(-len(b) // vtu.BLOCK)
-        head = len(base64.b64encode(np.zeros(3 + n_blocks, "<u4").tobytes()))
-        header = np.frombuffer(base64.b64decode(enc[:head]), "<u4")
-        assert header[0] == n_blocks
+        n_blocks = int(np.frombuffer(enc[:4], "<u4")[0])
+        header = np.frombuffer(enc[:4 * (3 + n_blocks)], "<u4")
+        assert 1 <= n_blocks <= vtu.MAX_BLOCKS and header[1] % vtu.BLOCK == 0
+        assert header[1] * (n_blocks - 1) + header[2] == len(b)
+        assert len(enc) == 4 * (3 + n_blocks) + header[3:].sum()
         return int(header[3:].sum())
 
     assert stored_size(raw) > len(raw)  # stored: level 0, a few bytes per block more
@@ -527,8 +582,10 @@ def test_empty_contacts_grid_in_series(writer):
     for k, n in enumerate(sizes):
         writer.write_vtk("contacts", k, float(k), contacts(n))
 
-    empty = writer.out_dir / "vtk" / "contacts_000001.vtu"
-    piece = ET.parse(empty).getroot().find("./UnstructuredGrid/Piece")
+    empty = (writer.out_dir / "vtk" / "contacts_000001.vtu").read_bytes()
+    # (the XML before the raw appended data)
+    piece = ET.fromstring(empty.split(b'<AppendedData encoding="raw">')[0]
+                          + b"</VTKFile>").find("./UnstructuredGrid/Piece")
     assert piece.get("NumberOfPoints") == "0" and piece.get("NumberOfCells") == "0"
 
     reader = pv.get_reader(writer.out_dir / "contacts.pvd")

@@ -1248,8 +1248,8 @@ class ResultWriter:
     # ---- VTK
     def write_vtk(self, series: str, step: int, time: float,
                   grid: VtkGrid | Callable[[], VtkGrid]) -> Path:
-        """Write ``vtk/{series}_{step:06d}.vtu`` (zlib-compressed binary XML, the layout
-        meshio writes, at zlib level 1: :mod:`fem_contact.interfaces.vtu`) and
+        """Write ``vtk/{series}_{step:06d}.vtu`` (zlib-compressed binary XML, VTK's appended
+        raw layout, at zlib level 1: :mod:`fem_contact.interfaces.vtu`) and
         rewrite ``{series}.pvd`` listing every step of the series so far, sorted by step,
         with its time. Writing a step again replaces it. Both files are replaced atomically;
         the ``.vtu`` first, so the ``.pvd`` never names a missing file. ``grid`` may be a

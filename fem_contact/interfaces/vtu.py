@@ -1,16 +1,21 @@
-"""A VTK XML UnstructuredGrid (``.vtu``) writer: inline binary data, zlib-compressed blocks.
+"""A VTK XML UnstructuredGrid (``.vtu``) writer: zlib-compressed blocks, appended raw.
 
-The files are those meshio writes (``binary=True, compression="zlib"``: VTK's
-``vtkZLibDataCompressor`` layout, the header and the blocks base64-encoded apart, UInt32
-header) and meshio, VTK, ParaView and pyvista read them. Ours differs in one thing: the
-compression level. meshio calls ``zlib.compress`` at its default level (6), and that was
-three quarters of the time a run spent writing its output; level 1 is 2.4 x faster on our
-snapshots for files 2 % larger (the float fields of a snapshot hardly compress at any level):
-measured on a 1250-disk snapshot (41250 points, 40000 triangles, 8 fields), 0.095 s and
-1.45 MB at level 6 against 0.039 s and 1.48 MB at level 1; uncompressed 0.029 s and 7.2 MB.
-An array that zlib cannot shrink (its first block to more than INCOMPRESSIBLE) is stored at
-level 0, and the encodings of arrays a series repeats (its mesh) are kept (_Encodings):
-docs/outputs.md.
+The files are VTK's own default layout (``vtkXMLWriter``: appended data, raw, the
+``vtkZLibDataCompressor``'s blocks, UInt32 headers): every ``DataArray`` names its offset
+into one ``<AppendedData encoding="raw">`` section at the end, which holds each array's
+block header and blocks as bytes. VTK, ParaView, pyvista and meshio read it. Until the
+fifteenth session the arrays were inline and base64-encoded (the layout meshio writes
+with ``binary=True, compression="zlib"``); the encoding held the interpreter's lock for
+36 ms of a 1250 condensed disks' snapshot (20 MB) while the solver waited, and made the
+files a third larger. The compression level is 1, not zlib's default 6 that meshio uses
+(that was three quarters of the time a run spent writing its output; level 1 is 2.4 x
+faster on our snapshots for files 2 % larger: measured on a 1250-disk snapshot, 41250
+points, 40000 triangles, 8 fields, 0.095 s and 1.45 MB at level 6 against 0.039 s and 1.48
+MB at level 1; uncompressed 0.029 s and 7.2 MB). An array that zlib cannot shrink (its
+first 32 kB to more than INCOMPRESSIBLE) is stored at level 0, and the encodings of arrays
+a series repeats (its mesh) are kept (_Encodings): docs/outputs.md. An array is split into
+at most MAX_BLOCKS blocks (VTK reads any block size; meshio joins the blocks it decompresses
+one by one, quadratic in their number).
 
 Cell types are meshio's names (``"triangle6"`` ...) in VTK's node order (meshio's own
 for every type here but the wedge, which is permuted as meshio does).
@@ -18,7 +23,6 @@ for every type here but the wedge, which is permuted as meshio does).
 
 from __future__ import annotations
 
-import base64
 import threading
 import zlib
 from collections import OrderedDict
@@ -30,8 +34,11 @@ import numpy as np
 
 # zlib level: 1 is the fastest (see the module docstring for the measurement)
 LEVEL = 1
-# VTK's default block size for compressed data (what meshio uses)
+# VTK's default block size for compressed data (what meshio uses): the compressibility
+# probe's size, and the unit of an array's block size
 BLOCK = 32768
+# an array is cut into at most this many blocks (of a multiple of BLOCK)
+MAX_BLOCKS = 16
 
 VTK_CELL_TYPES = {
     "vertex": 1,
@@ -122,8 +129,9 @@ _ENCODINGS = _Encodings()
 
 
 def _encoded(a: np.ndarray, level: int) -> bytes:
-    """The base64 text of one compressed array: header (number of blocks, block size, size
-    of the last block, compressed size of each block), then the compressed blocks."""
+    """The bytes of one compressed array as the appended section holds them: header (number
+    of blocks, block size, size of the last block, compressed size of each block; UInt32),
+    then the compressed blocks."""
     return _ENCODINGS.encoding(a, level, lambda raw: _compressed(raw, level))
 
 
@@ -142,10 +150,11 @@ def _compressed(raw: memoryview, level: int) -> bytes:
         first = zlib.compress(raw[:BLOCK], level)
         if len(first) > INCOMPRESSIBLE * BLOCK:
             level = 0
-    blocks = [zlib.compress(raw[i:i + BLOCK], level) for i in range(0, len(raw), BLOCK)]
-    last = len(raw) - (len(blocks) - 1) * BLOCK if blocks else 0
-    header = np.array([len(blocks), BLOCK, last, *map(len, blocks)], dtype="<u4")
-    return base64.b64encode(header.tobytes()) + base64.b64encode(b"".join(blocks))
+    size = BLOCK * max(1, -(-len(raw) // (BLOCK * MAX_BLOCKS)))
+    blocks = [zlib.compress(raw[i:i + size], level) for i in range(0, len(raw), size)]
+    last = len(raw) - (len(blocks) - 1) * size if blocks else 0
+    header = np.array([len(blocks), size, last, *map(len, blocks)], dtype="<u4")
+    return header.tobytes() + b"".join(blocks)
 
 
 def _little(a: np.ndarray) -> np.ndarray:
@@ -158,7 +167,38 @@ def _little(a: np.ndarray) -> np.ndarray:
     return a.astype(dt, copy=False)
 
 
-def _array(fh: IO[bytes], a: np.ndarray, level: int, name: str | None = None) -> None:
+class _Appended:
+    """The appended section being made: each array's bytes, and the offset of the next.
+
+    meshio (5.3) reads a raw appended section by rewriting, array after array in the order
+    of their offsets, each ``DataArray``'s offset to that of its data re-encoded in base64
+    (a multiple of 4), and looks the next one up by its raw offset: an array whose raw
+    offset equals an offset already rewritten is taken for that earlier array (a file of
+    ten small arrays was misread so). So every raw offset after the first array's is made
+    1 modulo 4: the first array's bytes are padded to 1 modulo 4, every later one's to 0,
+    with zero bytes after the zlib stream of its last block (counted in that block's size;
+    zlib, and VTK and meshio through it, stop at the end of the stream). An empty array
+    (12 header bytes, no block) needs no padding."""
+
+    def __init__(self):
+        self.parts: list[bytes] = []
+        self.offset = 0
+
+    def add(self, data: bytes) -> int:
+        pad = ((1 if not self.parts else 0) - len(data)) % 4
+        n_blocks = int.from_bytes(data[:4], "little")
+        if pad and n_blocks:
+            at = 4 * (2 + n_blocks)  # the last block's compressed size
+            size = int.from_bytes(data[at:at + 4], "little") + pad
+            data = data[:at] + size.to_bytes(4, "little") + data[at + 4:] + bytes(pad)
+        off = self.offset
+        self.parts.append(data)
+        self.offset += len(data)
+        return off
+
+
+def _array(fh: IO[bytes], app: _Appended, a: np.ndarray, level: int,
+           name: str | None = None) -> None:
     a = _little(a)
     if a.ndim not in (1, 2):
         raise ValueError(f"VTU: array {name!r} must have shape (n,) or (n, k), got {a.shape}")
@@ -167,9 +207,8 @@ def _array(fh: IO[bytes], a: np.ndarray, level: int, name: str | None = None) ->
         attrs += f" Name={quoteattr(name)}"
     if a.ndim == 2:
         attrs += f' NumberOfComponents="{a.shape[1]}"'
-    fh.write(f'<DataArray {attrs} format="binary">\n'.encode())
-    fh.write(_encoded(a, level))
-    fh.write(b"\n</DataArray>\n")
+    off = app.add(_encoded(a, level))
+    fh.write(f'<DataArray {attrs} format="appended" offset="{off}"/>\n'.encode())
 
 
 def write_vtu(
@@ -213,16 +252,17 @@ def write_vtu(
         b'compressor="vtkZLibDataCompressor">\n<UnstructuredGrid>\n'
         + f'<Piece NumberOfPoints="{len(pts)}" NumberOfCells="{n_cells}">\n'.encode()
     )
+    app = _Appended()
     fh.write(b"<Points>\n")
-    _array(fh, pts, level)
+    _array(fh, app, pts, level)
     fh.write(b"</Points>\n<Cells>\n")
 
     def joined(parts, dtype):
         return np.concatenate(parts) if parts else np.zeros(0, dtype=dtype)
 
-    _array(fh, joined(conn, np.int64), level, "connectivity")
-    _array(fh, joined(offsets, np.int64), level, "offsets")
-    _array(fh, joined(types, np.uint8), level, "types")
+    _array(fh, app, joined(conn, np.int64), level, "connectivity")
+    _array(fh, app, joined(offsets, np.int64), level, "offsets")
+    _array(fh, app, joined(types, np.uint8), level, "types")
     fh.write(b"</Cells>\n")
     if point_data:
         fh.write(b"<PointData>\n")
@@ -231,7 +271,7 @@ def write_vtu(
             if a.shape[:1] != (len(pts),):
                 raise ValueError(f"VTU: point data {name!r} has {a.shape[:1]} rows for "
                                  f"{len(pts)} points")
-            _array(fh, a, level, name)
+            _array(fh, app, a, level, name)
         fh.write(b"</PointData>\n")
     if cell_data:
         fh.write(b"<CellData>\n")
@@ -240,6 +280,9 @@ def write_vtu(
                 raise ValueError(f"VTU: cell data {name!r} has {len(blocks)} blocks for "
                                  f"{len(types)} cell blocks")
             a = np.concatenate([np.asarray(b) for b in blocks]) if len(blocks) else np.zeros(0)
-            _array(fh, a, level, name)
+            _array(fh, app, a, level, name)
         fh.write(b"</CellData>\n")
-    fh.write(b"</Piece>\n</UnstructuredGrid>\n</VTKFile>\n")
+    fh.write(b'</Piece>\n</UnstructuredGrid>\n<AppendedData encoding="raw">\n_')
+    for part in app.parts:
+        fh.write(part)
+    fh.write(b"\n</AppendedData>\n</VTKFile>\n")
