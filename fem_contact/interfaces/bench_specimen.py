@@ -693,7 +693,7 @@ def bench_snapshot(models=("rigid", "condensed"), nx=25, ny=50, repeat=5,
             case = load_case(MACRO, specimen_overrides(nx, ny)
                              + [f'bodies.specimen.model="{model}"'])
             sc, _, U_el, _ = elastic_state(case)
-            passes = [it for it in sc.interfaces]
+            passes = list(sc.interfaces)
             for th in thresholds:
                 vtu.INCOMPRESSIBLE = th
                 vtu._ENCODINGS = vtu._Encodings()  # nothing kept from another threshold

@@ -173,12 +173,12 @@ class _Appended:
     meshio (5.3) reads a raw appended section by rewriting, array after array in the order
     of their offsets, each ``DataArray``'s offset to that of its data re-encoded in base64
     (a multiple of 4), and looks the next one up by its raw offset: an array whose raw
-    offset equals an offset already rewritten is taken for that earlier array (a file of
-    ten small arrays was misread so). So every raw offset after the first array's is made
-    1 modulo 4: the first array's bytes are padded to 1 modulo 4, every later one's to 0,
-    with zero bytes after the zlib stream of its last block (counted in that block's size;
-    zlib, and VTK and meshio through it, stop at the end of the stream). An empty array
-    (12 header bytes, no block) needs no padding."""
+    offset equals an offset already rewritten is taken for that earlier array (measured:
+    6 of 300 random small grids misread or refused; tests/test_output.py). So every raw
+    offset after the first array's is made 1 modulo 4: the first array's bytes are padded
+    to 1 modulo 4, every later one's to 0, with zero bytes after the zlib stream of its
+    last block (counted in that block's size; zlib, and VTK and meshio through it, stop at
+    the end of the stream). An empty array (12 header bytes, no block) needs no padding."""
 
     def __init__(self):
         self.parts: list[bytes] = []

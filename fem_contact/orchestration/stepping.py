@@ -1090,7 +1090,9 @@ class Stepper:
                    if method == "indirect" and self.NEWTON_PREDICTOR else None)
             if (nxt is None and method == "indirect" and self.REPEAT_PREDICTOR
                     and nr.iterations == 0 and nr.rows and nr.rows[0]["changes"] == 0
-                    and self._same_rates(dUd, dF_rate, t)):
+                    and not key[1] and self._same_rates(dUd, dF_rate, t)):
+                # (not from a step taken with bond breakage frozen: its tangent is not the
+                # one the next, unfrozen step would form)
                 nxt = (c["step"], v, None)
             if nr.iterations <= s.easy_iterations:
                 # bounded by loading.max_step in the load factor (above), and here by a
