@@ -679,11 +679,7 @@ def bench_snapshot(models=("rigid", "condensed"), nx=25, ny=50, repeat=5,
     (the condensed compression's thread spent 46 s of CPU at 0.9, 19 s at 0.6)."""
     from fem_contact.interfaces import runner, vtu
     from fem_contact.interfaces.config import load_case
-    from fem_contact.interfaces.output import _pad3
-
-    def padded(g):
-        return (_pad3(g.points), list(g.cells), {k: _pad3(v) for k, v in g.point_data.items()},
-                {k: [_pad3(a) for a in v] for k, v in g.cell_data.items()})
+    from fem_contact.interfaces.output import vtu_arrays
 
     rows = []
     old = vtu.INCOMPRESSIBLE
@@ -715,7 +711,7 @@ def bench_snapshot(models=("rigid", "condensed"), nx=25, ny=50, repeat=5,
                         for name, g in grids.items():
                             t3 = time.perf_counter()
                             with open(path, "wb") as fh:
-                                vtu.write_vtu(fh, *padded(g))
+                                vtu.write_vtu(fh, *vtu_arrays(g))
                             dt = time.perf_counter() - t3
                             if k >= 2:
                                 make[name].append(times[name])

@@ -539,6 +539,13 @@ def _pad3(a: np.ndarray) -> np.ndarray:
     return a
 
 
+def vtu_arrays(g: VtkGrid) -> tuple:
+    """``write_vtu``'s arguments for the grid ``g``: points and every field padded to three
+    components (VTK's vectors), as :meth:`ResultWriter.write_vtk` writes them."""
+    return (_pad3(g.points), list(g.cells), {k: _pad3(v) for k, v in g.point_data.items()},
+            {k: [_pad3(a) for a in v] for k, v in g.cell_data.items()})
+
+
 def merge_grids(
     grids: Sequence[VtkGrid], *, id_name: str = "body_id", ids: Iterable[int] | None = None
 ) -> VtkGrid:
@@ -1276,9 +1283,7 @@ class ResultWriter:
             if not isinstance(g, VtkGrid):
                 raise TypeError(f"write_vtk {series}: the grid function gave a "
                                 f"{type(g).__name__}, not a VtkGrid")
-            return (_pad3(g.points), list(g.cells),
-                    {k: _pad3(v) for k, v in g.point_data.items()},
-                    {k: [_pad3(a) for a in v] for k, v in g.cell_data.items()})
+            return vtu_arrays(g)
 
         made = arrays(grid) if isinstance(grid, VtkGrid) else None
 
