@@ -941,3 +941,32 @@ def test_module_exports():
         "render_curve",
         "render_newton",
     }
+
+
+def test_wall_time_counts_the_wait_for_the_last_files(tmp_path, monkeypatch):
+    """A run is over when its files are: with a writing thread slower than the run (each
+    snapshot held 0.15 s here), ``wall_time`` and the output's share include the wait for
+    the files still queued at the end, which all land before summary.json is written."""
+    import time as _time
+
+    from fem_contact.interfaces.config import load_case
+    from fem_contact.interfaces.runner import run_case
+
+    inner = output.write_vtu
+
+    def slow(*args, **kwargs):
+        _time.sleep(0.15)
+        return inner(*args, **kwargs)
+
+    monkeypatch.setattr(output, "write_vtu", slow)
+    case = load_case(Path(__file__).parents[1] / "cases" / "uniform_block.toml",
+                     ["loading.steps=12", "output.vtk_every=1"])
+    out = tmp_path / "run"
+    summary, code = run_case(case, out, log_file=False)
+    assert code == 0, summary["message"]
+    snapshots = sorted((out / "vtk").glob("*.vtu"))
+    assert len(snapshots) >= summary["steps"] >= 6  # at least one series per step
+    # the files are written one after the other, all within the wall time (the run's own
+    # 14 steps take ~1 s of the 4.2 s the files take)
+    assert summary["wall_time"] >= 0.15 * len(snapshots)
+    assert summary["time_split"]["output"] == summary["time_output"]

@@ -647,12 +647,12 @@ def _time_solves(solver, acc, count=None):
     the solver has one) into ``acc[0]`` (and their number into ``count[0]``)."""
 
     def timed(inner):
-        def call(*args):
+        def call(*args, **kwargs):
             t0 = time.perf_counter()
             if count is not None:
                 count[0] += 1
             try:
-                return inner(*args)
+                return inner(*args, **kwargs)
             finally:
                 acc[0] += time.perf_counter() - t0
 
@@ -786,6 +786,7 @@ def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, check
             obs.flush_newton()  # the last attempt's rows (a run that failed)
         except FemContactError as exc:
             log.error("%s", exc, extra={FILE_ONLY: True})
+        t_close = time.perf_counter()
         try:
             writer.close()  # the background writes land (or the first failure is raised)
         except OutputError as exc:
@@ -797,6 +798,12 @@ def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, check
                 code = 1
             elif str(exc) not in summary["message"]:
                 summary["message"] += f"; {exc}"
+        # the run is over when its files are: the wait for the writing thread's last
+        # files counts in the wall time and in the output's share
+        t_end = time.perf_counter()
+        summary["wall_time"] = t_end - t_start
+        summary["time_output"] += t_end - t_close
+        summary["time_split"]["output"] = summary["time_output"]
         files, busy, cpu = writer.background_time
         if files:
             log.info("output thread: %d files written, %.2f s (%.2f s of CPU)", files, busy,
