@@ -395,39 +395,142 @@ def test_bordered_system_in_one_run(condensed):
     assert solver.solve_bordered(K, np.zeros(n), c, d, f, h) is None
 
 
+def test_inexact_solves_stop_at_the_tolerance_asked(condensed):
+    """``solve(..., atol=)`` and ``solve_bordered(..., atol=(a_f, a_h))`` (an inexact
+    Newton's tolerances): GMRES stops in fewer iterations than to round-off once the true
+    residual of each row block is within them; the answers stay within what that residual
+    allows, and a tolerance of 0 is the exact solve bit for bit."""
+    sc, free, K, b = condensed
+    n = K.shape[0]
+    solver = TwoLevelSolver(sc.coarse_space(free))
+    x0 = solver.solve(K, b)
+    its_exact = solver.iterations[-1]
+    nb = float(np.linalg.norm(b))
+    for rel in (1e-4, 1e-7):
+        x = solver.solve(K, b, atol=rel * nb)
+        assert np.linalg.norm(K @ x - b) <= rel * nb
+        assert solver.iterations[-1] < its_exact, (rel, solver.iterations[-1], its_exact)
+    assert np.array_equal(solver.solve(K, b, atol=0.0), x0)
+    # the bordered system: each block within its own tolerance
+    rng = np.random.default_rng(3)
+    q = 1e-3 * np.abs(b).max() * rng.standard_normal(n)
+    c = np.zeros(n)
+    c[rng.choice(n, 20, replace=False)] = 1.0 / 20
+    d, h = 0.3, 2.5e-11
+    x0, t0 = solver.solve_bordered(K, q, c, d, b, h)
+    its_exact = solver.iterations[-1]
+    a_f, a_h = 1e-6 * nb, 1e-6 * h
+    x, t = solver.solve_bordered(K, q, c, d, b, h, atol=(a_f, a_h))
+    assert np.linalg.norm(K @ x + q * t - b) <= a_f
+    assert abs(float(c @ x) + d * t - h) <= a_h
+    assert solver.iterations[-1] < its_exact
+    assert solver.n_bordered_fallbacks == 0 and solver.n_fallbacks == 0
+
+
+def test_gmres_stops_at_an_absolute_tolerance():
+    """``krylov.refined`` with ``atol``: met once the true residual is within it (GMRES
+    stops at half of it), else as before at the backward error; on a diagonal system
+    with a Jacobi preconditioner one iteration is exact."""
+    rng = np.random.default_rng(0)
+    A = sp.diags(rng.uniform(1.0, 10.0, 50)) + 0.05 * sp.random(50, 50, 0.2, random_state=1)
+    A = A.tocsr()
+    dinv = 1.0 / A.diagonal()
+    b = rng.standard_normal(50)
+
+    def apply(v):
+        z = dinv * v
+        return z, A @ z
+
+    def scale(x):
+        return float(np.linalg.norm(abs(A) @ np.abs(x)))
+
+    x, eta, k, used, met = krylov.refined(apply, lambda x: A @ x, scale, b, 30, 2, 1e-13)
+    assert met and eta <= 1e-13
+    xa, eta_a, ka, used_a, met_a = krylov.refined(apply, lambda x: A @ x, scale, b, 30, 2,
+                                                  1e-13, atol=1e-3 * np.linalg.norm(b))
+    assert met_a and np.linalg.norm(A @ xa - b) <= 1e-3 * np.linalg.norm(b)
+    assert ka < k and eta_a > 1e-13
+    # an unreachable tolerance within the budget: not met
+    *_, met_b = krylov.refined(apply, lambda x: A @ x, scale, b, 1, 0, 1e-16, atol=1e-300)
+    assert not met_b
+
+
+def test_newton_asks_an_inexact_solver_for_its_own_tolerances():
+    """newton._linear_tol: nothing for a direct solver; for an inexact one the smaller of
+    LINEAR_FORCING times the residual tolerance and sqrt(etol) times the first residual
+    (what the energy test asks of the residual)."""
+    from fem_contact.kernels import newton as nw
+
+    opts = nw.NewtonOptions(etol=1e-16)
+    assert nw._linear_tol(DirectSolver("auto"), opts, 1.0, 1.0) == {}
+
+    class Inexact:
+        inexact = True
+
+    assert nw._linear_tol(Inexact(), opts, 1e-5, 1.0) == {"atol": pytest.approx(1e-8)}
+    assert nw._linear_tol(Inexact(), opts, 1e-5, 1e5) == {"atol": pytest.approx(1e-7)}
+
+
+def _cycles_counted(monkeypatch):
+    count = [0]
+    inner = TwoLevelSolver._cycle
+
+    def counted(self, *args):
+        count[0] += 1
+        return inner(self, *args)
+
+    monkeypatch.setattr(TwoLevelSolver, "_cycle", counted)
+    return count
+
+
 def test_path_following_with_the_bordered_solve_is_the_direct_path(tmp_path, monkeypatch):
     """The macro case on 3 x 6 condensed disks, 15 path steps of indirect control: the
     two-level solver (its bordered systems in one GMRES run each, every Newton iteration)
-    traces the direct solver's path, the same steps and Newton iterations, the stresses to
-    1e-9 of the largest."""
+    traces the direct solver's path: solved to round-off, the same steps and Newton
+    iterations, the stresses to 1e-9 of the largest; as an inexact Newton's linear solver
+    (``TwoLevelSolver.inexact``, as runs use it) the same steps and stresses to 1e-9 in
+    fewer two-level cycles (measured 1.8e-11; the whole 1250-disk compression: the same
+    286 steps, 938 instead of 934 Newton iterations, 6079 instead of 6969 cycles, the
+    curve the same to 5e-11 of its peak)."""
     from fem_contact.interfaces.output import read_history
     from fem_contact.interfaces.runner import run_case
 
     answered = []
     inner = TwoLevelSolver.solve_bordered
 
-    def counted(self, *args):
-        out = inner(self, *args)
+    def counted(self, *args, **kwargs):
+        out = inner(self, *args, **kwargs)
         answered.append(out is not None)
         return out
 
     monkeypatch.setattr(TwoLevelSolver, "solve_bordered", counted)
-    hist = {}
-    for method in ("auto", "direct"):
+    cycles = _cycles_counted(monkeypatch)
+    hist, used = {}, {}
+    for method, inexact in (("auto", False), ("auto", True), ("direct", False)):
+        monkeypatch.setattr(TwoLevelSolver, "inexact", inexact)
         case = load_case(MACRO, specimen_overrides(3, 6) + [
             'bodies.specimen.model="condensed"', "solver.path.max_steps=15",
             "output.vtk=false", f'solver.linear_solver="{method}"'])
-        summary, _ = run_case(case, tmp_path / method, overwrite=True, log_file=False,
-                              checkpoint=False)
+        out = tmp_path / f"{method}-{inexact}"
+        answered.clear()
+        c0 = cycles[0]
+        summary, _ = run_case(case, out, overwrite=True, log_file=False, checkpoint=False)
         assert summary["steps"] == 15, summary["message"]
-        hist[method] = (read_history(tmp_path / method / "history.csv"),
-                        summary["newton_iterations"])
-    (a, it_a), (b, it_b) = hist["auto"], hist["direct"]
-    assert len(answered) == it_a and all(answered), (len(answered), it_a)
-    assert it_a == it_b
-    sa, sb = np.asarray(a["specimen.stress"]), np.asarray(b["specimen.stress"])
-    assert np.abs(sa - sb).max() <= 1e-9 * np.abs(sb).max()
+        hist[method, inexact] = (read_history(out / "history.csv"),
+                                 summary["newton_iterations"])
+        used[method, inexact] = (list(answered), cycles[0] - c0)
+    b, it_b = hist["direct", False]
+    sb = np.asarray(b["specimen.stress"])
     assert np.abs(sb).max() > 0.0
+    for inexact in (False, True):
+        a, it_a = hist["auto", inexact]
+        ans, _ = used["auto", inexact]
+        assert len(ans) == it_a and all(ans), (len(ans), it_a)
+        sa = np.asarray(a["specimen.stress"])
+        assert np.abs(sa - sb).max() <= 1e-9 * np.abs(sb).max()
+    assert hist["auto", False][1] == it_b
+    assert used["auto", True][1] < used["auto", False][1], used
+    assert used["direct", False][1] == 0
 
 
 def test_bench_two_level_table_has_the_bordered_row():

@@ -917,9 +917,10 @@ class _Background:
     run waited for the thread at every snapshot step). The 1250 condensed disks' elastic
     steps take ~10 ms, their bodies snapshot ~0.2 s of the thread: with 8 the run's own
     output time was 3.7-3.9 s, mostly waiting for the thread at those bursts, with 64
-    1.3 s (wall 55.4, 54.6 -> 50.2, 51.2 s), at 14 MB more peak memory (docs/outputs.md). A job that fails stops the ones
-    after it (a checkpoint is never written after a snapshot it names failed); the error
-    is raised in the run's thread by the next :meth:`submit` or :meth:`flush`."""
+    1.3 s (wall 55.4, 54.6 -> 50.2, 51.2 s), at 14 MB more peak memory (docs/outputs.md).
+    A job that fails stops the ones after it (a checkpoint is never written after a
+    snapshot it names failed); the error is raised in the run's thread by the next
+    :meth:`submit` or :meth:`flush`."""
 
     def __init__(self, depth: int = 64):
         # the queue itself is unbounded; ``depth`` bounds the jobs that hold arrays (the

@@ -24,11 +24,12 @@ import numpy as np
 ETA_STOP = 1e-15
 
 
-def gmres(apply, scale, b, budget, eta_stop=ETA_STOP):
+def gmres(apply, scale, b, budget, eta_stop=ETA_STOP, atol=0.0):
     """GMRES on ``K x = b`` (one column) from x = 0, right-preconditioned: ``apply(v)``
     returns ``(z, K z)`` with ``z = M v``; ``scale(x)`` is ``| |K| |x| |``. Stops when its
     residual is at most ``eta_stop`` times the backward error's scale (taken after the
-    first iteration: it hardly changes later) or after ``budget`` iterations. Classical
+    first iteration: it hardly changes later), or at most ``atol`` (an inexact Newton's
+    linear tolerance), or after ``budget`` iterations. Classical
     Gram-Schmidt twice (the basis stays orthogonal to round-off, as with modified
     Gram-Schmidt twice, in two matrix-vector products per pass), Givens rotations. Returns
     ``(x, iterations)``."""
@@ -67,33 +68,39 @@ def gmres(apply, scale, b, budget, eta_stop=ETA_STOP):
         if den is None:
             x1 = Z[0] * (g[0] / H[0, 0]) if H[0, 0] else np.zeros(n)
             den = scale(x1) + beta
-        if abs(g[j + 1]) <= eta_stop * den:  # |g[j + 1]| = |b - K x_j|
+        if abs(g[j + 1]) <= max(eta_stop * den, atol):  # |g[j + 1]| = |b - K x_j|
             break
     k = j + 1
     y = np.linalg.solve(np.triu(H[:k, :k]), g[:k]) if k else np.zeros(0)
     return Z[:k].T @ y, k
 
 
-def refined(apply, mul, scale, b, budget, restarts, eta_accept):
+def refined(apply, mul, scale, b, budget, restarts, eta_accept, atol=0.0):
     """:func:`gmres` restarted from the true residual ``b - K x`` (iterative refinement)
-    at most ``restarts`` times, until the true backward error is at most ``eta_accept``.
-    ``mul(x)`` is ``K x``. Returns ``(x, eta, iterations, restarts used)``; eta may be
-    above ``eta_accept`` (the caller solves otherwise) or not finite."""
+    at most ``restarts`` times, until the true backward error is at most ``eta_accept``
+    or the true residual ``|b - K x|`` at most ``atol`` (GMRES itself stops at half of it,
+    so that the true residual, which can exceed GMRES's own by round-off, seldom needs a
+    restart). ``mul(x)`` is ``K x``. Returns ``(x, eta, iterations, restarts used, met)``;
+    ``met``: one of the two was reached (else the caller solves otherwise); eta may be
+    above ``eta_accept`` or not finite."""
     x = np.zeros(b.shape[0])
     r, k, nb = b, 0, float(np.linalg.norm(b))
     eta = np.inf
     used = 0
+    met = False
     for restart in range(restarts + 1):
-        dx, kr = gmres(apply, scale, r, budget)
+        dx, kr = gmres(apply, scale, r, budget, atol=0.5 * atol)
         k += kr
         x += dx
         if not np.all(np.isfinite(x)):
-            return x, np.inf, k, used
+            return x, np.inf, k, used, False
         r = b - mul(x)
         den = scale(x) + nb
-        eta = float(np.linalg.norm(r)) / (den if den > 0.0 else 1.0)
-        if eta <= eta_accept:
+        rn = float(np.linalg.norm(r))
+        eta = rn / (den if den > 0.0 else 1.0)
+        met = bool(eta <= eta_accept or rn <= atol)
+        if met:
             break
         if restart < restarts:
             used += 1
-    return x, eta, k, used
+    return x, eta, k, used, met

@@ -21,6 +21,7 @@ reduce the residual.
 from __future__ import annotations
 
 import logging
+import math
 import warnings
 from dataclasses import dataclass, field
 
@@ -808,6 +809,25 @@ def _offer_iterate(info: dict, recent, evaluate, it: int, rows: list, how: str) 
 
 CYCLE = 4  # iterates an A B A B cycle spans
 
+# Inexact Newton with an iterative linear solver (one with ``inexact = True``: the
+# two-level solver of condensed disks). Its system is solved until the residual left,
+# |K du + R|, is below what Newton's own convergence tests can see, not to round-off: at
+# most LINEAR_FORCING of the tolerance on |R|, and at most sqrt(etol) |R_0| (R_0: the
+# attempt's first residual), which the energy test |du.R| <= etol |du_0.R_0| asks of
+# the residual where the tangent's compliance is about the same for both. The second is
+# the smaller on the macro specimen (its contact law is piecewise linear: an exact solve
+# between kinks converges in one iteration, and a looser solve, 1e-3 |R| or 1e-4 |R|,
+# cost 14-19 % more Newton iterations than it saved in GMRES's). A direct solver solves
+# exactly whatever it is asked (docs/linear_solvers.md, "Inexact Newton").
+LINEAR_FORCING = 1e-2
+
+
+def _linear_tol(solver, opts: NewtonOptions, tol: float, r0: float) -> dict:
+    """The keyword asking ``solver`` for an inexact solve (none for exact solvers)."""
+    if not getattr(solver, "inexact", False):
+        return {}
+    return {"atol": min(LINEAR_FORCING * tol, math.sqrt(opts.etol) * r0)}
+
 
 def _cycling(sigs, hist, changes) -> str | None:
     """Active-set cycling: the contact states alternate A B A B over the last four
@@ -882,7 +902,8 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
                                 rows, info)
         if not np.isfinite(rn):
             return NewtonResult(u, False, it, "non-finite residual", rows, info)
-        res_ok = rn <= max(opts.rtol * ref, opts.atol, info.get("noise_floor", 0.0))
+        tol = max(opts.rtol * ref, opts.atol, info.get("noise_floor", 0.0))
+        res_ok = rn <= tol
         recent = (recent + [(rn, res_ok, u, None)])[-CYCLE:]
         # converged on the residual and on the energy norm of the last correction: no
         # further factorisation is needed to find out
@@ -914,7 +935,8 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
         if it == opts.max_iterations:
             rows.append(row)
             break
-        du = -solver.solve(K, R)
+        r0 = rows[0]["residual"] if rows else rn
+        du = -solver.solve(K, R, **_linear_tol(solver, opts, tol, r0))
         energy = abs(float(du @ R))
         if e0 is None:
             e0 = max(energy, 1e-300)
@@ -992,6 +1014,7 @@ def _ls_stall_reason(opts: NewtonOptions, rn: float, info: dict) -> str:
 #: return a :class:`LazyTangent` in place of K, and None for q; one that does not know
 #: LAZY takes it as True)
 LAZY = "lazy"
+G_RTOL = 1e-6  # the path constraint is met when |g| <= G_RTOL times its scale
 
 
 class LazyTangent:
@@ -1073,8 +1096,9 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
         if not np.isfinite(rn) or not np.isfinite(t):
             rows.append(row)
             return NewtonResult(u, False, it, "non-finite residual", rows, {**info, "t": t})
-        res_ok = rn <= max(opts.rtol * ref, opts.atol, info.get("noise_floor", 0.0))
-        g_ok = abs(g) <= 1e-6 * gs
+        tol = max(opts.rtol * ref, opts.atol, info.get("noise_floor", 0.0))
+        res_ok = rn <= tol
+        g_ok = abs(g) <= G_RTOL * gs
         recent = (recent + [(rn + scale * abs(g), res_ok and g_ok, u, t)])[-CYCLE:]
         if res_ok and g_ok and ((e_last is not None and e_last <= opts.etol * e0)
                                 or rn <= max(opts.atol, info.get("noise_floor", 0.0))
@@ -1118,7 +1142,10 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
         if not hasattr(constraint, "roots") and hasattr(solver, "solve_bordered"):
             # a linear constraint and a solver that solves the bordered system in one run
             # (the two-level solver: one GMRES run instead of one per column)
-            bordered = solver.solve_bordered(K, q, g_u, g_t, -R, -g)
+            lin = _linear_tol(solver, opts, tol, rows[0]["residual"] if rows else rn)
+            if lin:  # and the constraint's row to that fraction of its tolerance
+                lin["atol"] = (lin["atol"], LINEAR_FORCING * G_RTOL * gs)
+            bordered = solver.solve_bordered(K, q, g_u, g_t, -R, -g, **lin)
         if bordered is not None:
             du, dt = bordered
         else:

@@ -247,6 +247,7 @@ class TwoLevelSolver:
 
     method = "two_level"
     takes_parts = True  # a SplitMatrix (bodies + rest) is used as its parts
+    inexact = True  # solve(..., atol=) and solve_bordered(..., atol=): Newton's tolerances
 
     def __init__(self, space: CoarseSpace):
         self.space = space
@@ -482,7 +483,7 @@ class TwoLevelSolver:
         s = self._smooth(v - KPc)
         return self.P @ c + s, KPc + self._mul(Kc, s)
 
-    def solve_bordered(self, K, q, c, d, f, h):
+    def solve_bordered(self, K, q, c, d, f, h, atol=None):
         """``(x, t)`` solving the bordered system of path following
 
             [K    q] [x]   [f]
@@ -498,7 +499,12 @@ class TwoLevelSolver:
         border is scaled to the size of K (its row by ``max K_ii / max |c|``, ``t`` by
         ``max |q| / max K_ii``) so that the normwise backward error weighs it as a row of K.
         None also when ``s`` is 0 or not finite, or when GMRES does not reach ETA_ACCEPT
-        (then the caller's two columns, with :meth:`solve`'s direct fallback)."""
+        (then the caller's two columns, with :meth:`solve`'s direct fallback).
+
+        ``atol = (a_f, a_h)``: an inexact Newton's tolerances (newton.LINEAR_FORCING), GMRES
+        may stop once ``|K x + q t - f| <= a_f`` and ``|c.x + d t - h| <= a_h`` (as one
+        norm of the scaled system: the smaller of ``a_f`` and ``a_h`` times the row's
+        scale), before the backward error reaches round-off."""
         q = np.asarray(q, dtype=float)
         c = np.asarray(c, dtype=float)
         f = np.asarray(f, dtype=float)
@@ -550,12 +556,13 @@ class TwoLevelSolver:
 
         b = np.empty(n + 1)
         b[:n], b[n] = f, alpha * float(h)
-        x, eta, k, used = krylov.refined(apply, mul, scale, b, MAX_ITERATIONS, MAX_RESTARTS,
-                                         ETA_ACCEPT)
+        tol = 0.0 if atol is None else min(float(atol[0]), alpha * float(atol[1]))
+        x, eta, k, used, met = krylov.refined(apply, mul, scale, b, MAX_ITERATIONS,
+                                              MAX_RESTARTS, ETA_ACCEPT, atol=tol)
         self.n_restarts += used
         self.iterations = (self.iterations + [k + 1])[-50:]  # + the cycle for w
         self.n_bordered += 1
-        if not (np.isfinite(eta) and eta <= ETA_ACCEPT and np.all(np.isfinite(x))):
+        if not (met and np.all(np.isfinite(x))):
             log.info("two-level solver: bordered system at backward error %.2e after %d "
                      "iterations; solving its two columns", float(eta), k)
             self.n_bordered_fallbacks += 1
@@ -563,7 +570,10 @@ class TwoLevelSolver:
         self.fill = self._coarse.fill
         return x[:n], beta * float(x[n])
 
-    def solve(self, K, b):
+    def solve(self, K, b, atol=None):
+        """``K^-1 b`` (columns of b one at a time), to round-off or, with ``atol`` (an
+        inexact Newton's tolerance: newton.LINEAR_FORCING), until ``|K x - b| <= atol``
+        per column; solved directly where GMRES reaches neither."""
         b = np.asarray(b, dtype=float)
         if b.size == 0:
             return b.copy()
@@ -576,18 +586,20 @@ class TwoLevelSolver:
         B = b.reshape(b.shape[0], -1)
         X = np.zeros_like(B)
         eta = np.full(B.shape[1], np.inf)
+        met = np.zeros(B.shape[1], dtype=bool)
         it = 0
         # column by column: scipy's product of a sparse matrix with a block of two vectors
         # costs 3.5 x one product (measured, 65000 unknowns), not 2 x
         for c in range(B.shape[1]):
-            X[:, c], eta[c], k, used = krylov.refined(
+            X[:, c], eta[c], k, used, met[c] = krylov.refined(
                 lambda v: self._cycle(Kc, Ac, KP, v), lambda x: self._mul(Kc, x),
-                self._scale, B[:, c], MAX_ITERATIONS, MAX_RESTARTS, ETA_ACCEPT)
+                self._scale, B[:, c], MAX_ITERATIONS, MAX_RESTARTS, ETA_ACCEPT,
+                atol=0.0 if atol is None else float(atol))
             self.n_restarts += used
             it = max(it, k)
         x = X.reshape(b.shape)
         self.iterations = (self.iterations + [it])[-50:]
-        if np.all(np.isfinite(eta)) and eta.max() <= ETA_ACCEPT and np.all(np.isfinite(x)):
+        if np.all(met) and np.all(np.isfinite(x)):
             self.fill = self._coarse.fill
             return x
         self.n_fallbacks += 1
