@@ -815,10 +815,11 @@ CYCLE = 4  # iterates an A B A B cycle spans
 # most LINEAR_FORCING of the tolerance on |R|, and at most sqrt(etol) |R_0| (R_0: the
 # attempt's first residual), which the energy test |du.R| <= etol |du_0.R_0| asks of
 # the residual where the tangent's compliance is about the same for both. The second is
-# the smaller on the macro specimen (its contact law is piecewise linear: an exact solve
-# between kinks converges in one iteration, and a looser solve, 1e-3 |R| or 1e-4 |R|,
-# cost 14-19 % more Newton iterations than it saved in GMRES's). A direct solver solves
-# exactly whatever it is asked (docs/linear_solvers.md, "Inexact Newton").
+# the smaller on the macro specimen. Looser, relative to |R| (1e-3 or 1e-4 of it), cost
+# 14-19 % more Newton iterations (the contact law is piecewise linear: an exact solve
+# between kinks converges in one iteration) on another path, for no clear gain in time.
+# A direct solver solves exactly whatever it is asked (docs/linear_solvers.md, "Inexact
+# Newton").
 LINEAR_FORCING = 1e-2
 
 
