@@ -456,19 +456,19 @@ def test_gmres_stops_at_an_absolute_tolerance():
 
 
 def test_newton_asks_an_inexact_solver_for_its_own_tolerances():
-    """newton._linear_tol: nothing for a direct solver; for an inexact one the smaller of
+    """newton._linear_tol: None for a direct solver; for an inexact one the smaller of
     LINEAR_FORCING times the residual tolerance and sqrt(etol) times the first residual
     (what the energy test asks of the residual)."""
     from fem_contact.kernels import newton as nw
 
     opts = nw.NewtonOptions(etol=1e-16)
-    assert nw._linear_tol(DirectSolver("auto"), opts, 1.0, 1.0) == {}
+    assert nw._linear_tol(DirectSolver("auto"), opts, 1.0, 1.0) is None
 
     class Inexact:
         inexact = True
 
-    assert nw._linear_tol(Inexact(), opts, 1e-5, 1.0) == {"atol": pytest.approx(1e-8)}
-    assert nw._linear_tol(Inexact(), opts, 1e-5, 1e5) == {"atol": pytest.approx(1e-7)}
+    assert nw._linear_tol(Inexact(), opts, 1e-5, 1.0) == pytest.approx(1e-8)
+    assert nw._linear_tol(Inexact(), opts, 1e-5, 1e5) == pytest.approx(1e-7)
 
 
 def _cycles_counted(monkeypatch):

@@ -823,11 +823,11 @@ CYCLE = 4  # iterates an A B A B cycle spans
 LINEAR_FORCING = 1e-2
 
 
-def _linear_tol(solver, opts: NewtonOptions, tol: float, r0: float) -> dict:
-    """The keyword asking ``solver`` for an inexact solve (none for exact solvers)."""
+def _linear_tol(solver, opts: NewtonOptions, tol: float, r0: float) -> float | None:
+    """The residual ``|K du + R|`` an inexact ``solver`` may leave, None for an exact one."""
     if not getattr(solver, "inexact", False):
-        return {}
-    return {"atol": min(LINEAR_FORCING * tol, math.sqrt(opts.etol) * r0)}
+        return None
+    return min(LINEAR_FORCING * tol, math.sqrt(opts.etol) * r0)
 
 
 def _cycling(sigs, hist, changes) -> str | None:
@@ -936,8 +936,8 @@ def newton(fun, u0, opts: NewtonOptions, *, ref_norm: float = 0.0,
         if it == opts.max_iterations:
             rows.append(row)
             break
-        r0 = rows[0]["residual"] if rows else rn
-        du = -solver.solve(K, R, **_linear_tol(solver, opts, tol, r0))
+        a = _linear_tol(solver, opts, tol, rows[0]["residual"] if rows else rn)
+        du = -(solver.solve(K, R) if a is None else solver.solve(K, R, atol=a))
         energy = abs(float(du @ R))
         if e0 is None:
             e0 = max(energy, 1e-300)
@@ -1143,10 +1143,10 @@ def newton_path(fun, constraint, u0, t0, opts: NewtonOptions, *, ref_norm: float
         if not hasattr(constraint, "roots") and hasattr(solver, "solve_bordered"):
             # a linear constraint and a solver that solves the bordered system in one run
             # (the two-level solver: one GMRES run instead of one per column)
-            lin = _linear_tol(solver, opts, tol, rows[0]["residual"] if rows else rn)
-            if lin:  # and the constraint's row to that fraction of its tolerance
-                lin["atol"] = (lin["atol"], LINEAR_FORCING * G_RTOL * gs)
-            bordered = solver.solve_bordered(K, q, g_u, g_t, -R, -g, **lin)
+            a = _linear_tol(solver, opts, tol, rows[0]["residual"] if rows else rn)
+            # (inexact: the constraint's row to LINEAR_FORCING of its own tolerance)
+            kw = {} if a is None else {"atol": (a, LINEAR_FORCING * G_RTOL * gs)}
+            bordered = solver.solve_bordered(K, q, g_u, g_t, -R, -g, **kw)
         if bordered is not None:
             du, dt = bordered
         else:
