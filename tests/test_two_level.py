@@ -541,8 +541,12 @@ def test_bench_two_level_table_has_the_bordered_row():
 
     text = bs.bench_two_level(nx=4, ny=8, repeat=2)
     rows = [line.split("|")[1:-1] for line in text.splitlines() if line.startswith("| split")]
-    assert len(rows) == 3, text
-    bordered = [r for r in rows if "bordered" in r[0]]
+    assert len(rows) == 4, text
+    bordered = [r for r in rows if r[0].strip() == "split, bordered"]
     assert len(bordered) == 1, text
     cells = [c.strip() for c in bordered[0]]
     assert float(cells[5]) < 1e-13 and float(cells[6]) < 1e-8 and cells[7] == "0", text
+    # the inexact row: fewer iterations, the answer near the exact one
+    inexact = [[c.strip() for c in r] for r in rows if "inexact" in r[0]]
+    assert len(inexact) == 1, text
+    assert int(inexact[0][4]) < int(cells[4]) and float(inexact[0][6]) < 1e-5, text

@@ -533,9 +533,27 @@ def bench_two_level(nx=25, ny=50, repeat=5):
                  "fallbacks": solver.n_bordered_fallbacks, "Kc_entries": int(Kc.nnz),
                  "difference": float(np.abs(xt[0] - x2).max() / np.abs(x2).max()),
                  "ratio": t_ms / two["time_ms"]})
+    # the same bordered system as an inexact Newton's first iteration asks for it
+    # (newton._linear_tol with R_0 = f: sqrt(etol) |f|, etol = 1e-16; the constraint's row
+    # to 1e-8 of h): ratio and difference against the bordered row's exact answer
+    exact_ms, x_exact = t_ms, X
+    solver = TwoLevelSolver(space)
+    solver.solve(K, b)
+    atol = (1e-8 * float(np.linalg.norm(b)), 1e-8 * abs(h))
+    t_ms, its, xt, Kk = timed(solver, lambda s_, K_: s_.solve_bordered(K_, q, c, d, b, h,
+                                                                    atol=atol))
+    X = np.append(*xt)
+    rows.append({"variant": "split, bordered, inexact", "rhs": "[K q; c d]",
+                 "time_ms": t_ms, "iterations": its,
+                 "eta": float(np.linalg.norm(A @ X - bb) / (np.linalg.norm(abs(A) @ np.abs(X))
+                                                            + np.linalg.norm(bb))),
+                 "fallbacks": solver.n_bordered_fallbacks, "Kc_entries": int(Kc.nnz),
+                 "difference": float(np.abs(X - x_exact).max() / np.abs(x_exact).max()),
+                 "ratio": t_ms / exact_ms})
     out = [f"two-level solver, {nx} x {ny} condensed disks, {len(b)} unknowns, "
            f"median of {repeat} (the bordered row: ratio and difference against the split "
-           "K's two columns, t eliminated)", "",
+           "K's two columns, t eliminated; the inexact one: against the bordered row, solved "
+           "to |r| <= 1e-8 |b|, an inexact Newton's first iteration)", "",
            "| K | right-hand sides | time [ms] | ratio | iterations | backward error | "
            "difference | fallbacks | entries of K (K_c) |",
            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
