@@ -534,12 +534,16 @@ def bench_two_level(nx=25, ny=50, repeat=5):
                  "difference": float(np.abs(xt[0] - x2).max() / np.abs(x2).max()),
                  "ratio": t_ms / two["time_ms"]})
     # the same bordered system as an inexact Newton's first iteration asks for it
-    # (newton._linear_tol with R_0 = f: sqrt(etol) |f|, etol = 1e-16; the constraint's row
-    # to 1e-8 of h): ratio and difference against the bordered row's exact answer
+    # (newton._linear_tol with R_0 = f and the default etol: sqrt(etol) |f|; the
+    # constraint's row to LINEAR_FORCING of its tolerance, its scale h): ratio and
+    # difference against the bordered row's exact answer
+    from fem_contact.kernels import newton as nw
+
     exact_ms, x_exact = t_ms, X
     solver = TwoLevelSolver(space)
     solver.solve(K, b)
-    atol = (1e-8 * float(np.linalg.norm(b)), 1e-8 * abs(h))
+    atol = (nw._linear_tol(solver, nw.NewtonOptions(), np.inf, float(np.linalg.norm(b))),
+            nw.LINEAR_FORCING * nw.G_RTOL * abs(h))
     t_ms, its, xt, Kk = timed(solver, lambda s_, K_: s_.solve_bordered(K_, q, c, d, b, h,
                                                                     atol=atol))
     X = np.append(*xt)

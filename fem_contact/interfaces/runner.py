@@ -765,8 +765,7 @@ def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, check
         log.warning("%s: %s", case.case.name, summary["message"], extra={FILE_ONLY: True})
         raise
     finally:
-        summary["wall_time"] = time.perf_counter() - t_start
-        summary["time_build"] = t_build
+        summary["time_build"] = t_build  # (wall_time: once the last files are written)
         summary["time_output"] = obs.timing["output"]
         # where the time went (docs/outputs.md): contact evaluation, assembly (scatter,
         # sparse matrices, node maps), linear solves (factorisation and solution), output
