@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 import time as _time
 from dataclasses import dataclass, field
 
@@ -292,6 +293,15 @@ class Stepper:
         self._kmax = None
         self._softening = any(getattr(i.law, "can_soften", False) for i in scene.interfaces)
         self._pv_memo: dict = {}  # t -> prescribed_values(t), the last few
+        # each prescription's DOFs as positions in ``fixed`` (prescribed_values)
+        self._pv_pos = [np.searchsorted(self.fixed, p.dofs) for p in prescribed]
+        # no force-controlled DOFs (displacement control, the macro specimen's): the
+        # external forces and their rate are this one zero vector, read-only, and nothing
+        # is gathered from or subtracted of it (each evaluation's residual and tangent did,
+        # on the 35004 unknowns of the condensed specimen)
+        self._unloaded = not self.loads
+        self._zero_F = np.zeros(n)
+        self._zero_F.flags.writeable = False
 
     # ------------------------------------------------------------------ loading
     def prescribed_values(self, t: float) -> np.ndarray:
@@ -302,18 +312,20 @@ class Stepper:
         hit = memo.get(t)
         if hit is not None:
             return hit.copy()
-        Ud = np.zeros(self.scene.n_dofs)
-        for p in self.prescribed:
+        out = np.zeros(len(self.fixed))
+        for p, pos in zip(self.prescribed, self._pv_pos, strict=True):
             f = 1.0 if p.amplitude is None else float(p.amplitude(t))
-            Ud[p.dofs] = p.ref * f
-        out = Ud[self.fixed]
+            out[pos] = p.ref * f
         if len(memo) >= 8:
             memo.pop(next(iter(memo)))
         memo[t] = out.copy()
         return out
 
     def external_forces(self, t: float) -> np.ndarray:
-        """External nodal forces at time t (force-controlled DOFs), (n_dofs,)."""
+        """External nodal forces at time t (force-controlled DOFs), (n_dofs,); without any,
+        one shared read-only zero vector."""
+        if self._unloaded:
+            return self._zero_F
         F = np.zeros(self.scene.n_dofs)
         for p in self.loads:
             f = 1.0 if p.amplitude is None else float(p.amplitude(t))
@@ -325,8 +337,16 @@ class Stepper:
         of travel (the amplitudes are piecewise linear: exact within a piece)."""
         h = 1e-6 * self.sopts.end_time * (1.0 if direction >= 0 else -1.0)
         dUd = (self.prescribed_values(t + h) - self.prescribed_values(t)) / h
+        if self._unloaded:
+            return dUd, self._zero_F
         dF = (self.external_forces(t + h) - self.external_forces(t)) / h
         return dUd, dF
+
+    def _load_rate_f(self, Kfd, dUd, dF):
+        """``q = K_fd dUd - dF_f``: the free DOFs' residual rate (``K_fd dUd`` alone when
+        nothing is force-controlled)."""
+        q = Kfd @ dUd
+        return q if self._unloaded else q - dF[self.free]
 
     def _fun(self, Ud, F=None):
         scene, free, fixed = self.scene, self.free, self.fixed
@@ -355,22 +375,24 @@ class Stepper:
         def fun(uf, t, tangent=True):
             U[fixed] = self.prescribed_values(t)
             U[free] = uf
-            F = self.external_forces(t)
+            F = None if self._unloaded else self.external_forces(t)
             # LAZY (newton.newton_path): the residual now (the last evaluation's answer when
             # it was at this U: Scene.residual's reuse), the tangent when a solve needs it
             lazy = tangent == LAZY
             R, K, info = scene.residual(U, tangent=bool(tangent) and not lazy,
                                         parts=self._parts, reuse=lazy)
             react = float(np.linalg.norm(R[fixed])) if len(fixed) else 0.0
-            info["force_scale"] = max(react, float(np.linalg.norm(F[free])))
+            info["force_scale"] = max(react, 0.0 if F is None
+                                      else float(np.linalg.norm(F[free])))
             info["noise_floor"] = self._noise_floor(U)
             info["constraint_scale"] = constraint_scale()
+            Rf = R[free] if F is None else R[free] - F[free]
             if not tangent:
-                return R[free] - F[free], None, None, info
+                return Rf, None, None, info
             if lazy:
-                return R[free] - F[free], LazyTangent(
+                return Rf, LazyTangent(
                     functools.partial(self._path_tangent, U.copy(), t, state["dir"])), None, info
-            return (R[free] - F[free], *self._path_blocks(K, t, state["dir"]), info)
+            return (Rf, *self._path_blocks(K, t, state["dir"]), info)
 
         return fun, state
 
@@ -379,7 +401,7 @@ class Stepper:
         dUd, dF = self._rates(t, direction)
         Kff, Kfd = self._blocks.split(K)
         self._last_split = (Kff, Kfd)  # (for _next_predictor: Newton's last solve's K_fd)
-        return Kff, Kfd @ dUd - dF[self.free]
+        return Kff, self._load_rate_f(Kfd, dUd, dF)
 
     def _path_tangent(self, U, t, direction):
         """``(K_ff, q)`` at (U, t) for path following (the lazy half of ``_fun_path``'s fun:
@@ -421,7 +443,7 @@ class Stepper:
         if K is None or last is None or last[0] is not K:
             return None
         dUd, dF = self._rates(t, 1.0)
-        q = last[1] @ dUd - dF[self.free]
+        q = self._load_rate_f(last[1], dUd, dF)
         try:
             v = self.solver.solve(K, -q)
         except SingularTangentError:
@@ -485,7 +507,9 @@ class Stepper:
         on the floating disk: |R| stagnates at 1.7e-9 N with eps |K| |u| = 1.3e-10 N."""
         if self._kmax is None:
             self._kmax = float(np.abs(self.scene.K_bodies.diagonal()).max(initial=0.0))
-        return 100.0 * np.finfo(float).eps * self._kmax * float(np.abs(U).max(initial=0.0))
+        hi, lo = float(U.max(initial=0.0)), float(U.min(initial=0.0))  # max |U|, no |U| made
+        umax = max(hi, -lo) if hi == hi and lo == lo else math.nan
+        return 100.0 * np.finfo(float).eps * self._kmax * umax
 
     def _driving_force(self, R, direction):
         """Reaction work-conjugate to the prescribed motion ``direction`` (a change of the
