@@ -283,3 +283,28 @@ def test_a_tangent_made_after_the_residual_is_the_evaluations_tangent(model):
     n = sc.counts["residuals"]
     sc.tangent(U2 + 1e-12)  # not the last evaluation's U: evaluated again
     assert sc.counts["residuals"] == n + 1
+
+
+@pytest.mark.parametrize("model", ["rigid", "condensed"])
+def test_few_formed_pairs_of_the_tangent_in_parts_are_their_columns_product(model):
+    """The contact part of the tangent in parts with few bonds off their linear tangent:
+    ``M lin`` plus ``M``'s formed columns times their differences, scattered column by
+    column (dense_jit.add_columns) into a vector then added: the same bits as scipy's
+    product with those columns' matrix, ``M_lin + M[:, col] @ corr``."""
+    case = load_case(MACRO, specimen_overrides(6, 12) + [f'bodies.specimen.model="{model}"'])
+    sc = build(case).scene
+    U = 5e-11 * np.random.default_rng(2).standard_normal(sc.n_dofs)  # a few bonds yield
+    _, K, _ = sc.residual(U, parts=True)
+    evs = [i.last for i in sc.interfaces if i.last is not None and len(i.last.K_rows)]
+    vals = [ev.K_vals for ev in evs]
+    pairs = [ev.K_pairs for ev in evs]
+    lins = [ev.K_lin for ev in evs]
+    pat = sc._pattern
+    col, corr = pat._formed(vals, pairs)
+    assert corr is not None and 0 < len(col)  # few: scattered
+    ref = pat._lin[3] + pat._M_csc[:, col] @ corr
+    got = pat._contact_values(vals, pairs, lins)
+    assert np.array_equal(got, ref)
+    rest = K.rest if hasattr(K, "rest") else None
+    if rest is not None:
+        assert np.array_equal(rest.data, ref)

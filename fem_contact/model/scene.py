@@ -142,6 +142,7 @@ class TangentPattern:
         # where each interface's values start, for values given per pair
         self._offsets = np.concatenate([[0], np.cumsum([len(x) for x in self.rows])])[:-1]
         self._M_csc = None
+        self._rows_ix = None  # arange over M's rows (_contact_values' scatter)
         self._lin = None  # (ids, the linear values, as one vector, M times it)
         self._base_lin = None  # (its self._lin, the constant part plus M times the linear values)
 
@@ -166,7 +167,15 @@ class TangentPattern:
             w = full.copy()
             w[col] = np.concatenate(vals)
             return self.M @ w
-        return M_lin + self._M_csc[:, col] @ corr
+        # M's formed columns times their differences, accumulated as scipy's product of
+        # the columns' matrix would (column after column), without forming that matrix
+        # (its slicing was most of the 1250 condensed disks' ~0.7 ms per tangent here)
+        y = np.zeros(len(M_lin))
+        if self._rows_ix is None:
+            self._rows_ix = np.arange(len(M_lin))
+        Mc = self._M_csc
+        dense_jit.add_columns(y, self._rows_ix, Mc.indptr, Mc.indices, Mc.data, col, corr)
+        return M_lin + y
 
     def _contact_values_lin(self, lins):
         """``M`` times the linear values (``lins``, one array per interface or None), made

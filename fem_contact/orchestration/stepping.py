@@ -281,6 +281,12 @@ class Stepper:
             fixed[p.dofs] = True
         self.fixed = np.nonzero(fixed)[0]
         self.free = np.nonzero(~fixed)[0]
+        # the free DOFs as a slice where they are the first ones (prescribed DOFs that are
+        # platens', numbered last: the macro specimen's), so that each evaluation's scatter
+        # of the free displacements and gather of their residual are copies of one block,
+        # not fancy indexing (R[free] is then a view of the evaluation's own R)
+        nf = len(self.free)
+        self._free_ix = slice(0, nf) if nf and self.free[-1] == nf - 1 else self.free
         self.solver = make_solver(newton_opts.linear_solver, scene, self.free,
                                   newton_opts.low_rank)
         if hasattr(self.solver, "keep_across_steps"):
@@ -355,14 +361,16 @@ class Stepper:
         Ff = np.zeros(len(free)) if F is None else F[free]
         f_scale = float(np.linalg.norm(Ff))
 
+        ix = self._free_ix
+
         def fun(uf, tangent=True):
-            U[free] = uf
+            U[ix] = uf
             R, K, info = scene.residual(U, tangent=tangent, parts=self._parts)
             react = float(np.linalg.norm(R[fixed])) if len(fixed) else 0.0
             info["force_scale"] = max(react, f_scale)
             info["noise_floor"] = self._noise_floor(U)
             Kff = self._blocks.split(K)[0] if tangent else None
-            return R[free] - Ff, Kff, info
+            return R[ix] - Ff, Kff, info
 
         return fun
 
@@ -372,9 +380,11 @@ class Stepper:
         U = np.zeros(scene.n_dofs)
         state = {"dir": 1.0}
 
+        ix = self._free_ix
+
         def fun(uf, t, tangent=True):
             U[fixed] = self.prescribed_values(t)
-            U[free] = uf
+            U[ix] = uf
             F = None if self._unloaded else self.external_forces(t)
             # LAZY (newton.newton_path): the residual now (the last evaluation's answer when
             # it was at this U: Scene.residual's reuse), the tangent when a solve needs it
@@ -386,7 +396,7 @@ class Stepper:
                                       else float(np.linalg.norm(F[free])))
             info["noise_floor"] = self._noise_floor(U)
             info["constraint_scale"] = constraint_scale()
-            Rf = R[free] if F is None else R[free] - F[free]
+            Rf = R[ix] if F is None else R[ix] - F[free]
             if not tangent:
                 return Rf, None, None, info
             if lazy:
