@@ -858,14 +858,19 @@ def test_the_bonds_compiled_pass_is_the_numpy_evaluation_bit_for_bit():
 
 def test_bench_residual_table_times_compiled_and_numpy():
     """`fem-contact bench residual` on 6 x 12 rigid disks: both evaluations timed, the
-    compiled one counted in the contact time."""
+    compiled one counted in the contact time; the tangent pattern's build timed, with
+    fewer distinct entries than contact values (the rigid disks' T sums them)."""
     from fem_contact.interfaces.bench_specimen import bench_residual
 
     text = bench_residual(("rigid",), 6, 12, repeat=3)
-    rows = [r.strip("|").split("|") for r in text.splitlines()[2:]]
+    first, second = text.split("\n\n")
+    rows = [r.strip("|").split("|") for r in first.splitlines()[2:]]
     assert len(rows) == 4  # elastic and generic, with and without the tangent
     for r in rows:
         assert float(r[5]) > 0 and float(r[9]) > 0 and float(r[10]) > 0
+    (build,) = [r.strip("|").split("|") for r in second.splitlines()[2:]]  # the pattern's
+    assert build[0].strip() == "rigid" and int(build[2]) > int(build[3]) > 0
+    assert float(build[4]) > 0
 
 
 def test_bench_snapshot_stores_the_condensed_displacements():

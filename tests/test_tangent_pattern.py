@@ -308,3 +308,73 @@ def test_few_formed_pairs_of_the_tangent_in_parts_are_their_columns_product(mode
     rest = K.rest if hasattr(K, "rest") else None
     if rest is not None:
         assert np.array_equal(rest.data, ref)
+
+
+def _numpy_pattern(n, T, rows, cols, base):
+    """TangentPattern's arrays by numpy alone (one np.unique of all the keys, sparse
+    products expanded by index arithmetic, M by scipy's COO -> CSR): the reference for the
+    compiled build (dense_jit.product_entries, unique_entries, rows_order)."""
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    nv = len(r)
+    if T is None:
+        a, b, coef, src = r, c, np.ones(nv), np.arange(nv)
+    else:
+        Tc = sp.csr_matrix(T)
+        Tc.sum_duplicates()
+        nnz = np.diff(Tc.indptr)
+        na, nb_ = nnz[r], nnz[c]
+        cnt = na * nb_
+        src = np.repeat(np.arange(nv), cnt)
+        p = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        ia = Tc.indptr[r[src]] + p // nb_[src]
+        ib = Tc.indptr[c[src]] + p % nb_[src]
+        a, b, coef = Tc.indices[ia], Tc.indices[ib], Tc.data[ia] * Tc.data[ib]
+    keys = np.asarray(a, dtype=np.int64) * n + b
+    nb = 0
+    if base is not None:
+        Bc = sp.csr_matrix(base)
+        Bc.sum_duplicates()
+        nb = Bc.nnz
+        brow = np.repeat(np.arange(n, dtype=np.int64), np.diff(Bc.indptr))
+        keys = np.concatenate([brow * n + Bc.indices, keys])
+    ukeys, pos = np.unique(keys, return_inverse=True)
+    pos = pos.ravel()
+    hit, prow = np.unique(pos[nb:], return_inverse=True)
+    M = sp.csr_matrix((coef, (prow.ravel(), src)), shape=(len(hit), nv))
+    base_data = (np.bincount(pos[:nb], weights=Bc.data, minlength=len(ukeys)) if nb
+                 else np.zeros(len(ukeys)))
+    return {"indices": ukeys % n, "indptr": np.concatenate(
+                [[0], np.cumsum(np.bincount(ukeys // n, minlength=n))]),
+            "hit": hit, "base_data": base_data, "c_indices": (ukeys % n)[hit],
+            "c_indptr": np.concatenate(
+                [[0], np.cumsum(np.bincount(ukeys[hit] // n, minlength=n))]),
+            "M.indptr": M.indptr, "M.indices": M.indices, "M.data": M.data}
+
+
+@pytest.mark.parametrize("model", ["rigid", "condensed"])
+def test_the_compiled_pattern_build_is_numpys(model):
+    """The pattern's index arrays, the constant part's values on it and M are the numpy
+    formulation's, entry for entry (so that a tangent's bits do not depend on how its
+    pattern was built), with the rigid disks' T and with the condensed disks' identity;
+    also for a pattern without a constant part and a random T with empty rows."""
+    from fem_contact.model.scene import TangentPattern
+
+    case = load_case(MACRO, specimen_overrides(6, 12) + [f'bodies.specimen.model="{model}"'])
+    sc = build(case).scene
+    sc.residual(1e-10 * np.random.default_rng(3).standard_normal(sc.n_dofs))
+    pat = sc._pattern
+    rng = np.random.default_rng(4)
+    Tr = sp.random(pat.n * 2, pat.n, density=3.0 / pat.n, random_state=5, format="csr")
+    nr = Tr.shape[0]
+    cases = [(pat.n, sc.T, pat.rows, pat.cols, pat.base),
+             (pat.n, sc.T, pat.rows, pat.cols, None),
+             (pat.n, Tr, [rng.integers(0, nr, 500), rng.integers(0, nr, 70)],
+              [rng.integers(0, nr, 500), rng.integers(0, nr, 70)], None)]
+    for n, T, rows, cols, base in cases:
+        got = TangentPattern(n, T, rows, cols, base)
+        ref = _numpy_pattern(n, T, rows, cols, base)
+        assert len(ref["hit"]) > 0
+        for key, want in ref.items():
+            obj, _, attr = key.rpartition(".")
+            have = getattr(got.M if obj else got, attr)
+            assert np.array_equal(have, want), key

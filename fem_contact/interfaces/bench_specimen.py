@@ -399,11 +399,15 @@ def bench_residual(models=("rigid",), nx=25, ny=50, repeat=15):
     every branch of the law at once). ``formed pairs``: the pairs whose tangent values the
     evaluation formed (the others keep their bonds' constant ones). ``numpy [ms]``: the
     same residual without the compiled law and bonds pass (``FEM_CONTACT_JIT=0``,
-    kernels/elastoplastic_jit.py), timed alternately with the compiled one."""
+    kernels/elastoplastic_jit.py), timed alternately with the compiled one. A second table:
+    the time to build the tangent's sparsity pattern for the specimen's contact pairs
+    (Scene.TangentPattern, once per new set of pairs), median of ``repeat // 3`` (at least
+    3)."""
     from fem_contact.interfaces.config import load_case
     from fem_contact.kernels import elastoplastic_jit as jit
+    from fem_contact.model.scene import TangentPattern
 
-    rows = []
+    rows, builds = [], []
     for model in models:
         case = load_case(MACRO, specimen_overrides(nx, ny) + [f'bodies.specimen.model="{model}"',
                                                               "output.vtk=false"])
@@ -438,6 +442,14 @@ def bench_residual(models=("rigid",), nx=25, ny=50, repeat=15):
                              "assembly_ms": 1e3 * split[i][1], "formed": formed,
                              "numpy_ms": 1e3 * statistics.median(plain),
                              "pairs": sum(len(e.pair_slave) for e in evs)})
+        pat = sc._pattern  # the last state's (the same pairs in both)
+        times = []
+        for _ in range(max(3, repeat // 3)):
+            t0 = time.perf_counter()
+            TangentPattern(pat.n, sc.T, pat.rows, pat.cols, pat.base)
+            times.append(time.perf_counter() - t0)
+        builds.append((model, nx * ny, sum(len(x) for x in pat.rows), len(pat.indices),
+                       1e3 * statistics.median(times)))
     out = ["| body model | state | disks | DOFs | tangent | residual [ms] | contact [ms] | "
            "assembly [ms] | formed pairs / pairs | numpy [ms] | numpy / compiled |",
            "| --- | --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
@@ -447,6 +459,9 @@ def bench_residual(models=("rigid",), nx=25, ny=50, repeat=15):
                    f"{r['tangent']} | {r['residual_ms']:.1f} | {r['contact_ms']:.1f} | "
                    f"{r['assembly_ms']:.1f} | {formed} | {r['numpy_ms']:.1f} | "
                    f"{r['numpy_ms'] / r['residual_ms']:.2f} |")
+    out += ["", "| body model | disks | contact values | pattern entries | pattern build [ms] |",
+            "| --- | ---: | ---: | ---: | ---: |"]
+    out += [f"| {m} | {d} | {nv} | {ne} | {t:.1f} |" for m, d, nv, ne, t in builds]
     return "\n".join(out)
 
 

@@ -167,3 +167,85 @@ def refresh_rows(colptr, rowidx, changed, indptr, indices, data, x, out, stamp, 
             out[r] = s
             done += 1
     return done
+
+
+@_jit
+def unique_entries(a, b, n):
+    """The distinct entries ``(a[k], b[k])`` (rows ``a`` in [0, n), columns ``b`` >= 0)
+    in row-major order, as CSR index arrays ``(indptr, indices)`` (int64), and each
+    entry's position among them (``pos``): ``np.unique(a * n + b, return_inverse=True)``
+    (its keys ``indices`` by rows, its inverse ``pos``), by a counting sort of the rows
+    and a sort of each row's columns instead of one sort of all the keys (the tangent
+    pattern of the 1250 rigid disks: 1.3 M entries; :class:`~fem_contact.model.scene.
+    TangentPattern`)."""
+    N = a.shape[0]
+    order, start = rows_order(a, n)
+    indptr = np.zeros(n + 1, dtype=np.int64)
+    indices = np.empty(N, dtype=np.int64)
+    pos = np.empty(N, dtype=np.int64)
+    m = 0
+    for i in range(n):
+        s = start[i]
+        e = start[i + 1]
+        if e > s:
+            seg = order[s:e]
+            cols = b[seg]
+            o = np.argsort(cols)
+            last = -1
+            for j in range(e - s):
+                cj = cols[o[j]]
+                if cj != last:
+                    indices[m] = cj
+                    m += 1
+                    last = cj
+                pos[seg[o[j]]] = m - 1
+        indptr[i + 1] = m
+    return indptr, indices[:m].copy(), pos
+
+
+@_jit
+def product_entries(r, c, indptr, indices, data):
+    """The entries of ``T^T e_r e_c^T T`` for each pair ``(r[k], c[k])`` of rows of a
+    canonical CSR matrix ``T`` (``indptr``, ``indices``, ``data``): ``(a, b, coef, src)``,
+    row ``a`` and column ``b`` of each product ``T[r, a] T[c, b]``, its value and the
+    pair ``k`` it comes from; pair after pair, each pair's products by T's entries of row
+    ``r[k]`` then of row ``c[k]`` (the tangent pattern's contact entries in the unknowns:
+    :class:`~fem_contact.model.scene.TangentPattern`)."""
+    nv = r.shape[0]
+    N = 0
+    for k in range(nv):
+        N += (indptr[r[k] + 1] - indptr[r[k]]) * (indptr[c[k] + 1] - indptr[c[k]])
+    a = np.empty(N, dtype=np.int64)
+    b = np.empty(N, dtype=np.int64)
+    coef = np.empty(N)
+    src = np.empty(N, dtype=np.int64)
+    m = 0
+    for k in range(nv):
+        for p in range(indptr[r[k]], indptr[r[k] + 1]):
+            for q in range(indptr[c[k]], indptr[c[k] + 1]):
+                a[m] = indices[p]
+                b[m] = indices[q]
+                coef[m] = data[p] * data[q]
+                src[m] = k
+                m += 1
+    return a, b, coef, src
+
+
+@_jit
+def rows_order(rows, n):
+    """The stable order of ``rows`` (ints in [0, n)) by value, and where each row's run
+    starts (``n + 1``): a counting sort, ``np.argsort(rows, kind="stable")`` and the CSR
+    row pointer of a matrix with those rows."""
+    N = rows.shape[0]
+    start = np.zeros(n + 1, dtype=np.int64)
+    for k in range(N):
+        start[rows[k] + 1] += 1
+    for i in range(n):
+        start[i + 1] += start[i]
+    fill = start[:n].copy()
+    order = np.empty(N, dtype=np.int64)
+    for k in range(N):
+        i = rows[k]
+        order[fill[i]] = k
+        fill[i] += 1
+    return order, start

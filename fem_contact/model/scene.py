@@ -95,47 +95,50 @@ class TangentPattern:
         self.rows = list(rows)
         self.cols = list(cols)
         self.base = base
-        r = np.concatenate(self.rows) if rows else np.zeros(0, dtype=np.int64)
-        c = np.concatenate(self.cols) if cols else np.zeros(0, dtype=np.int64)
+        i64 = np.int64
+        r = np.concatenate(self.rows).astype(i64, copy=False) if rows else np.zeros(0, i64)
+        c = np.concatenate(self.cols).astype(i64, copy=False) if cols else np.zeros(0, i64)
         nv = len(r)
         if T is None:
             a, b, coef, src = r, c, np.ones(nv), np.arange(nv)
         else:  # T^T e_r e_c^T T: the products of T's entries in rows r and c
             Tc = sp.csr_matrix(T)
             Tc.sum_duplicates()
-            nnz = np.diff(Tc.indptr)
-            na, nb = nnz[r], nnz[c]
-            cnt = na * nb
-            src = np.repeat(np.arange(nv), cnt)
-            p = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-            nbs = nb[src]
-            ia = Tc.indptr[r[src]] + p // nbs
-            ib = Tc.indptr[c[src]] + p % nbs
-            a, b, coef = Tc.indices[ia], Tc.indices[ib], Tc.data[ia] * Tc.data[ib]
-        keys = np.asarray(a, dtype=np.int64) * n + b
+            a, b, coef, src = dense_jit.product_entries(
+                r, c, Tc.indptr.astype(i64), Tc.indices.astype(i64), Tc.data)
         nb = 0
         if base is not None:  # the constant part's entries join the pattern
             Bc = sp.csr_matrix(base)
             Bc.sum_duplicates()
             nb = Bc.nnz
-            brow = np.repeat(np.arange(n, dtype=np.int64), np.diff(Bc.indptr))
-            keys = np.concatenate([brow * n + Bc.indices, keys])
-        ukeys, pos = np.unique(keys, return_inverse=True)  # row-major sorted
-        pos = pos.ravel()
-        self.indices = (ukeys % n).astype(np.int32)
-        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(ukeys // n, minlength=n))]
-                                     ).astype(np.int32)
+            brow = np.repeat(np.arange(n, dtype=i64), np.diff(Bc.indptr))
+            a = np.concatenate([brow, a])
+            b = np.concatenate([Bc.indices.astype(i64), b])
+        # the distinct entries in row-major order and where each one lands (compiled: the
+        # keys' np.unique and the hit entries' were 0.16 of the 0.24 s per pattern of the
+        # 1250 rigid disks, 1.24 M keys; dense_jit.unique_entries)
+        indptr, indices, pos = dense_jit.unique_entries(a, b, n)
+        nu = len(indices)
+        self.indices = indices.astype(np.int32)
+        self.indptr = indptr.astype(np.int32)
         # M maps the contact values onto the pattern entries they reach (self.hit); a
         # matrix over all entries would visit every row of the constant part per product
         # (measured: 12.8 ms against 1.5 ms on the 1250 condensed disks)
-        self.hit, prow = np.unique(pos[nb:], return_inverse=True)
-        self.M = sp.csr_matrix((coef, (prow.ravel(), src)), shape=(len(self.hit), nv))
+        reached = np.zeros(nu, dtype=bool)
+        reached[pos[nb:]] = True
+        self.hit = np.flatnonzero(reached)
+        prow = (np.cumsum(reached) - 1)[pos[nb:]]  # the hit entry of each product
+        # M by rows: the products of each hit entry in the order of their values (src
+        # ascending: canonical CSR; no two products of one value reach one entry)
+        order, mptr = dense_jit.rows_order(prow, len(self.hit))
+        self.M = sp.csr_matrix((coef[order], src[order], mptr), shape=(len(self.hit), nv))
+        self.M.has_canonical_format = True
         # the constant part's values on the pattern
-        self.base_data = (np.bincount(pos[:nb], weights=Bc.data, minlength=len(ukeys))
-                          if nb else np.zeros(len(ukeys)))
+        self.base_data = (np.bincount(pos[:nb], weights=Bc.data, minlength=nu)
+                          if nb else np.zeros(nu))
         # the entries contact reaches as a pattern of their own (sorted as the whole one's:
         # canonical CSR), for the tangent in parts (contact_matrix)
-        hit_rows = (ukeys[self.hit] // n).astype(np.int64)
+        hit_rows = np.searchsorted(indptr, self.hit, side="right") - 1
         self.c_indices = self.indices[self.hit]
         self.c_indptr = np.concatenate([[0], np.cumsum(np.bincount(hit_rows, minlength=n))]
                                        ).astype(np.int32)
