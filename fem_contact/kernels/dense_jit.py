@@ -1,6 +1,10 @@
-"""Small dense kernels whose rounding does not depend on the BLAS thread count, compiled
-with numba: the dense part of the low-rank updates of :class:`~fem_contact.kernels.newton.
-DirectSolver` (the capacitance system's LU and solves, and ``y - Z w``).
+"""Small kernels compiled with numba. Most are dense kernels whose rounding does not depend
+on the BLAS thread count: the dense part of the low-rank updates of
+:class:`~fem_contact.kernels.newton.DirectSolver` (the capacitance system's LU and solves,
+and ``y - Z w``). The sparse ones that follow them fill vectors in a fixed order
+(:func:`add_columns`, :func:`coo_matvec`, :func:`refresh_rows`). The last three build the
+tangent's sparsity pattern (:class:`~fem_contact.model.scene.TangentPattern`): T's
+products, the distinct entries, and a counting sort of rows.
 
 Why not BLAS/LAPACK: OpenBLAS splits its work between threads above a size threshold, and
 the result's last bits depend on the split. Measured (OpenBLAS of numpy 2.4 and scipy, 2
