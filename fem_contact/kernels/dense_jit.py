@@ -175,35 +175,35 @@ def refresh_rows(colptr, rowidx, changed, indptr, indices, data, x, out, stamp, 
 
 @_jit
 def unique_entries(a, b, n):
-    """The distinct entries ``(a[k], b[k])`` (rows ``a`` in [0, n), columns ``b`` >= 0)
-    in row-major order, as CSR index arrays ``(indptr, indices)`` (int64), and each
-    entry's position among them (``pos``): ``np.unique(a * n + b, return_inverse=True)``
-    (its keys ``indices`` by rows, its inverse ``pos``), by a counting sort of the rows
-    and a sort of each row's columns instead of one sort of all the keys (the tangent
-    pattern of the 1250 rigid disks: 1.3 M entries; :class:`~fem_contact.model.scene.
-    TangentPattern`)."""
+    """The distinct entries ``(a[k], b[k])`` (rows ``a`` and columns ``b`` in [0, n)) in
+    row-major order, as CSR index arrays ``(indptr, indices)`` (int64), and each entry's
+    position among them (``pos``): ``np.unique(a * n + b, return_inverse=True)`` (its keys
+    ``indices`` by rows, its inverse ``pos``), by two stable counting sorts (by column,
+    then by row) instead of one comparison sort of all the keys (the tangent pattern of
+    the 1250 rigid disks: 1.24 M entries; :class:`~fem_contact.model.scene.TangentPattern`).
+    """
     N = a.shape[0]
-    order, start = rows_order(a, n)
+    by_col, _ = rows_order(b, n)
+    by_row, _ = rows_order(a[by_col], n)
     indptr = np.zeros(n + 1, dtype=np.int64)
     indices = np.empty(N, dtype=np.int64)
     pos = np.empty(N, dtype=np.int64)
     m = 0
+    last_r = -1
+    last_c = -1
+    for q in range(N):
+        k = by_col[by_row[q]]
+        r = a[k]
+        c = b[k]
+        if r != last_r or c != last_c:
+            indices[m] = c
+            indptr[r + 1] += 1
+            m += 1
+            last_r = r
+            last_c = c
+        pos[k] = m - 1
     for i in range(n):
-        s = start[i]
-        e = start[i + 1]
-        if e > s:
-            seg = order[s:e]
-            cols = b[seg]
-            o = np.argsort(cols)
-            last = -1
-            for j in range(e - s):
-                cj = cols[o[j]]
-                if cj != last:
-                    indices[m] = cj
-                    m += 1
-                    last = cj
-                pos[seg[o[j]]] = m - 1
-        indptr[i + 1] = m
+        indptr[i + 1] += indptr[i]
     return indptr, indices[:m].copy(), pos
 
 
