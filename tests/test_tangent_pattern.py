@@ -7,6 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from fem_contact.interfaces.bench_specimen import specimen_overrides
 from fem_contact.interfaces.config import load_case
@@ -378,3 +380,38 @@ def test_the_compiled_pattern_build_is_numpys(model):
             obj, _, attr = key.rpartition(".")
             have = getattr(got.M if obj else got, attr)
             assert np.array_equal(have, want), key
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(1, 12), data=st.data())
+def test_pattern_kernels_are_numpys_on_any_entries(n, data):
+    """The compiled pattern kernels on arbitrary small inputs (repeated entries, empty rows,
+    no entries at all): ``unique_entries`` is ``np.unique`` of the row-major keys with its
+    inverse, ``rows_order`` numpy's stable argsort with the rows' pointer, and
+    ``product_entries`` the products of T's rows pair after pair."""
+    from fem_contact.kernels import dense_jit
+
+    ints = st.lists(st.integers(0, n - 1), max_size=40)
+    a = np.array(data.draw(ints), dtype=np.int64)
+    b = np.array(data.draw(st.lists(st.integers(0, n - 1), min_size=len(a),
+                                    max_size=len(a))), dtype=np.int64)
+    indptr, indices, pos = dense_jit.unique_entries(a, b, n)
+    keys, inv = np.unique(a * n + b, return_inverse=True)
+    assert np.array_equal(indices, keys % n) and np.array_equal(pos, inv.ravel())
+    assert np.array_equal(indptr, np.concatenate([[0], np.cumsum(
+        np.bincount(keys // n, minlength=n))]))
+    order, start = dense_jit.rows_order(a, n)
+    assert np.array_equal(order, np.argsort(a, kind="stable"))
+    assert np.array_equal(start, np.concatenate([[0], np.cumsum(np.bincount(a, minlength=n))]))
+    # T: n rows of 0-3 distinct columns among m, its values drawn too
+    m = data.draw(st.integers(1, 6))
+    rows = [sorted(set(data.draw(st.lists(st.integers(0, m - 1), max_size=3))))
+            for _ in range(n)]
+    Tp = np.concatenate([[0], np.cumsum([len(r) for r in rows])]).astype(np.int64)
+    Ti = np.array([j for r in rows for j in r], dtype=np.int64)
+    Tx = np.array(data.draw(st.lists(st.floats(-2, 2), min_size=len(Ti), max_size=len(Ti))))
+    ea, eb, coef, src = dense_jit.product_entries(a, b, Tp, Ti, Tx)
+    want = [(Ti[p], Ti[q], Tx[p] * Tx[q], k) for k in range(len(a))
+            for p in range(Tp[a[k]], Tp[a[k] + 1]) for q in range(Tp[b[k]], Tp[b[k] + 1])]
+    got = list(zip(ea.tolist(), eb.tolist(), coef.tolist(), src.tolist(), strict=True))
+    assert got == [(int(x), int(y), float(v), k) for x, y, v, k in want]
