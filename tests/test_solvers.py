@@ -221,6 +221,30 @@ def test_a_low_rank_change_is_solved_by_an_update_to_round_off(m, make, monkeypa
     assert s._cols.k == len(np.union1d(r, c))
 
 
+@pytest.mark.parametrize("fmt", ["csr", "csc"])
+def test_the_kept_matrices_are_not_the_callers(fmt, monkeypatch):
+    """The kept factors' matrix and an update's matrix stay as they were solved when the
+    caller changes its own matrix afterwards: a CSR matrix is converted (the solver's own
+    copy, kept as it is), a CSC matrix of floats comes in shared (copied). Changed in
+    place after each solve, the next update is still exact and needs no fallback."""
+    import fem_contact.kernels.newton as nw
+
+    monkeypatch.setattr(nw, "UPDATE_BUDGET", 1e9)
+    K = _nonsymmetric()
+    b = np.random.default_rng(5).normal(size=K.shape[0])
+    s = DirectSolver("auto")
+    A = K.asformat(fmt, copy=True)
+    s.solve(A, b)
+    A.data *= 3.0  # the caller reuses its matrix
+    for rows in ([3, 50], [3, 50, 77]):
+        K2 = _changed(K, rows)
+        A2 = K2.asformat(fmt, copy=True)
+        x = s.solve(A2, b)
+        A2.data[:] = 0.0
+        assert _rel_residual(K2, x, b) < 1e-12
+    assert (s.n_factorisations, s.n_updates, s.n_update_fallbacks) == (1, 2, 0)
+
+
 def test_an_update_whose_columns_cost_more_than_it_saves_factorises(monkeypatch):
     """The columns of K0^-1 an update needs may cost at most UPDATE_BUDGET factorisations
     (DirectSolver._factor_cost solves each) per matrix the updates answer: the micro

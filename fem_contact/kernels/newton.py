@@ -648,7 +648,7 @@ class DirectSolver:
         self._answered = 0
         return self._factor
 
-    def _updated(self, K):
+    def _updated(self, K, own=False):
         """``b -> x`` for K by a low-rank update of the kept factors of ``K0``, or None
         (then K is factorised). K - K0 is nonzero only in the rows and columns of a few
         unknowns S (the contacts that changed state since K0: a median of 12 of 3750
@@ -661,7 +661,8 @@ class DirectSolver:
         pivot below PIVOT_RATIO_MIN of its largest (det K = det K0 det C: a singular tangent
         is then caught by the factorisation's own check). Each solve is checked: a relative
         residual above ``UPDATE_RESIDUAL_MAX`` (an ill-conditioned capacitance matrix near
-        a limit point) factorises K and solves again."""
+        a limit point) factorises K and solves again. ``own``: K is not shared with the
+        caller, and is kept for that check without a copy."""
         K0 = self._K
         if _same_pattern(K, K0):  # the usual case: only values changed
             dv = K.data - K0.data
@@ -701,7 +702,7 @@ class DirectSolver:
         d = np.abs(np.diag(lu))
         if not np.all(np.isfinite(d)) or d.min() < PIVOT_RATIO_MIN * d.max():
             return None
-        ref, Kk = self._factor, K.copy()
+        ref, Kk = self._factor, (K if own else K.copy())
 
         def solve(b):
             y = ref(b)
@@ -732,9 +733,15 @@ class DirectSolver:
         the last factorised matrix bit for bit (counted in ``n_reuses``), with the checks of
         :meth:`solve`. For many solves with one matrix (the two-level solver's coarse
         solves: converting and comparing K at each of them was 0.8 of their 1.33 ms)."""
+        given = K
         if isinstance(K, SplitMatrix):
             K = K.tocsr()
         K = sp.csc_matrix(K, dtype=float)
+        # K is this call's own when the conversion made its arrays (a CSR tangent, as the
+        # stepper's and the coarse space's are): kept without a copy (0.19 ms each of the
+        # 1250 rigid disks' 689 updates); a CSC matrix of floats comes in shared, and the
+        # caller may change it afterwards
+        own = not np.may_share_memory(K.data, getattr(given, "data", None))
 
         def ensure():
             if self._factor is not None and _same_matrix(K, self._K):
@@ -743,12 +750,12 @@ class DirectSolver:
                 return self._factor
             if (self.low_rank and self._base_ok and self._factor is not None
                     and K.shape == self._K.shape):
-                up = self._updated(K)
+                up = self._updated(K, own)
                 if up is not None:
                     self.n_updates += 1
                     self._answered += 1
                     return up
-            return self._keep_factors(K.copy())  # a copy: the caller may change K
+            return self._keep_factors(K if own else K.copy())  # the caller's may change
 
         factor = self._guarded(ensure)
 
