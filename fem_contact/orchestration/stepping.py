@@ -358,8 +358,10 @@ class Stepper:
         scene, free, fixed = self.scene, self.free, self.fixed
         U = np.zeros(scene.n_dofs)
         U[fixed] = Ud
-        Ff = np.zeros(len(free)) if F is None else F[free]
-        f_scale = float(np.linalg.norm(Ff))
+        # no external forces (None, or the stepper's shared zero vector): nothing gathered
+        # or subtracted per evaluation, as in _fun_path
+        Ff = None if F is None or F is self._zero_F else F[free]
+        f_scale = 0.0 if Ff is None else float(np.linalg.norm(Ff))
 
         ix = self._free_ix
 
@@ -370,7 +372,7 @@ class Stepper:
             info["force_scale"] = max(react, f_scale)
             info["noise_floor"] = self._noise_floor(U)
             Kff = self._blocks.split(K)[0] if tangent else None
-            return R[ix] - Ff, Kff, info
+            return (R[ix] if Ff is None else R[ix] - Ff), Kff, info
 
         return fun
 
