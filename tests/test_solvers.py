@@ -6,6 +6,8 @@ import sys
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from fem_contact.errors import SingularTangentError
 from fem_contact.kernels.newton import (
@@ -502,6 +504,72 @@ def test_update_products_are_scipys_bit_for_bit():
     for j, r in enumerate(rows):  # the rows in order, as the updates always summed them
         want = want - w[j] * ZT[r]
     assert got.tobytes() == want.tobytes()
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(1, 9), data=st.data())
+def test_update_kernels_are_the_numpy_formulation(n, data):
+    """The low-rank update's compiled preparation and solve (kernels/dense_jit.py) give the
+    bits of the numpy formulation they replaced, on arbitrary small matrices (no change,
+    empty columns, -0.0, NaN): ``changed_entries`` is ``np.nonzero`` of ``K.data -
+    K0.data`` with the entries' rows and columns; ``update_entries`` is ``np.union1d`` of
+    them with the entries at their positions in CSR order (``np.lexsort``);
+    ``capacitance`` is ``np.eye(k) + coo_matmat(...)`` of the kept rows' gather;
+    ``update_solve`` is :func:`minus_rows_at` per column; ``residual_ratio`` is numpy's
+    ``|K x - b| / |b|`` to round-off (inf for a NaN solution)."""
+    from fem_contact.kernels import dense_jit
+
+    flo = st.floats(-1e3, 1e3, allow_subnormal=False)
+    mask = np.array(data.draw(st.lists(st.booleans(), min_size=n * n, max_size=n * n)))
+    vals = np.array(data.draw(st.lists(flo, min_size=n * n, max_size=n * n)))
+    K0 = sp.csc_matrix(np.where(mask.reshape(n, n), 1.0, 0.0))
+    K0.data = vals[:K0.nnz].copy()
+    K = K0.copy()
+    change = np.array(data.draw(st.lists(st.sampled_from([0.0, -0.0, 1.0, -2.5, 1e-300,
+                                                          np.nan]),
+                                         min_size=K0.nnz, max_size=K0.nnz)), dtype=float)
+    K.data = K.data + change
+    r, c, dv = dense_jit.changed_entries(K.data, K0.data, K.indices, K.indptr)
+    d = K.data - K0.data
+    nz = np.nonzero(d)[0]
+    cols = np.repeat(np.arange(n), np.diff(K.indptr))
+    assert np.array_equal(r, K.indices[nz]) and np.array_equal(c, cols[nz])
+    assert dv.tobytes() == d[nz].tobytes()
+    S, ri, ci, dvo = dense_jit.update_entries(r, c, dv, n)
+    S_want = np.union1d(r, c)
+    ri_w, ci_w = np.searchsorted(S_want, r), np.searchsorted(S_want, c)
+    order = np.lexsort((ci_w, ri_w))
+    assert np.array_equal(S, S_want)
+    assert np.array_equal(ri, ri_w[order]) and np.array_equal(ci, ci_w[order])
+    assert dvo.tobytes() == dv[order].tobytes()
+    k = len(S)
+    if k == 0:
+        return
+    dvo = np.nan_to_num(dvo)  # a NaN's products only repeat it
+    ZT = np.array(data.draw(st.lists(flo, min_size=(k + 2) * n, max_size=(k + 2) * n)))
+    ZT = ZT.reshape(k + 2, n)
+    rows = np.array(data.draw(st.permutations(range(k + 2))))[:k].astype(np.int64)
+    C = dense_jit.capacitance(ri, ci, dvo, ZT, rows, S)
+    C_want = np.eye(k) + dense_jit.coo_matmat(ri, ci, dvo, ZT[np.ix_(rows, S)].T.copy(), k)
+    assert C.tobytes() == C_want.tobytes()
+    lu, piv = dense_jit.lu_factor(C + 10.0 * np.eye(k))  # (regular)
+    for nb in (1, 2, 3):
+        y = np.array(data.draw(st.lists(flo, min_size=n * nb, max_size=n * nb)))
+        y = y.reshape(n, nb)
+        x = dense_jit.update_solve(y, S, ri, ci, dvo, lu, piv, ZT, rows)
+        for j in range(nb):
+            yj = np.ascontiguousarray(y[:, j])
+            want = dense_jit.minus_rows_at(yj, ZT, rows, dense_jit.lu_solve(
+                lu, piv, dense_jit.coo_matvec(ri, ci, dvo, yj[S], k)))
+            assert x[:, j].tobytes() == want.tobytes()
+        A = sp.csc_matrix(K0.toarray() + np.eye(n))
+        ratio = dense_jit.residual_ratio(A.indptr, A.indices, A.data, x, y)
+        rn = np.linalg.norm(A @ x - y, axis=0)
+        bn = np.linalg.norm(y, axis=0)
+        if np.all(np.isfinite(x)) and np.all(bn > 0):
+            assert ratio == pytest.approx(np.max(rn / bn), rel=1e-12, abs=1e-300)
+        x[0, 0] = np.nan
+        assert dense_jit.residual_ratio(A.indptr, A.indices, A.data, x, y) == np.inf
 
 
 @pytest.mark.parametrize("ordered", [True, False], ids=["nested dissection", "colamd"])

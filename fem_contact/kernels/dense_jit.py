@@ -151,6 +151,178 @@ def coo_matvec(ri, ci, v, x, k):
 
 
 @_jit
+def changed_entries(data, data0, indices, indptr):
+    """The entries of ``A - A0`` that are not zero, for two CSC matrices of one pattern
+    (``indices``, ``indptr``) with values ``data`` and ``data0``: ``(r, c, dv)``, their
+    rows, columns and ``data - data0``, in storage order (what ``np.nonzero`` of the
+    difference picks, NaN included)."""
+    m = 0
+    for e in range(data.shape[0]):
+        if data[e] - data0[e] != 0.0:
+            m += 1
+    r = np.empty(m, dtype=np.int64)
+    c = np.empty(m, dtype=np.int64)
+    dv = np.empty(m)
+    q = 0
+    for col in range(indptr.shape[0] - 1):
+        for e in range(indptr[col], indptr[col + 1]):
+            d = data[e] - data0[e]
+            if d != 0.0:
+                r[q] = indices[e]
+                c[q] = col
+                dv[q] = d
+                q += 1
+    return r, c, dv
+
+
+@_jit
+def update_entries(r, c, dv, n):
+    """The unknowns ``S`` (sorted) that the entries ``(r, c, dv)`` of an (n, n) matrix
+    reach (``np.union1d(r, c)``), and the entries at their positions in S, ``(ri, ci,
+    dv)``, in CSR order: by row, then column, ties as given (``np.lexsort((ci, ri))``, made
+    by two stable counting sorts)."""
+    pos = np.full(n, -1, dtype=np.int64)
+    m = r.shape[0]
+    for e in range(m):
+        pos[r[e]] = 0
+        pos[c[e]] = 0
+    k = 0
+    for i in range(n):
+        if pos[i] >= 0:
+            k += 1
+    S = np.empty(k, dtype=np.int64)
+    k = 0
+    for i in range(n):
+        if pos[i] >= 0:
+            pos[i] = k
+            S[k] = i
+            k += 1
+    # by column first, then stably by row
+    count = np.zeros(k + 1, dtype=np.int64)
+    for e in range(m):
+        count[pos[c[e]] + 1] += 1
+    for i in range(k):
+        count[i + 1] += count[i]
+    by_col = np.empty(m, dtype=np.int64)
+    for e in range(m):
+        j = pos[c[e]]
+        by_col[count[j]] = e
+        count[j] += 1
+    count[:] = 0
+    for e in range(m):
+        count[pos[r[e]] + 1] += 1
+    for i in range(k):
+        count[i + 1] += count[i]
+    ri = np.empty(m, dtype=np.int64)
+    ci = np.empty(m, dtype=np.int64)
+    dvo = np.empty(m)
+    for q in range(m):
+        e = by_col[q]
+        i = pos[r[e]]
+        t = count[i]
+        count[i] += 1
+        ri[t] = i
+        ci[t] = pos[c[e]]
+        dvo[t] = dv[e]
+    return S, ri, ci, dvo
+
+
+@_jit
+def capacitance(ri, ci, dv, ZT, rows, S):
+    """``I + D M`` with ``M[j, c] = ZT[rows[c], S[j]]`` (the kept columns of K0^-1 at the
+    unknowns S, gathered row after row of ZT) and D of the entries ``(ri, ci, dv)`` in CSR
+    order: the sums of :func:`coo_matmat`, then the identity added (``np.eye(k) + P``:
+    the same bits)."""
+    k = S.shape[0]
+    M = np.empty((k, k))
+    for c in range(k):
+        rc = rows[c]
+        for j in range(k):
+            M[j, c] = ZT[rc, S[j]]
+    P = coo_matmat(ri, ci, dv, M, k)
+    for i in range(k):
+        for c in range(k):
+            P[i, c] = (1.0 if i == c else 0.0) + P[i, c]
+    return P
+
+
+@_jit
+def update_solve(y, S, ri, ci, dv, LU, piv, ZT, rows):
+    """The low-rank update's answer for each column of ``y = K0^-1 b`` (n, m): ``x = y -
+    ZT[rows]^T w`` with ``w = C^-1 (D y[S])`` (:func:`coo_matvec`, :func:`lu_solve` with
+    C's factors), the rows of ZT read once for all columns, each column's sums in the
+    order of :func:`minus_rows_at` (the same bits)."""
+    n, nb = y.shape
+    k = S.shape[0]
+    W = np.empty((k, nb))
+    for col in range(nb):
+        yS = np.empty(k)
+        for j in range(k):
+            yS[j] = y[S[j], col]
+        w = lu_solve(LU, piv, coo_matvec(ri, ci, dv, yS, k))
+        for j in range(k):
+            W[j, col] = w[j]
+    X = np.empty((nb, n))  # the columns of x, each contiguous
+    for col in range(nb):
+        for i in range(n):
+            X[col, i] = y[i, col]
+    if nb == 2:  # the path's two columns (R and q) in one sweep of each row of ZT
+        X0 = X[0]
+        X1 = X[1]
+        for j in range(rows.shape[0]):
+            r = rows[j]
+            w0 = W[j, 0]
+            w1 = W[j, 1]
+            for i in range(n):
+                z = ZT[r, i]
+                X0[i] = X0[i] - w0 * z
+                X1[i] = X1[i] - w1 * z
+        return np.ascontiguousarray(X.T)
+    for j in range(rows.shape[0]):
+        r = rows[j]
+        for col in range(nb):
+            wj = W[j, col]
+            for i in range(n):
+                X[col, i] = X[col, i] - wj * ZT[r, i]
+    return np.ascontiguousarray(X.T)
+
+
+@_jit
+def residual_ratio(indptr, indices, data, x, b):
+    """``max_j |A x_j - b_j| / |b_j|`` over the columns of x and b (n, m) for a CSC
+    matrix A, without temporaries beyond one vector (the low-rank updates' check of each
+    solve); inf when an entry of x is not finite or a residual overflows, and when ``|b_j|
+    = 0`` and ``|A x_j - b_j| > 0``. The product's sums in scipy's CSC order (column after
+    column)."""
+    n, m = x.shape
+    worst = 0.0
+    y = np.empty(n)
+    for col in range(m):
+        y[:] = 0.0
+        for j in range(indptr.shape[0] - 1):
+            xj = x[j, col]
+            if not np.isfinite(xj):
+                return np.inf
+            for e in range(indptr[j], indptr[j + 1]):
+                y[indices[e]] += data[e] * xj
+        rr = 0.0
+        bb = 0.0
+        for i in range(n):
+            d = y[i] - b[i, col]
+            rr += d * d
+            bb += b[i, col] * b[i, col]
+        if not np.isfinite(rr):
+            return np.inf
+        if rr > 0.0:
+            if bb == 0.0:
+                return np.inf
+            q = np.sqrt(rr) / np.sqrt(bb)
+            if q > worst:
+                worst = q
+    return worst
+
+
+@_jit
 def refresh_rows(colptr, rowidx, changed, indptr, indices, data, x, out, stamp, tick):
     """``out[r] = A[r] . x`` again for the rows ``r`` of A that the entries ``changed`` of x
     reach: A by rows (``indptr, indices, data``, CSR) and its pattern by columns

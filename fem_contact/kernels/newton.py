@@ -226,11 +226,6 @@ def _same_pattern(a, b) -> bool:
             and np.array_equal(a.indptr, b.indptr) and np.array_equal(a.indices, b.indices))
 
 
-def _columns_of(A):
-    """The column of every stored entry of a CSC matrix."""
-    return np.repeat(np.arange(A.shape[1]), np.diff(A.indptr))
-
-
 def _same_memory(a, b) -> bool:
     """Whether arrays a and b are views of the same memory (scipy keeps a view of the
     index arrays it is given, not the arrays themselves). ``a`` is kept alive by the
@@ -665,16 +660,18 @@ class DirectSolver:
         caller, and is kept for that check without a copy."""
         K0 = self._K
         if _same_pattern(K, K0):  # the usual case: only values changed
-            dv = K.data - K0.data
-            nz = np.nonzero(dv)[0]
-            r, c, dv = K.indices[nz], _columns_of(K)[nz], dv[nz]
+            r, c, dv = dense_jit.changed_entries(K.data, K0.data, K.indices, K.indptr)
         else:
             D = (K - K0).tocoo()
             keep = D.data != 0
-            r, c, dv = D.row[keep], D.col[keep], D.data[keep]
+            r, c, dv = (D.row[keep].astype(np.int64), D.col[keep].astype(np.int64),
+                        D.data[keep])
         if not len(dv):  # the same values (explicit zeros or -0.0 aside)
             return self._factor
-        S = np.union1d(r, c)
+        # S = union(r, c); D's entries at their positions in S, in CSR order (compiled:
+        # np.union1d, two searchsorted and a lexsort were 0.14 s of the 1250-disk rigid
+        # compression's 689 updates)
+        S, ri, ci, dv = dense_jit.update_entries(r, c, dv, K.shape[0])
         if len(S) > UPDATE_MAX:
             return None
         if self._cols is None:
@@ -693,11 +690,7 @@ class DirectSolver:
         # (kernels/dense_jit.py); D = (K - K0)[S, S] by its entries in CSR order, with the
         # sums of scipy's CSR products (the same bits as a csr_matrix of them, without
         # making one: 1.1 s of the 1250-disk rigid compression's 1520 updates)
-        k = len(S)
-        ri, ci = np.searchsorted(S, r), np.searchsorted(S, c)
-        order = np.lexsort((ci, ri))
-        ri, ci, dv = ri[order], ci[order], np.ascontiguousarray(dv[order])
-        C = np.eye(k) + dense_jit.coo_matmat(ri, ci, dv, ZT[np.ix_(rows, S)].T.copy(), k)
+        C = dense_jit.capacitance(ri, ci, dv, ZT, rows, S)
         lu, piv = dense_jit.lu_factor(C)
         d = np.abs(np.diag(lu))
         if not np.all(np.isfinite(d)) or d.min() < PIVOT_RATIO_MIN * d.max():
@@ -706,24 +699,17 @@ class DirectSolver:
 
         def solve(b):
             y = ref(b)
-            if y.ndim == 1:
-                x = dense_jit.minus_rows_at(y, ZT, rows, dense_jit.lu_solve(
-                    lu, piv, dense_jit.coo_matvec(ri, ci, dv, y[S], k)))
-            else:
-                x = np.empty_like(y)
-                for j in range(y.shape[1]):
-                    yj = np.ascontiguousarray(y[:, j])
-                    x[:, j] = dense_jit.minus_rows_at(yj, ZT, rows, dense_jit.lu_solve(
-                        lu, piv, dense_jit.coo_matvec(ri, ci, dv, yj[S], k)))
-            r = Kk @ x - b
-            rn = np.linalg.norm(r.reshape(len(b), -1), axis=0)
-            bn = np.linalg.norm(b.reshape(len(b), -1), axis=0)
-            if np.all(np.isfinite(x)) and np.all(rn <= UPDATE_RESIDUAL_MAX * bn):
+            # every column at once, ZT's kept rows read once (the path's two: R and q)
+            x = dense_jit.update_solve(y.reshape(len(y), -1), S, ri, ci, dv, lu, piv, ZT,
+                                       rows).reshape(y.shape)
+            # |K x - b| / |b| per column, x finite (compiled: one pass, 0.29 -> 0.05 ms)
+            worst = dense_jit.residual_ratio(Kk.indptr, Kk.indices, Kk.data,
+                                             x.reshape(len(x), -1), b.reshape(len(b), -1))
+            if worst <= UPDATE_RESIDUAL_MAX:
                 return x
             # the update lost accuracy: factorise K (kept from now on) and solve again
             self.n_update_fallbacks += 1
-            log.debug("low-rank update: relative residual %.2e; factorising",
-                      float(np.max(rn / np.maximum(bn, 1e-300))))
+            log.debug("low-rank update: relative residual %.2e; factorising", worst)
             return self._keep_factors(Kk)(b)
 
         return solve
