@@ -1,7 +1,8 @@
 """Small kernels compiled with numba. Most are dense kernels whose rounding does not depend
 on the BLAS thread count: the dense part of the low-rank updates of
 :class:`~fem_contact.kernels.newton.DirectSolver` (the capacitance system's LU and solves,
-and ``y - Z w``). The sparse ones that follow them fill vectors in a fixed order
+and ``y - Z w``), with their preparation (the changed entries of ``K - K0``, the unknowns
+they reach, the capacitance matrix) and the check of each solve. The sparse ones that follow them fill vectors in a fixed order
 (:func:`add_columns`, :func:`coo_matvec`, :func:`refresh_rows`). The last three build the
 tangent's sparsity pattern (:class:`~fem_contact.model.scene.TangentPattern`): T's
 products, the distinct entries, and a counting sort of rows.
