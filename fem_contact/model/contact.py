@@ -699,9 +699,18 @@ class ContactInterface:
             trial_xi[free[ff]] = xif[ff]
             near = ff & (np.abs(gf) < self.search_distance)
             f_sl, f_seg, f_xi = free[near], sf[near], xif[near]
+        compiled = None if len(f_sl) else self._fused(law)
         # trial history: every slave node starts "open"; pairs in contact overwrite it
-        trial = {k: v.copy() for k, v in self.state.items()}
-        trial["eps_t_p"] = trial["eps_t"].copy()
+        writes = () if compiled is None or len(tp.free) else self._FUSED_WRITES.get(
+            compiled.__name__, ())
+        if writes:
+            # the compiled pass writes these fields at every slave node (all bonded): no
+            # copy of the history to overwrite (~40 us of the 1250-disk specimen's 0.8 ms)
+            trial = {k: (np.empty_like(v) if k in writes else v.copy())
+                     for k, v in self.state.items()}
+        else:
+            trial = {k: v.copy() for k, v in self.state.items()}
+            trial["eps_t_p"] = trial["eps_t"].copy()
         self._trial_seg = trial_seg
         self._trial_xi = trial_xi
         self._trial_state = trial
@@ -722,7 +731,6 @@ class ContactInterface:
         # in the bond frame from the stress-free state; with the compiled pass (bonds only,
         # the paper's law compiled) formed in it, with the law and the residual vectors
         fused = None
-        compiled = None if len(f_sl) else self._fused(law)
         if compiled is not None:
             fused = compiled(tp, U, trial, residual_out)
             gd, sd = fused[2], fused[3]
@@ -903,6 +911,13 @@ class ContactInterface:
         if getattr(law, "_jit_params", None) is not None:
             return self._bonds_fused
         return self._tied_fused if type(law) is TiedPenalty else None
+
+    # the trial history fields each compiled pass writes at every pair's slave node
+    _FUSED_WRITES = {
+        "_bonds_fused": frozenset(("eps_t_p", "eps_n_p", "alpha_c", "alpha_tn", "alpha_s",
+                                   "broken", "eps_t")),
+        "_tied_fused": frozenset(("eps_t", "eps_t_p")),
+    }
 
     def _bonds_fused(self, tp, U, trial, rc=None):
         """The bonds' kinematics, law and residual vectors in one pass
