@@ -247,6 +247,44 @@ def test_the_kept_matrices_are_not_the_callers(fmt, monkeypatch):
     assert (s.n_factorisations, s.n_updates, s.n_update_fallbacks) == (1, 2, 0)
 
 
+def test_csr_matrices_are_updated_by_rows_with_the_bits_of_csc(monkeypatch):
+    """A canonical CSR tangent (the stepper's) is compared with the kept matrix and updated
+    by rows, without a conversion to CSC: every answer is the CSC path's bit for bit (the
+    changed entries are the same, ``update_entries`` orders them alike), through
+    factorisations, updates, a change of pattern, a reuse, and a solver whose kept matrix
+    is known only as CSC (after ``load_state_dict``), with the same counts."""
+    import fem_contact.kernels.newton as nw
+
+    monkeypatch.setattr(nw, "UPDATE_BUDGET", 1e9)
+    K = _nonsymmetric()
+    b = np.random.default_rng(7).normal(size=(K.shape[0], 2))
+    grown = (K + sp.csr_matrix(([0.5], ([4], [90])), shape=K.shape)).tocsr()  # a new entry
+    seq = [K, _changed(K, [3, 50]), _changed(K, [3, 50, 77]), grown, _changed(grown, [9]),
+           K]
+    by_rows, by_cols = DirectSolver("auto"), DirectSolver("auto")
+    for A in seq:
+        A = A.tocsr()
+        A.sum_duplicates()
+        assert A.has_canonical_format
+        x_r = by_rows.solve(A.copy(), b)
+        x_c = by_cols.solve(A.tocsc(), b)
+        assert by_rows._K_rows is not None and by_cols._K_rows is None
+        assert x_r.tobytes() == x_c.tobytes()
+    counts = [(s.n_factorisations, s.n_updates, s.n_reuses, s.n_update_fallbacks)
+              for s in (by_rows, by_cols)]
+    assert counts[0] == counts[1] and counts[0][1] >= 3 and counts[0][2] >= 1
+    # kept factors taken back from a state: known as CSC only; a CSR tangent is then
+    # compared and updated by columns until the next factorisation
+    again = DirectSolver("auto")
+    again.keep_across_steps = by_rows.keep_across_steps = True
+    st = by_rows.state_dict()
+    again.ordering = by_rows.ordering
+    again.load_state_dict(st)
+    assert again._K_rows is None
+    A = _changed(grown, [9, 30]).tocsr()
+    assert again.solve(A, b).tobytes() == by_rows.solve(A, b).tobytes()
+
+
 def test_an_update_whose_columns_cost_more_than_it_saves_factorises(monkeypatch):
     """The columns of K0^-1 an update needs may cost at most UPDATE_BUDGET factorisations
     (DirectSolver._factor_cost solves each) per matrix the updates answer: the micro
@@ -515,8 +553,9 @@ def test_update_kernels_are_the_numpy_formulation(n, data):
     K0.data`` with the entries' rows and columns; ``update_entries`` is ``np.union1d`` of
     them with the entries at their positions in CSR order (``np.lexsort``);
     ``capacitance`` is ``np.eye(k) + coo_matmat(...)`` of the kept rows' gather;
-    ``update_solve`` is :func:`minus_rows_at` per column; ``residual_ratio`` is numpy's
-    ``|K x - b| / |b|`` to round-off (inf for a NaN solution)."""
+    ``update_solve`` is :func:`minus_rows_at` per column; ``residual_ratio`` (CSC) and
+    ``residual_ratio_rows`` (CSR) are numpy's ``|K x - b| / |b|`` to round-off (inf for a
+    NaN solution)."""
     from fem_contact.kernels import dense_jit
 
     flo = st.floats(-1e3, 1e3, allow_subnormal=False)
@@ -566,10 +605,14 @@ def test_update_kernels_are_the_numpy_formulation(n, data):
         ratio = dense_jit.residual_ratio(A.indptr, A.indices, A.data, x, y)
         rn = np.linalg.norm(A @ x - y, axis=0)
         bn = np.linalg.norm(y, axis=0)
+        Ar = A.tocsr()
+        ratio_r = dense_jit.residual_ratio_rows(Ar.indptr, Ar.indices, Ar.data, x, y)
         if np.all(np.isfinite(x)) and np.all(bn > 0):
             assert ratio == pytest.approx(np.max(rn / bn), rel=1e-12, abs=1e-300)
+            assert ratio_r == pytest.approx(np.max(rn / bn), rel=1e-12, abs=1e-300)
         x[0, 0] = np.nan
         assert dense_jit.residual_ratio(A.indptr, A.indices, A.data, x, y) == np.inf
+        assert dense_jit.residual_ratio_rows(Ar.indptr, Ar.indices, Ar.data, x, y) == np.inf
 
 
 @pytest.mark.parametrize("ordered", [True, False], ids=["nested dissection", "colamd"])

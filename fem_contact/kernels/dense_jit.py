@@ -324,6 +324,37 @@ def residual_ratio(indptr, indices, data, x, b):
 
 
 @_jit
+def residual_ratio_rows(indptr, indices, data, x, b):
+    """:func:`residual_ratio` for a CSR matrix A: each row's product summed left to right
+    (scipy's CSR order), no scatter."""
+    n, m = x.shape
+    for col in range(m):
+        for j in range(n):
+            if not np.isfinite(x[j, col]):
+                return np.inf
+    worst = 0.0
+    for col in range(m):
+        rr = 0.0
+        bb = 0.0
+        for i in range(indptr.shape[0] - 1):
+            s = 0.0
+            for e in range(indptr[i], indptr[i + 1]):
+                s += data[e] * x[indices[e], col]
+            d = s - b[i, col]
+            rr += d * d
+            bb += b[i, col] * b[i, col]
+        if not np.isfinite(rr):
+            return np.inf
+        if rr > 0.0:
+            if bb == 0.0:
+                return np.inf
+            q = np.sqrt(rr) / np.sqrt(bb)
+            if q > worst:
+                worst = q
+    return worst
+
+
+@_jit
 def refresh_rows(colptr, rowidx, changed, indptr, indices, data, x, out, stamp, tick):
     """``out[r] = A[r] . x`` again for the rows ``r`` of A that the entries ``changed`` of x
     reach: A by rows (``indptr, indices, data``, CSR) and its pattern by columns

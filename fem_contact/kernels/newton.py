@@ -235,7 +235,8 @@ def _same_memory(a, b) -> bool:
 
 
 def _same_matrix(a, b) -> bool:
-    """The same CSC arrays bit for bit: pattern and values (-0.0 is not 0.0 here)."""
+    """The same compressed arrays (both CSC, or both CSR) bit for bit: pattern and values
+    (-0.0 is not 0.0 here)."""
     return (_same_pattern(a, b)
             and np.array_equal(a.data.view(np.uint64), b.data.view(np.uint64)))
 
@@ -419,6 +420,9 @@ class DirectSolver:
         self._umfpack = lib if method == "umfpack" else None
         self._pardiso = _Pardiso(lib) if method == "pardiso" else None
         self._K = None  # the last factorised matrix (CSC, own copy)
+        # the same matrix by rows (own copy) when it came in as CSR, else None: a CSR
+        # tangent is compared with it and updated from it without a conversion to CSC
+        self._K_rows = None
         self._factor = None  # b -> x with its factors
         self._cols = None  # _Columns of K^-1 for low-rank updates of those factors
         # low-rank updates of the kept factors (see _updated): on for the SuperLU methods
@@ -450,6 +454,7 @@ class DirectSolver:
         """Drop the kept factorisation: the next solve factorises (the ordering of "auto"
         and the analysis of "pardiso" are kept)."""
         self._K = None
+        self._K_rows = None
         self._factor = None
 
     def begin_step(self) -> None:
@@ -632,12 +637,15 @@ class DirectSolver:
                 raise SingularTangentError(f"singular tangent ({exc})") from exc
 
     def _keep_factors(self, Kk):
-        """Factorise ``Kk`` (CSC, kept unchanged) and keep its factors as the ones later
-        matrices reuse or update; returns them (b -> x)."""
+        """Factorise ``Kk`` (CSC, or canonical CSR converted here; kept unchanged) and keep
+        its factors as the ones later matrices reuse or update; returns them (b -> x)."""
         self.forget()
         self.n_factorisations += 1
+        rows = Kk if Kk.format == "csr" else None
+        Kk = sp.csc_matrix(Kk) if rows is not None else Kk
         self._factor = self._factorise(Kk)
         self._K = Kk
+        self._K_rows = rows
         self._base_ok = True
         self._cols = None  # columns of the previous factors' inverse: not these
         self._answered = 0
@@ -657,10 +665,15 @@ class DirectSolver:
         is then caught by the factorisation's own check). Each solve is checked: a relative
         residual above ``UPDATE_RESIDUAL_MAX`` (an ill-conditioned capacitance matrix near
         a limit point) factorises K and solves again. ``own``: K is not shared with the
-        caller, and is kept for that check without a copy."""
-        K0 = self._K
+        caller, and is kept for that check without a copy. K is CSC, or CSR when the kept
+        matrix is known by rows too (``_K_rows``): the changed entries are the same either
+        way, and ``update_entries`` orders them alike (by row, then column)."""
+        by_rows = K.format == "csr"
+        K0 = self._K_rows if by_rows else self._K
         if _same_pattern(K, K0):  # the usual case: only values changed
             r, c, dv = dense_jit.changed_entries(K.data, K0.data, K.indices, K.indptr)
+            if by_rows:  # (the kernel's rows are the stored indices: here columns)
+                r, c = c, r
         else:
             D = (K - K0).tocoo()
             keep = D.data != 0
@@ -702,9 +715,11 @@ class DirectSolver:
             # every column at once, ZT's kept rows read once (the path's two: R and q)
             x = dense_jit.update_solve(y.reshape(len(y), -1), S, ri, ci, dv, lu, piv, ZT,
                                        rows).reshape(y.shape)
-            # |K x - b| / |b| per column, x finite (compiled: one pass, 0.29 -> 0.05 ms)
-            worst = dense_jit.residual_ratio(Kk.indptr, Kk.indices, Kk.data,
-                                             x.reshape(len(x), -1), b.reshape(len(b), -1))
+            # |K x - b| / |b| per column, x finite (compiled, without temporaries: numpy's
+            # product and norms were 0.28 ms of the rigid specimen's 2-column solves)
+            ratio = dense_jit.residual_ratio_rows if by_rows else dense_jit.residual_ratio
+            worst = ratio(Kk.indptr, Kk.indices, Kk.data, x.reshape(len(x), -1),
+                          b.reshape(len(b), -1))
             if worst <= UPDATE_RESIDUAL_MAX:
                 return x
             # the update lost accuracy: factorise K (kept from now on) and solve again
@@ -722,25 +737,48 @@ class DirectSolver:
         given = K
         if isinstance(K, SplitMatrix):
             K = K.tocsr()
-        K = sp.csc_matrix(K, dtype=float)
-        # K is this call's own when the conversion made its arrays (a CSR tangent, as the
-        # stepper's and the coarse space's are): kept without a copy (0.19 ms each of the
-        # 1250 rigid disks' 689 updates); a CSC matrix of floats comes in shared, and the
-        # caller may change it afterwards
-        own = not np.may_share_memory(K.data, getattr(given, "data", None))
+        if (sp.issparse(K) and K.format == "csr" and K.dtype == np.float64
+                and K.has_canonical_format):
+            # a CSR tangent (the stepper's, the coarse space's): compared with the kept
+            # matrix and updated by rows while that is known by rows too, converted to CSC
+            # only to be factorised (the conversion was 0.27 ms of each of the 1250 rigid
+            # disks' 690 solves)
+            rows = K
+            K = None
+        else:
+            rows = None
+            K = sp.csc_matrix(K, dtype=float)
+        # the caller's arrays (a CSR matrix as given, or a CSC matrix of floats) may change
+        # after this call: those kept are copied; a conversion's (to CSR from a
+        # SplitMatrix, or to CSC) are this call's own, kept without a copy
+        src = rows if rows is not None else K
+        own = not np.may_share_memory(src.data, getattr(given, "data", None))
+
+        def csc():
+            nonlocal K
+            if K is None:
+                K = sp.csc_matrix(rows)
+            return K
 
         def ensure():
-            if self._factor is not None and _same_matrix(K, self._K):
+            by_rows = rows is not None and self._K_rows is not None
+            if self._factor is not None and (
+                    _same_matrix(rows, self._K_rows) if by_rows else _same_matrix(csc(),
+                                                                                  self._K)):
                 self.n_reuses += 1
                 self._base_ok = True
                 return self._factor
             if (self.low_rank and self._base_ok and self._factor is not None
-                    and K.shape == self._K.shape):
-                up = self._updated(K, own)
+                    and src.shape == self._K.shape):
+                # a matrix converted here (csc()) is this call's own
+                up = (self._updated(rows, own) if by_rows
+                      else self._updated(csc(), own or rows is not None))
                 if up is not None:
                     self.n_updates += 1
                     self._answered += 1
                     return up
+            if rows is not None:  # kept by rows too (converted by _keep_factors)
+                return self._keep_factors(rows if own else rows.copy())
             return self._keep_factors(K if own else K.copy())  # the caller's may change
 
         factor = self._guarded(ensure)
