@@ -492,7 +492,7 @@ def test_disk_full_in_the_background_snapshot_writer_then_resume(tmp_path, capsy
 
     monkeypatch.setattr(output, "write_vtu", full)
     args = ["run", str(BLOCK), "--out", str(tmp_path / "out"), "--quiet",
-            "--set", "loading.steps=8"]
+            "--set", "loading.steps=8", "--set", "output.checkpoint_interval=0"]
     capsys.readouterr()
     rc = main(args)
     monkeypatch.undo()

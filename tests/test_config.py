@@ -323,6 +323,8 @@ def test_negative_radius_and_modulus(full):
     assert e.key == "materials.tuff.E"
     e = error(full, ["materials.tuff.nu=0.5"])
     assert e.key == "materials.tuff.nu" and "< 0.5" in str(e)
+    e = error(full, ["output.checkpoint_interval=-1"])
+    assert e.key == "output.checkpoint_interval" and ">= 0" in str(e)
 
 
 def test_nan_and_inf_rejected(full):

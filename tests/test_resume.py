@@ -44,7 +44,10 @@ REPO = Path(__file__).resolve().parents[1]
 TUFF = REPO / "cases" / "tuff_micro_compression.toml"
 SNAP = REPO / "cases" / "hard" / "snapback_tension.toml"
 BLOCK = REPO / "cases" / "uniform_block.toml"
-SNAP_SETS = ["output.vtk=true", "output.vtk_every=3"]
+# every converged step checkpointed (output.checkpoint_interval = 0): the kill tests know
+# which step a checkpoint is of (by default one is written at most every second)
+EVERY = ["output.checkpoint_interval=0"]
+SNAP_SETS = ["output.vtk=true", "output.vtk_every=3", *EVERY]
 # a soft block bonded by the softening law: it snaps back (see test_path_following.py)
 SOFT = ["materials.grain.E=3e9", "loading.amplitudes.programme=[[0.0,0.0],[1.0,-60.0]]",
         "output.vtk=false", "output.plots=false"]
@@ -166,28 +169,31 @@ def tuff_ref(shipped_run):
 # --------------------------------------------------------------------------- real kills
 
 def test_sigkill_twice_then_sigint_while_resuming_then_resume_gives_the_uninterrupted_results(
-        tuff_ref, tmp_path):
+        tmp_path):
     """SIGKILL mid-way, SIGKILL again while resuming, then Ctrl-C (SIGINT) while resuming,
     then resumed to the end: the same files as the uninterrupted run. (One run through all
-    three interruptions: each needs its own real process, and each uninterrupted run of
-    this case costs ~20 s.)"""
+    three interruptions: each needs its own real process.) Every step checkpointed, so
+    that each resumption starts further on."""
+    ref = tmp_path / "ref"
+    summary, code = run_case(load_case(TUFF, EVERY), ref)
+    assert code == 0, summary["message"]
     out = tmp_path / "out"
-    cmd = _cli_cmd(TUFF, out, [])
+    cmd = _cli_cmd(TUFF, out, EVERY)
     p = _interrupt(cmd, tmp_path, out, lambda h: len(h["step"]) >= 5, signal.SIGKILL)
     assert p.returncode == -signal.SIGKILL
     assert_readable(out)
     assert _summary(out)["status"] == "running"
-    first = resume_point(load_case(TUFF), out)
+    first = resume_point(load_case(TUFF, EVERY), out)
     assert not first.ended and 4 <= first.step < 40
     # killed again while resuming
-    p = _interrupt(_cli_cmd(TUFF, out, [], "--resume"), tmp_path, out,
+    p = _interrupt(_cli_cmd(TUFF, out, EVERY, "--resume"), tmp_path, out,
                    lambda h: len(h["step"]) >= first.step + 6, signal.SIGKILL)
     assert p.returncode == -signal.SIGKILL
     assert_readable(out)
-    second = resume_point(load_case(TUFF), out)
+    second = resume_point(load_case(TUFF, EVERY), out)
     assert first.step < second.step < 40
     # interrupted a third time while resuming, by Ctrl-C
-    p = _interrupt(_cli_cmd(TUFF, out, [], "--resume"), tmp_path, out,
+    p = _interrupt(_cli_cmd(TUFF, out, EVERY, "--resume"), tmp_path, out,
                    lambda h: len(h["step"]) >= second.step + 6, signal.SIGINT)
     assert p.returncode == 130, p.stderr
     assert "Traceback" not in p.stderr
@@ -195,11 +201,11 @@ def test_sigkill_twice_then_sigint_while_resuming_then_resume_gives_the_uninterr
     assert_readable(out)
     s = _summary(out)
     assert s["status"] == "interrupted" and "--resume" in s["message"]
-    third = resume_point(load_case(TUFF), out)
+    third = resume_point(load_case(TUFF, EVERY), out)
     assert second.step + 5 <= third.step < 40 and s["steps"] >= third.step
-    p = _resume(TUFF, out, [], tmp_path)
+    p = _resume(TUFF, out, EVERY, tmp_path)
     assert f"resumed from step {third.step}" in p.stdout
-    assert_same_results(tuff_ref, out)
+    assert_same_results(ref, out)
     assert _summary(out)["resumed_from_step"] == third.step
     log = (out / "run.log").read_text()
     assert log.count("resuming from the checkpoint") == 3
@@ -269,6 +275,47 @@ def test_resume_of_path_following_in_process(tmp_path, path, extra, steps):
         assert summary["path_following_from_step"] == 22
         assert summary["status"] == "failed" and "max_steps" in summary["message"]
         assert read_checkpoint(tmp_path / "k23" / "checkpoint.npz")["final"]
+
+
+def test_checkpoints_kept_back_by_the_interval(tmp_path, monkeypatch):
+    """With ``output.checkpoint_interval`` longer than the run, only the first converged
+    step's checkpoint is written while it runs; each later boundary's state is kept back,
+    complete. A run stopped by anything but Ctrl-C (here SystemExit from the progress
+    callback, as a kill) leaves step 1's; Ctrl-C writes the last converged step's. Either
+    resumes to the uninterrupted run's files bit for bit."""
+    sets = [*SOFT, "loading.steps=12", "output.checkpoint_interval=1e9"]
+    written = []
+    real = ResultWriter.write_checkpoint
+
+    def write(self, state):
+        written.append((int(state["step"]), bool(state["final"])))
+        return real(self, state)
+
+    monkeypatch.setattr(ResultWriter, "write_checkpoint", write)
+    ref = tmp_path / "ref"
+    summary, code = run_case(load_case(BLOCK, sets), ref)
+    assert summary["steps"] > 8, summary["message"]
+    assert written == [(1, False), (summary["steps"], True)]
+    k = 8
+
+    def die(p):
+        if p.event == "step" and p.step == k:
+            raise SystemExit(9)
+
+    out = tmp_path / "killed"
+    with pytest.raises(SystemExit):
+        run_case(load_case(BLOCK, sets), out, progress=die)
+    assert len(read_history(out / "history.csv")["step"]) >= k - 1  # its rows are kept
+    assert resume_point(load_case(BLOCK, sets), out).step == 1
+    s, c = run_case(load_case(BLOCK, sets), out, resume=True)
+    assert (s["status"], c, s["resumed_from_step"]) == (summary["status"], code, 1)
+    assert_same_results(ref, out)
+    out = tmp_path / "ctrl_c"
+    _interrupted_at(load_case(BLOCK, sets), out, k)
+    assert resume_point(load_case(BLOCK, sets), out).step == k - 1
+    s, c = run_case(load_case(BLOCK, sets), out, resume=True)
+    assert (s["status"], c, s["resumed_from_step"]) == (summary["status"], code, k - 1)
+    assert_same_results(ref, out)
 
 
 def test_resume_in_the_softening_control_of_the_macro_specimen(tmp_path):

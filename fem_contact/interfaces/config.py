@@ -649,6 +649,8 @@ class Output(_Model):
 
     vtk: StrictBool = True
     vtk_every: _I(ge=1) = 1
+    # seconds of wall time between two checkpoints written (0: after every converged step)
+    checkpoint_interval: NonNegative = 1.0
     # curve.png and newton.png at the end of the run (fem-contact plot makes them later)
     plots: StrictBool = True
     curve: Curve | None = None

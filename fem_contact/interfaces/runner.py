@@ -102,6 +102,11 @@ class _Observer:
         self.t_start = time.perf_counter() if t_start is None else t_start
         self.timing = {"output": 0.0, "checkpoint": 0.0}
         self.checkpoints = 0  # written in this session
+        # checkpoints are written at most every output.checkpoint_interval seconds; the
+        # state of a boundary in between is kept (_pending) and written on Ctrl-C
+        self.checkpoint_interval = float(case.output.checkpoint_interval)
+        self._pending = None
+        self._last_written = None  # perf_counter() of the last checkpoint written
         # identity of the run for its checkpoints ({"case_sha256", "model_sha256"}), or
         # None: no checkpoints
         self.identity = checkpoint
@@ -142,17 +147,42 @@ class _Observer:
                 "series": self.w.series_state()}
 
     def on_checkpoint(self, state) -> None:
-        """The stepper's state after a converged step: replace ``checkpoint.npz``."""
+        """The stepper's state after a converged step: replace ``checkpoint.npz``, or, when
+        the last one was written less than ``output.checkpoint_interval`` seconds ago, keep
+        it (complete, as of this boundary) to be written on Ctrl-C (:meth:`flush_checkpoint`)
+        or replaced by the next. A killed run resumes from the last one written: at most
+        that interval of steps is computed again, to the same bits. Measured on the 1250
+        rigid disks' compression (VTK on, three pairs alternately): written after each of
+        its 178 steps, 0.7 MB and two fsyncs each, the output thread was busy 5.6-5.8 of
+        the run's 6.2-6.5 s and the run waited 0.5 s for it at the end; every 1 s (5
+        written), 2.8-3.2 s and 5.0-5.8 s."""
         if self.identity is None:
             return
         t0 = time.perf_counter()
         ck = self._checkpoint_head(False, state["counters"]["step"], state["t"])
         ck.update(observer=self.state_dict(), stepper=state)
-        self.w.write_checkpoint(ck)
+        if (self._last_written is not None
+                and t0 - self._last_written < self.checkpoint_interval):
+            self._pending = ck
+        else:
+            self._write_checkpoint(ck, t0)
         dt = time.perf_counter() - t0
         self.timing["output"] += dt
         self.timing["checkpoint"] += dt
+
+    def _write_checkpoint(self, ck, t0) -> None:
+        self._pending = None
+        self._last_written = t0
+        self.w.write_checkpoint(ck)
         self.checkpoints += 1
+
+    def flush_checkpoint(self) -> None:
+        """Write the checkpoint of the last boundary if it was kept back (on Ctrl-C: the
+        continuation then starts from the last converged step)."""
+        if self._pending is not None:
+            t0 = time.perf_counter()
+            self._write_checkpoint(self._pending, t0)
+            self.timing["output"] += time.perf_counter() - t0
 
     def final_checkpoint(self, summary, steps: int, t: float) -> None:
         """The run has ended: the checkpoint becomes its final summary (without timings),
@@ -160,6 +190,7 @@ class _Observer:
         if self.identity is None:
             return
         t0 = time.perf_counter()
+        self._pending = None  # (the final checkpoint replaces any kept back)
         ck = self._checkpoint_head(True, steps, t)
         ck["summary"] = {k: v for k, v in summary.items()
                          if k not in TIMING_KEYS and k not in RESUME_KEYS}
@@ -758,6 +789,10 @@ def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, check
         code = 1
         log.error("%s", msg, extra={FILE_ONLY: True})
     except KeyboardInterrupt:
+        try:
+            obs.flush_checkpoint()  # the last converged step's, if it was kept back
+        except FemContactError as exc:
+            log.error("%s", exc, extra={FILE_ONLY: True})
         summary.update(status="interrupted",
                        message=f"interrupted after {obs.steps} converged step(s); continue "
                        "with --resume", steps=obs.steps,
