@@ -289,6 +289,19 @@ def update_solve(y, S, ri, ci, dv, LU, piv, ZT, rows):
 
 
 @_jit
+def _ratio(rr, bb):
+    """``|r| / |b|`` from their squares: 0 for ``r = 0``, inf for a non-finite r or for
+    ``r != 0`` with ``b = 0``."""
+    if not np.isfinite(rr):
+        return np.inf
+    if rr == 0.0:
+        return 0.0
+    if bb == 0.0:
+        return np.inf
+    return np.sqrt(rr) / np.sqrt(bb)
+
+
+@_jit
 def residual_ratio(indptr, indices, data, x, b):
     """``max_j |A x_j - b_j| / |b_j|`` over the columns of x and b (n, m) for a CSC
     matrix A, without temporaries beyond one vector (the low-rank updates' check of each
@@ -312,14 +325,7 @@ def residual_ratio(indptr, indices, data, x, b):
             d = y[i] - b[i, col]
             rr += d * d
             bb += b[i, col] * b[i, col]
-        if not np.isfinite(rr):
-            return np.inf
-        if rr > 0.0:
-            if bb == 0.0:
-                return np.inf
-            q = np.sqrt(rr) / np.sqrt(bb)
-            if q > worst:
-                worst = q
+        worst = max(worst, _ratio(rr, bb))
     return worst
 
 
@@ -343,14 +349,7 @@ def residual_ratio_rows(indptr, indices, data, x, b):
             d = s - b[i, col]
             rr += d * d
             bb += b[i, col] * b[i, col]
-        if not np.isfinite(rr):
-            return np.inf
-        if rr > 0.0:
-            if bb == 0.0:
-                return np.inf
-            q = np.sqrt(rr) / np.sqrt(bb)
-            if q > worst:
-                worst = q
+        worst = max(worst, _ratio(rr, bb))
     return worst
 
 
