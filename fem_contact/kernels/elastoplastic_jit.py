@@ -360,6 +360,11 @@ def _point(en, et, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm, apex_brea
             code_t)
 
 
+# _point not inlined: the bonds pass calls it only for the pairs that miss its elastic
+# shortcut (inlined there, the whole return mapping bloated the loop over the pairs)
+_point_call = _jit(_point.py_func) if numba is not None else _point
+
+
 @_jit_entry
 def kernel(eps_n, eps_t, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm, apex_break,
            sigma_n, tau, D, etp, epsnp, a_c, a_tn, a_s, broken, flags, failed, nb, tb):
@@ -417,9 +422,24 @@ def bonds(U, pdofs, l_n, l_t, idx, epsnp0, etp0, ac0, atn0, as0, bonded, broken0
         sd[p] = s
         en = -g / l_n
         et = s / l_t
-        (sn, t, Dnn, Dtn, Dtt, etp, enp, ac, atn, a_s, brk, fl, fail, cn, ct) = _point(
-            en, et, epsnp0[i], etp0[i], ac0[i], atn0[i], as0[i], bonded[i], broken0[i],
-            prm, apex_break)
+        # _point's elastic shortcut, the same expressions, here; the rest by a call
+        easy = False
+        if ((bonded[i] > 0.5) and (broken0[i] < 0.5)) and (_finite(en) and _finite(et)):
+            sig_tr = prm[0] * (en - epsnp0[i])
+            e_tr = et - etp0[i]
+            easy = _easy(sig_tr, abs(e_tr), ac0[i], atn0[i], as0[i], prm)
+        if easy:
+            sn = sig_tr
+            t = (-1.0 if e_tr < 0 else 1.0) * (prm[1] * abs(e_tr))
+            Dnn, Dtn, Dtt = prm[0], 0.0, prm[1]
+            etp, enp, ac, atn, a_s, brk = (etp0[i], epsnp0[i], ac0[i], atn0[i], as0[i],
+                                           broken0[i])
+            fl, fail, ct = F_CLOSED | F_BONDED, False, TB_STICK
+            cn = NB_COMP_ELASTIC if sig_tr > 0 else NB_TENS_ELASTIC
+        else:
+            (sn, t, Dnn, Dtn, Dtt, etp, enp, ac, atn, a_s, brk, fl, fail, cn,
+             ct) = _point_call(en, et, epsnp0[i], etp0[i], ac0[i], atn0[i], as0[i],
+                               bonded[i], broken0[i], prm, apex_break)
         sigma_n[p] = sn
         tau[p] = t
         D[p, 0, 0] = Dnn
