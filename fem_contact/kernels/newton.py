@@ -748,11 +748,12 @@ class DirectSolver:
         else:
             rows = None
             K = sp.csc_matrix(K, dtype=float)
-        # the caller's arrays (a CSR matrix as given, or a CSC matrix of floats) may change
-        # after this call: those kept are copied; a conversion's (to CSR from a
-        # SplitMatrix, or to CSC) are this call's own, kept without a copy
+        # the caller's arrays may change after this call: a CSR matrix (as given, or a
+        # SplitMatrix's cached sum) is copied where it is kept, and so is a CSC matrix of
+        # floats as given; a conversion to CSC made here is this call's own, kept without
+        # a copy
         src = rows if rows is not None else K
-        own = not np.may_share_memory(src.data, getattr(given, "data", None))
+        own = rows is None and not np.may_share_memory(K.data, getattr(given, "data", None))
 
         def csc():
             nonlocal K
