@@ -446,11 +446,12 @@ class ContactInterface:
         # one-pass: only the nodes without history search; the area split needs them all
         idx = (np.arange(len(self.slaves)) if self.algorithm == "modified"
                else np.flatnonzero(self.seg_c < 0))
-        seg, xi, g, found = self._closest(self._current(U, self.slaves[idx]), U,
-                                          group=self.slave_group[idx])
-        new = (self.seg_c[idx] < 0) & found
-        self.seg_c[idx[new]] = seg[new]
-        self.xi_c[idx[new]] = xi[new]
+        if len(idx) or self.algorithm == "modified":  # (a bonded assembly: none to search)
+            seg, xi, g, found = self._closest(self._current(U, self.slaves[idx]), U,
+                                              group=self.slave_group[idx])
+            new = (self.seg_c[idx] < 0) & found
+            self.seg_c[idx[new]] = seg[new]
+            self.xi_c[idx[new]] = xi[new]
         if self.algorithm == "modified":
             self._pieces = self._split_areas(U, self._seg_coords(U), seg, xi, found)
         self._apart = None
@@ -865,7 +866,7 @@ class ContactInterface:
         # the same pairs on the same segments: the same index arrays (the scene then
         # reuses its tangent's pattern, Scene.TangentPattern)
         kp = self._k_pattern
-        if kp is not None and np.array_equal(kp[0], pdofs):
+        if kp is not None and (kp[0] is pdofs or np.array_equal(kp[0], pdofs)):
             K_rows, K_cols = kp[1], kp[2]
         else:
             K_rows = np.repeat(pdofs, 6, axis=1).reshape(-1)
