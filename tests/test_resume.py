@@ -283,7 +283,9 @@ def test_checkpoints_kept_back_by_the_interval(tmp_path, monkeypatch):
     complete. A run stopped by anything but Ctrl-C (here SystemExit from the progress
     callback, as a kill) leaves step 1's; Ctrl-C writes the last converged step's. Either
     resumes to the uninterrupted run's files bit for bit."""
-    sets = [*SOFT, "loading.steps=12", "output.checkpoint_interval=1e9"]
+    # (with snapshots: a checkpoint written late names only the series up to its step)
+    sets = [*SOFT, "loading.steps=12", "output.checkpoint_interval=1e9", "output.vtk=true",
+            "output.vtk_every=2"]
     written = []
     real = ResultWriter.write_checkpoint
 
@@ -296,6 +298,7 @@ def test_checkpoints_kept_back_by_the_interval(tmp_path, monkeypatch):
     summary, code = run_case(load_case(BLOCK, sets), ref)
     assert summary["steps"] > 8, summary["message"]
     assert written == [(1, False), (summary["steps"], True)]
+    assert sum(f.endswith(".vtu") for f in _files(ref)) >= summary["steps"] // 2
     k = 8
 
     def die(p):
