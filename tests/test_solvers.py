@@ -463,7 +463,8 @@ def test_bench_updates_table():
     text = bench_updates(6, 12, disks=(2,), repeat=1)
     row = text.splitlines()[-1].strip("|").split("|")
     assert int(row[0]) == 2 and int(row[1]) > 0  # disks moved, unknowns changed
-    assert float(row[7]) < 1e-10 and float(row[8]) < 1e-9  # difference, residual
+    assert float(row[7]) > 0  # the update by rows (CSR matrices) timed
+    assert float(row[8]) < 1e-10 and float(row[9]) < 1e-9  # difference, residual
 
 
 _THREADS_SCRIPT = """

@@ -592,7 +592,9 @@ def bench_updates(nx=25, ny=50, disks=(1, 4, 16, 48), repeat=5):
     update's first solve of K1 (the columns of K0^-1 for S computed in it), and a second
     update on the same unknowns (K0 + 1.01 (K1 - K0): a next iteration, columns kept); the
     largest difference from the new factorisation's answer relative to its largest entry,
-    and the relative residual of the update."""
+    and the relative residual of the update. ``by rows``: the second update with the
+    matrices given as CSR (as the stepper's tangents are: compared and updated by rows,
+    no conversion to CSC)."""
     from fem_contact.interfaces.config import load_case
     from fem_contact.kernels.newton import DirectSolver
 
@@ -610,7 +612,8 @@ def bench_updates(nx=25, ny=50, disks=(1, 4, 16, 48), repeat=5):
         _, K1, _ = sc.residual(U1)
         K1 = K1[free][:, free].tocsc()
         K1b = (K0 + 1.01 * (K1 - K0)).tocsc()
-        t_new, t_up, t_up2 = [], [], []
+        t_new, t_up, t_up2, t_rows = [], [], [], []
+        K0r, K1r, K1br = K0.tocsr(), K1.tocsr(), K1b.tocsr()
         for _ in range(repeat):
             d = DirectSolver("auto")
             d.ordering = solver.ordering
@@ -627,22 +630,32 @@ def bench_updates(nx=25, ny=50, disks=(1, 4, 16, 48), repeat=5):
             t0 = time.perf_counter()
             u.solve(K1b, B)
             t_up2.append(time.perf_counter() - t0)
+            ur = DirectSolver("auto")
+            ur.ordering = solver.ordering
+            ur.solve(K0r, B)
+            ur.solve(K1r, B)
+            t0 = time.perf_counter()
+            ur.solve(K1br, B)
+            t_rows.append(time.perf_counter() - t0)
         r, c, _ = sp.find(K1 - K0)
         res = float(np.max(np.linalg.norm(K1 @ x_up - B, axis=0) / np.linalg.norm(B, axis=0)))
         rows.append({"disks": m, "S": len(np.union1d(r, c)), "new": statistics.median(t_new),
                      "up": statistics.median(t_up), "up2": statistics.median(t_up2),
+                     "rows": statistics.median(t_rows),
                      "updates": u.n_updates, "diff": float(np.abs(x_up - x_new).max()
                                                            / np.abs(x_new).max()),
                      "res": res})
     out = [f"low-rank updates, {nx} x {ny} rigid disks, {len(free)} unknowns, 2 right-hand "
            f"sides, median of {repeat}", "",
            "| disks moved | unknowns changed | factorise + solve [ms] | update, first [ms] | "
-           "ratio | update, columns kept [ms] | ratio | difference | residual |",
-           "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+           "ratio | update, columns kept [ms] | ratio | the same, by rows [ms] | difference | "
+           "residual |",
+           "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for q in rows:
         out.append(f"| {q['disks']} | {q['S']} | {1e3 * q['new']:.2f} | {1e3 * q['up']:.2f} | "
                    f"{q['up'] / q['new']:.2f} | {1e3 * q['up2']:.2f} | "
-                   f"{q['up2'] / q['new']:.2f} | {q['diff']:.1e} | {q['res']:.1e} |")
+                   f"{q['up2'] / q['new']:.2f} | {1e3 * q['rows']:.2f} | {q['diff']:.1e} | "
+                   f"{q['res']:.1e} |")
     return "\n".join(out)
 
 
