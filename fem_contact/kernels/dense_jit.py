@@ -2,8 +2,9 @@
 on the BLAS thread count: the dense part of the low-rank updates of
 :class:`~fem_contact.kernels.newton.DirectSolver` (the capacitance system's LU and solves,
 and ``y - Z w``), with their preparation (the changed entries of ``K - K0``, the unknowns
-they reach, the capacitance matrix) and the check of each solve. The sparse ones that follow them fill vectors in a fixed order
-(:func:`add_columns`, :func:`coo_matvec`, :func:`refresh_rows`). The last three build the
+they reach, the capacitance matrix) and the check of each solve. The sparse ones that
+follow them fill vectors in a fixed order (:func:`add_columns`, :func:`coo_matvec`,
+:func:`refresh_rows`). The last three build the
 tangent's sparsity pattern (:class:`~fem_contact.model.scene.TangentPattern`): T's
 products, the distinct entries, and a counting sort of rows.
 
@@ -264,27 +265,25 @@ def update_solve(y, S, ri, ci, dv, LU, piv, ZT, rows):
         for j in range(k):
             W[j, col] = w[j]
     X = np.empty((nb, n))  # the columns of x, each contiguous
+    if nb != 2:
+        for col in range(nb):
+            X[col] = minus_rows_at(np.ascontiguousarray(y[:, col]), ZT, rows,
+                                   np.ascontiguousarray(W[:, col]))
+        return np.ascontiguousarray(X.T)
+    # the path's two columns (R and q) in one sweep of each row of ZT
     for col in range(nb):
         for i in range(n):
             X[col, i] = y[i, col]
-    if nb == 2:  # the path's two columns (R and q) in one sweep of each row of ZT
-        X0 = X[0]
-        X1 = X[1]
-        for j in range(rows.shape[0]):
-            r = rows[j]
-            w0 = W[j, 0]
-            w1 = W[j, 1]
-            for i in range(n):
-                z = ZT[r, i]
-                X0[i] = X0[i] - w0 * z
-                X1[i] = X1[i] - w1 * z
-        return np.ascontiguousarray(X.T)
+    X0 = X[0]
+    X1 = X[1]
     for j in range(rows.shape[0]):
         r = rows[j]
-        for col in range(nb):
-            wj = W[j, col]
-            for i in range(n):
-                X[col, i] = X[col, i] - wj * ZT[r, i]
+        w0 = W[j, 0]
+        w1 = W[j, 1]
+        for i in range(n):
+            z = ZT[r, i]
+            X0[i] = X0[i] - w0 * z
+            X1[i] = X1[i] - w1 * z
     return np.ascontiguousarray(X.T)
 
 
