@@ -799,7 +799,7 @@ def test_the_bonds_compiled_pass_is_the_numpy_evaluation_bit_for_bit():
     spec = [i for i in sc.interfaces if i.name == "specimen.contacts"][0]
     assert spec._fused(spec.law)
     # every slave node bonded: the compiled passes write the trial history they make
-    # without a copy of the committed one to overwrite (ContactInterface._FUSED_WRITES)
+    # without a copy of the committed one to overwrite (ContactInterface.evaluate)
     assert all(not len(i._tied_pairs().free) for i in sc.interfaces)
     rng = np.random.default_rng(3)
 

@@ -702,12 +702,11 @@ class ContactInterface:
             f_sl, f_seg, f_xi = free[near], sf[near], xif[near]
         compiled = None if len(f_sl) else self._fused(law)
         # trial history: every slave node starts "open"; pairs in contact overwrite it
-        writes = () if compiled is None or len(tp.free) else self._FUSED_WRITES.get(
-            compiled.__name__, ())
-        if writes:
-            # the compiled pass writes these fields at every slave node (all bonded): no
-            # copy of the history to overwrite (~40 us of the 1250-disk specimen's 0.8 ms)
-            trial = {k: (np.empty_like(v) if k in writes else v.copy())
+        if compiled is not None and not len(tp.free):
+            # a compiled pass writes every history field but ``bonded`` (which it only
+            # reads) at every pair's slave node, here all of them: no copy of the history
+            # to overwrite (~40 us of the 1250-disk specimen's 0.8 ms)
+            trial = {k: (v.copy() if k == "bonded" else np.empty_like(v))
                      for k, v in self.state.items()}
         else:
             trial = {k: v.copy() for k, v in self.state.items()}
@@ -912,13 +911,6 @@ class ContactInterface:
         if getattr(law, "_jit_params", None) is not None:
             return self._bonds_fused
         return self._tied_fused if type(law) is TiedPenalty else None
-
-    # the trial history fields each compiled pass writes at every pair's slave node
-    _FUSED_WRITES = {
-        "_bonds_fused": frozenset(("eps_t_p", "eps_n_p", "alpha_c", "alpha_tn", "alpha_s",
-                                   "broken", "eps_t")),
-        "_tied_fused": frozenset(("eps_t", "eps_t_p")),
-    }
 
     def _bonds_fused(self, tp, U, trial, rc=None):
         """The bonds' kinematics, law and residual vectors in one pass
