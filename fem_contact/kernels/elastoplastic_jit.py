@@ -179,11 +179,46 @@ def _easy(sig_tr, ae, ac, atn, a_s, prm):
 
 
 @_jit_inline
+def _shortcut(en, et, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm):
+    """``(easy, sigma_n trial, eps_t trial - eps_t_p)``: whether a point takes the numpy
+    kernel's elastic shortcut (ElastoPlastic._merge_elastic: an intact bond, finite
+    strains, elastic in both directions and far from a break)."""
+    if (bonded > 0.5) and (broken0 < 0.5) and _finite(en) and _finite(et):
+        sig_tr = prm[0] * (en - epsnp0)
+        e_tr = et - etp0
+        return _easy(sig_tr, abs(e_tr), ac0, atn0, as0, prm), sig_tr, e_tr
+    return False, 0.0, 0.0
+
+
+@_jit_inline
+def _shortcut_point(sig_tr, e_tr, etp0, epsnp0, ac0, atn0, as0, broken0, prm):
+    """:func:`_point`'s answer on the elastic shortcut, whose answer is the return
+    mappings' up to the sign of zeros: the history as it was, D = diag(E_n, G) with +0.0
+    off the diagonal."""
+    return (sig_tr, (-1.0 if e_tr < 0 else 1.0) * (prm[1] * abs(e_tr)), prm[0], 0.0, prm[1],
+            etp0, epsnp0, ac0, atn0, as0, broken0, F_CLOSED | F_BONDED, False,
+            NB_COMP_ELASTIC if sig_tr > 0 else NB_TENS_ELASTIC, TB_STICK)
+
+
+@_jit_inline
 def _point(en, et, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm, apex_break):
     """One point's return mappings (``ElastoPlastic._kernel`` with a constant ``G``):
     ``(sigma_n, tau, D_nn, D_tn, D_tt, eps_t_p, eps_n_p, alpha_c, alpha_tn, alpha_s,
     broken, flags, failed, normal code, tangential code)``. ``prm``: E, G, eta, c, mu, tol,
-    sy_c, b1_c, b2_c, b3_c, res_c, sy_t, b1_t, b2_t, b3_t, res_t, b1_s, b2_s, b3_s, res_s."""
+    sy_c, b1_c, b2_c, b3_c, res_c, sy_t, b1_t, b2_t, b3_t, res_t, b1_s, b2_s, b3_s, res_s.
+    The elastic shortcut (:func:`_shortcut`), else :func:`_return_mappings`."""
+    easy, sig_tr, e_tr = _shortcut(en, et, epsnp0, etp0, ac0, atn0, as0, bonded, broken0,
+                                   prm)
+    if easy:
+        return _shortcut_point(sig_tr, e_tr, etp0, epsnp0, ac0, atn0, as0, broken0, prm)
+    return _return_mappings(en, et, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm,
+                            apex_break)
+
+
+@_jit
+def _return_mappings(en, et, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm,
+                     apex_break):
+    """:func:`_point` off its elastic shortcut."""
     E, G, eta, c, mu, tol = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5]
     syc, b1c, b2c, b3c, resc = prm[6], prm[7], prm[8], prm[9], prm[10]
     syt, b1t, b2t, b3t, rest = prm[11], prm[12], prm[13], prm[14], prm[15]
@@ -194,15 +229,6 @@ def _point(en, et, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm, apex_brea
     fail = not (_finite(en) and _finite(et))
     # ---------------- normal law
     sig_tr = E * (en - epsnp0)
-    if intact0 and not fail:
-        e_tr = et - etp0
-        if _easy(sig_tr, abs(e_tr), ac0, atn0, as0, prm):
-            # the numpy kernel's elastic shortcut (ElastoPlastic._merge_elastic), whose
-            # answer is the return mappings' up to the sign of zeros: the history as it
-            # was, D = diag(E_n, G) with +0.0 off the diagonal
-            return (sig_tr, (-1.0 if e_tr < 0 else 1.0) * (G * abs(e_tr)), E, 0.0, G, etp0,
-                    epsnp0, ac0, atn0, as0, broken0, F_CLOSED | F_BONDED, False,
-                    NB_COMP_ELASTIC if sig_tr > 0 else NB_TENS_ELASTIC, TB_STICK)
     sn = 0.0
     Dnn = 0.0
     enp = epsnp0
@@ -360,11 +386,6 @@ def _point(en, et, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm, apex_brea
             code_t)
 
 
-# _point not inlined: the bonds pass calls it only for the pairs that miss its elastic
-# shortcut (inlined there, the whole return mapping bloated the loop over the pairs)
-_point_call = _jit(_point.py_func) if numba is not None else _point
-
-
 @_jit_entry
 def kernel(eps_n, eps_t, epsnp0, etp0, ac0, atn0, as0, bonded, broken0, prm, apex_break,
            sigma_n, tau, D, etp, epsnp, a_c, a_tn, a_s, broken, flags, failed, nb, tb):
@@ -422,24 +443,19 @@ def bonds(U, pdofs, l_n, l_t, idx, epsnp0, etp0, ac0, atn0, as0, bonded, broken0
         sd[p] = s
         en = -g / l_n
         et = s / l_t
-        # _point's elastic shortcut, the same expressions, here; the rest by a call
-        easy = False
-        if ((bonded[i] > 0.5) and (broken0[i] < 0.5)) and (_finite(en) and _finite(et)):
-            sig_tr = prm[0] * (en - epsnp0[i])
-            e_tr = et - etp0[i]
-            easy = _easy(sig_tr, abs(e_tr), ac0[i], atn0[i], as0[i], prm)
+        # _point with its return mappings a call only for the points off the shortcut
+        # (inlined, they made this loop's body large: the 1250-disk specimen's pass at an
+        # elastic state 370 against 264-285 us)
+        easy, sig_tr, e_tr = _shortcut(en, et, epsnp0[i], etp0[i], ac0[i], atn0[i],
+                                       as0[i], bonded[i], broken0[i], prm)
         if easy:
-            sn = sig_tr
-            t = (-1.0 if e_tr < 0 else 1.0) * (prm[1] * abs(e_tr))
-            Dnn, Dtn, Dtt = prm[0], 0.0, prm[1]
-            etp, enp, ac, atn, a_s, brk = (etp0[i], epsnp0[i], ac0[i], atn0[i], as0[i],
-                                           broken0[i])
-            fl, fail, ct = F_CLOSED | F_BONDED, False, TB_STICK
-            cn = NB_COMP_ELASTIC if sig_tr > 0 else NB_TENS_ELASTIC
+            (sn, t, Dnn, Dtn, Dtt, etp, enp, ac, atn, a_s, brk, fl, fail, cn,
+             ct) = _shortcut_point(sig_tr, e_tr, etp0[i], epsnp0[i], ac0[i], atn0[i],
+                                   as0[i], broken0[i], prm)
         else:
             (sn, t, Dnn, Dtn, Dtt, etp, enp, ac, atn, a_s, brk, fl, fail, cn,
-             ct) = _point_call(en, et, epsnp0[i], etp0[i], ac0[i], atn0[i], as0[i],
-                               bonded[i], broken0[i], prm, apex_break)
+             ct) = _return_mappings(en, et, epsnp0[i], etp0[i], ac0[i], atn0[i], as0[i],
+                                    bonded[i], broken0[i], prm, apex_break)
         sigma_n[p] = sn
         tau[p] = t
         D[p, 0, 0] = Dnn
