@@ -127,6 +127,51 @@ def test_tangent_in_parts_is_the_tangent(model):
     assert sp.issparse(sc.residual(U, parts=True)[1])
 
 
+@pytest.mark.parametrize("model", ["rigid", "condensed"])
+def test_blocks_of_the_tangent_in_parts_are_the_gathered_blocks(model):
+    """TangentPattern.contact_blocks (what the stepper's split of a tangent in parts takes,
+    SplitMatrix.rest_blocks): bit for bit the blocks gathered from the whole contact part,
+    for an elastic state (every bond on its linear tangent), a few and many bonds off it,
+    with one split of the unknowns and then another; its scratch is left clean."""
+    from fem_contact.orchestration.stepping import _Blocks
+
+    case = load_case(MACRO, specimen_overrides(6, 12) + [f'bodies.specimen.model="{model}"'])
+    sc = build(case).scene
+    sc.begin_step(np.zeros(sc.n_dofs))
+    rng = np.random.default_rng(7)
+
+    def bits(A, B):
+        return (A.shape == B.shape and np.array_equal(A.indptr, B.indptr)
+                and np.array_equal(A.indices, B.indices)
+                and np.array_equal(A.data.view(np.uint64), B.data.view(np.uint64)))
+
+    seen_formed = set()
+    for n_fixed in (4, 30):
+        fixed = np.sort(rng.choice(sc.n_dofs, n_fixed, replace=False))
+        free = np.setdiff1d(np.arange(sc.n_dofs), fixed)
+        for amp in (0.0, 5e-11, 3e-10):
+            U = amp * rng.standard_normal(sc.n_dofs)
+            _, P, _ = sc.residual(U, parts=True)
+            got = P.rest_blocks(free, fixed)
+            pat = sc._pattern
+            evs = [i.last for i in sc.interfaces if i.last is not None and len(i.last.K_rows)]
+            pairs = [ev.K_pairs for ev in evs]
+            if any(p is not None for p in pairs):
+                _, corr = pat._formed([ev.K_vals for ev in evs], pairs)
+                seen_formed.add("few" if corr is not None and len(corr) else "many"
+                                if corr is None else "none")
+            want = _Blocks(free, fixed).split(P.rest)  # gathered from the whole rest
+            assert all(bits(g, w) for g, w in zip(got, want, strict=True))
+            assert not pat._part["acc"].any() and not pat._part["seen"].any()
+            # every pair's values given (an evaluation without the linear bonds apart)
+            vals = [i.evaluate(sc.contact_U(U)).K_vals for i in sc.interfaces
+                    if i.last is not None and len(i.last.K_rows)]
+            got = pat.contact_blocks(vals, None, None, free, fixed)
+            want = _Blocks(free, fixed).split(pat.contact_matrix(vals))
+            assert all(bits(g, w) for g, w in zip(got, want, strict=True))
+    assert {"few", "many"} <= seen_formed  # both branches of the formed pairs were taken
+
+
 @pytest.mark.parametrize("model", ["rigid", "condensed", "full"])
 def test_bodies_stiffness_applied_per_template(model):
     """The residual's ``K_bodies U``: condensed disk groups apply their template's dense
@@ -297,6 +342,7 @@ def test_few_formed_pairs_of_the_tangent_in_parts_are_their_columns_product(mode
     sc = build(case).scene
     U = 5e-11 * np.random.default_rng(2).standard_normal(sc.n_dofs)  # a few bonds yield
     _, K, _ = sc.residual(U, parts=True)
+    rest = K.rest if hasattr(K, "rest") else None  # (the contact part: made when asked for)
     evs = [i.last for i in sc.interfaces if i.last is not None and len(i.last.K_rows)]
     vals = [ev.K_vals for ev in evs]
     pairs = [ev.K_pairs for ev in evs]
@@ -307,7 +353,6 @@ def test_few_formed_pairs_of_the_tangent_in_parts_are_their_columns_product(mode
     ref = pat._lin[3] + pat._M_csc[:, col] @ corr
     got = pat._contact_values(vals, pairs, lins)
     assert np.array_equal(got, ref)
-    rest = K.rest if hasattr(K, "rest") else None
     if rest is not None:
         assert np.array_equal(rest.data, ref)
 

@@ -106,6 +106,40 @@ def add_columns(data, hit, indptr, indices, values, col, corr):
 
 
 @_jit
+def add_columns_at(out, base, acc, seen, where, indptr, indices, values, col, corr):
+    """``out[p] = base[p] + (M[:, col] @ corr)[e]`` at the places ``p = where[e] >= 0`` of
+    the entries ``e`` the columns reach (CSC ``M``: ``indptr``, ``indices``, ``values``);
+    ``out`` elsewhere as given. Each entry's sum is accumulated from zero column after
+    column in the order of ``col``, then added to ``base``: the bits of :func:`add_columns`
+    into a zero vector plus ``base`` (the tangent pattern's blocks, made in place:
+    :meth:`~fem_contact.model.scene.TangentPattern.contact_blocks`). ``acc`` (float) and
+    ``seen`` (bool), of ``out``'s length, are scratch: zero and False on entry and on
+    return."""
+    n = 0
+    for q in range(col.shape[0]):
+        n += indptr[col[q] + 1] - indptr[col[q]]
+    touched = np.empty(n, dtype=np.int64)
+    nt = 0
+    for q in range(col.shape[0]):
+        c = col[q]
+        v = corr[q]
+        for k in range(indptr[c], indptr[c + 1]):
+            p = where[indices[k]]
+            if p < 0:
+                continue
+            if not seen[p]:
+                seen[p] = True
+                touched[nt] = p
+                nt += 1
+            acc[p] += values[k] * v
+    for j in range(nt):
+        p = touched[j]
+        out[p] = base[p] + acc[p]
+        acc[p] = 0.0
+        seen[p] = False
+
+
+@_jit
 def minus_rows_at(y, ZT, rows, w):
     """``y - ZT[rows]^T w`` for y (n,), ZT (m, n), rows (k,) and w (k,), summed over the
     rows in order, without gathering them (the low-rank updates' kept columns of K0^-1:

@@ -80,17 +80,41 @@ class SplitMatrix:
     """A matrix kept as ``bodies + rest`` (CSR each, the same shape): a tangent in parts
     (``Scene.residual(..., parts=True)``) and its free block (the stepper's). The
     two-level solver uses the parts (its smoother is the bodies' stiffness); every other
-    solver takes :meth:`tocsr`."""
+    solver takes :meth:`tocsr`.
 
-    def __init__(self, bodies, rest):
-        if bodies.shape != rest.shape:
-            raise ValueError(f"SplitMatrix: parts of shapes {bodies.shape} and {rest.shape}")
-        self.bodies, self.rest = bodies, rest
+    ``rest`` may be given as a callable that makes it when it is first asked for, and
+    ``blocks`` as a callable ``(free, fixed) -> (rest_ff, rest_fd)`` (or None) that makes
+    the rest's blocks without the whole rest: the scene's tangent pattern does
+    (TangentPattern.contact_blocks), so that the stepper's split of each tangent is not a
+    gather of the whole rest (:meth:`rest_blocks`)."""
+
+    def __init__(self, bodies, rest, blocks=None):
+        if callable(rest):
+            self._rest, self._make_rest = None, rest
+        else:
+            if bodies.shape != rest.shape:
+                raise ValueError(f"SplitMatrix: parts of shapes {bodies.shape} and "
+                                 f"{rest.shape}")
+            self._rest, self._make_rest = rest, None
+        self.bodies = bodies
+        self._blocks = blocks
         self._whole = None
 
     @property
+    def rest(self):
+        if self._rest is None:
+            self._rest = self._make_rest()
+            self._make_rest = None
+        return self._rest
+
+    @property
     def shape(self):
-        return self.rest.shape
+        return self.bodies.shape
+
+    def rest_blocks(self, free, fixed):
+        """``(rest[free][:, free], rest[free][:, fixed])`` made without the whole rest
+        where the maker offers them, else None."""
+        return None if self._blocks is None else self._blocks(free, fixed)
 
     def tocsr(self):
         """The sum (formed once)."""
@@ -103,6 +127,22 @@ class SplitMatrix:
 
     def __matmul__(self, x):
         return self.bodies @ x + self.rest @ x
+
+
+def block_maps(indptr, indices, shape, free, fixed):
+    """The blocks ``K[free][:, free]`` and ``K[free][:, fixed]`` of a CSR pattern (canonical)
+    as maps of its entries: ``(pos, indices, indptr, shape)`` per block, the block's data
+    being ``K.data[pos]`` (canonical CSR each)."""
+    nnz = len(indices)
+    # the blocks of a matrix whose values are the entries' positions (+1: no explicit zero
+    # can be lost)
+    P = sp.csr_matrix((np.arange(1, nnz + 1, dtype=float), indices, indptr), shape=shape)
+    rows = P[free]
+    out = []
+    for B in (rows[:, free], rows[:, fixed]):
+        B.sum_duplicates()  # canonical (sorted; no duplicates: positions are unique)
+        out.append((B.data.astype(np.int64) - 1, B.indices, B.indptr, B.shape))
+    return out
 
 
 def _nested_dissection(K):

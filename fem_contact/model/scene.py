@@ -18,6 +18,7 @@ a validated case into a scene.
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from dataclasses import dataclass, field
@@ -27,7 +28,7 @@ import scipy.sparse as sp
 
 from fem_contact.kernels import dense_jit
 from fem_contact.kernels.laws import FLAG_SLIP, FLAG_YIELD_N, ContactLaw
-from fem_contact.kernels.newton import SplitMatrix
+from fem_contact.kernels.newton import SplitMatrix, block_maps
 from fem_contact.model.contact import ContactInterface
 
 log = logging.getLogger(__name__)
@@ -148,6 +149,7 @@ class TangentPattern:
         self._rows_ix = None  # arange over M's rows (_contact_values' scatter)
         self._lin = None  # (ids, the linear values, as one vector, M times it)
         self._base_lin = None  # (its self._lin, the constant part plus M times the linear values)
+        self._part = None  # contact_blocks' maps for the last split of the unknowns
 
     def matches(self, rows, cols, base=None) -> bool:
         """Whether ``rows``/``cols`` (one array per interface) and the constant part
@@ -215,6 +217,65 @@ class TangentPattern:
                           copy=False)
         K.has_canonical_format = True
         return K
+
+    def contact_blocks(self, vals, pairs, lins, free, fixed):
+        """:meth:`contact_matrix`'s blocks ``[free][:, free]`` and ``[free][:, fixed]``
+        (canonical CSR, their data views of one new array), made without the whole
+        matrix: ``M``'s rows of the blocks' entries times the values, or the linear
+        values' product on those entries (kept per set of them) plus the formed pairs'
+        differences added in place. The same bits as the whole matrix's entries gathered
+        (tested); on the 1250 condensed disks (255 k contact entries) the whole matrix and
+        its gather were ~1 ms of each tangent's outside the solve."""
+        part = self._partition(free, fixed)
+        if pairs is None or all(p is None for p in pairs):
+            data = part["M"] @ (np.concatenate(vals) if vals else np.zeros(0))
+        else:
+            self._contact_values_lin(lins)
+            _, _, full, M_lin = self._lin
+            col, corr = self._formed(vals, pairs)
+            if corr is None:  # many pairs formed: M on all values
+                w = full.copy()
+                w[col] = np.concatenate(vals)
+                data = part["M"] @ w
+            else:
+                if part["lin"] is None or part["lin"][0] is not self._lin:
+                    part["lin"] = (self._lin, M_lin[part["pos"]])
+                base = part["lin"][1]
+                data = base.copy()
+                Mc = self._M_csc
+                dense_jit.add_columns_at(data, base, part["acc"], part["seen"],
+                                         part["where"], Mc.indptr, Mc.indices, Mc.data,
+                                         col, corr)
+        out, start = [], 0
+        for idx, ptr, shape in part["blocks"]:
+            B = sp.csr_matrix((data[start:start + len(idx)], idx, ptr), shape=shape,
+                              copy=False)
+            B.has_canonical_format = True
+            start += len(idx)
+            out.append(B)
+        return tuple(out)
+
+    def _partition(self, free, fixed):
+        """The maps of :meth:`contact_blocks` for one split of the unknowns (made once per
+        split: the stepper's is one pair of arrays per run)."""
+        part = self._part
+        if part is not None and (
+                (part["free"] is free and part["fixed"] is fixed)
+                or (np.array_equal(part["free"], free) and np.array_equal(part["fixed"], fixed))):
+            return part
+        maps = block_maps(self.c_indptr, self.c_indices, (self.n, self.n), free, fixed)
+        pos = np.concatenate([m[0] for m in maps])
+        where = np.full(len(self.hit), -1, dtype=np.int64)
+        where[pos] = np.arange(len(pos))
+        Mb = self.M[pos]
+        Mb.has_canonical_format = True
+        if self._M_csc is None:
+            self._M_csc = self.M.tocsc()
+        self._part = part = {
+            "free": free, "fixed": fixed, "pos": pos, "where": where, "M": Mb,
+            "blocks": [m[1:] for m in maps], "lin": None,
+            "acc": np.zeros(len(pos)), "seen": np.zeros(len(pos), dtype=bool)}
+        return part
 
     def matrix(self, vals, pairs=None, lins=None):
         """The tangent ``base + T^T K_c T`` for the contact entries' values ``vals`` (one
@@ -613,9 +674,14 @@ class Scene:
         lins = [ev.K_lin for ev in evs]
         base = self._tangent_base()
         if parts and self.stabilisation is None:  # then base is K_bodies
-            rest = (self._contact_pattern(rows, cols, base).contact_matrix(vals, pairs, lins)
-                    if rows else sp.csr_matrix(base.shape))
-            return SplitMatrix(self.K_bodies, rest)
+            if not rows:
+                return SplitMatrix(self.K_bodies, sp.csr_matrix(base.shape))
+            # the rest made when asked for, and its blocks for the stepper's split without
+            # it (the values are this evaluation's own arrays: they stay as they are)
+            pat = self._contact_pattern(rows, cols, base)
+            return SplitMatrix(self.K_bodies,
+                               functools.partial(pat.contact_matrix, vals, pairs, lins),
+                               functools.partial(pat.contact_blocks, vals, pairs, lins))
         return (self._contact_tangent(rows, cols, vals, base, pairs, lins) if rows
                 else base.copy())
 

@@ -53,6 +53,7 @@ from fem_contact.kernels.newton import (
     NewtonOptions,
     SplitMatrix,
     _same_memory,
+    block_maps,
     newton,
     newton_path,
 )
@@ -220,12 +221,14 @@ class _Blocks:
 
     def split(self, K):
         """(K_ff, K_fd) of the CSR matrix K; of a SplitMatrix, K_ff a SplitMatrix (the
-        bodies' blocks formed once per run, the rest's gathered as a CSR tangent's)."""
+        bodies' blocks formed once per run, the rest's as its maker offers them, or
+        gathered as a CSR tangent's)."""
         if isinstance(K, SplitMatrix):
             if self._bodies is None or self._bodies[0] is not K.bodies:
                 self._bodies = (K.bodies, *_Blocks(self.free, self.fixed).split(K.bodies))
             Sff, Sfd = self._bodies[1:]
-            Rff, Rfd = self.split(K.rest)
+            blocks = K.rest_blocks(self.free, self.fixed)
+            Rff, Rfd = blocks if blocks is not None else self.split(K.rest)
             return SplitMatrix(Sff, Rff), (Rfd + Sfd).tocsr() if Sfd.nnz else Rfd
         if not K.has_canonical_format:  # (not the scene's: its tangents are canonical)
             K = K.copy()
@@ -233,16 +236,7 @@ class _Blocks:
         key = self._key
         if key is None or not (_same_memory(key[0], K.indptr)
                                and _same_memory(key[1], K.indices)):
-            # the blocks of a matrix whose values are the entries' positions (+1: no
-            # explicit zero can be lost)
-            P = sp.csr_matrix((np.arange(1, K.nnz + 1, dtype=float), K.indices, K.indptr),
-                              shape=K.shape)
-            rows = P[self.free]
-            blocks = [rows[:, self.free], rows[:, self.fixed]]
-            for B in blocks:
-                B.sum_duplicates()  # canonical (sorted; no duplicates: positions are unique)
-            self._maps = [(B.data.astype(np.int64) - 1, B.indices, B.indptr, B.shape)
-                          for B in blocks]
+            self._maps = block_maps(K.indptr, K.indices, K.shape, self.free, self.fixed)
             self._key = (K.indptr, K.indices)
         out = []
         for pos, idx, ptr, shape in self._maps:
