@@ -119,6 +119,8 @@ class _TiedPairs:
     length: np.ndarray | None = None
     weights: np.ndarray | None = None
     fixed: np.ndarray | None = None
+    # idx is every slave node in order (0, 1, ..., S-1): its flags are the interface's
+    every_slave: bool = False
 
 
 def _group_table(slave_group, seg_group):
@@ -649,7 +651,9 @@ class ContactInterface:
             tp = self._tied = _TiedPairs(
                 idx, seg, pdofs, dg, ds, np.flatnonzero(~self.bonded), lin,
                 self.g0[idx], self.bond_xi0[idx], self.bond_n[idx], self.bond_t[idx],
-                self.seg_len0[seg], self.weights[idx], np.ones(len(idx), dtype=bool))
+                self.seg_len0[seg], self.weights[idx], np.ones(len(idx), dtype=bool),
+                bool(len(idx) == len(self.slaves)
+                     and np.array_equal(idx, np.arange(len(self.slaves)))))
         return tp
 
     def evaluate(self, U, *, tangent: bool = True, linear_apart: bool = False,
@@ -753,12 +757,8 @@ class ContactInterface:
             kf = nts.kinematics(r, np.zeros_like(r), d, xi_ref, second=tangent)
             f_pdofs = np.concatenate([self.dofs[nodes_f], self.dofs[n1], self.dofs[n2]],
                                      axis=1)
-        else:
+        else:  # (no unbonded pairs: the bonds' kinematics below, without Hessians)
             f_seg = f_sl
-            z1, z2, z6 = np.zeros(0), np.zeros((0, 2)), np.zeros((0, 6))
-            z66 = np.zeros((0, 6, 6)) if tangent else None
-            kf = nts.Kinematics(z1, z1, z1, z2, z2, z1, z6, z6, z66, z66)
-            f_pdofs = np.zeros((0, 6), dtype=np.int64)
         # the bonds' frames are fixed: no Hessians (Kinematics.fixed); their "length" is the
         # reference one (only rotating frames use it)
         if len(f_sl):
@@ -776,8 +776,9 @@ class ContactInterface:
             weights = self.weights[p_sl]
         else:  # bonds only (an intact assembly's contacts): their arrays as they are
             p_seg = tp.seg
+            z66 = np.zeros((0, 6, 6)) if tangent else None
             kin = nts.Kinematics(tp.g0 + gd, tp.xi0, sd, tp.normal, tp.tangent, tp.length,
-                                 tp.dg, tp.ds, kf.d2g, kf.d2s, fixed=tp.fixed)
+                                 tp.dg, tp.ds, z66, z66, fixed=tp.fixed)
             eps_n = -gd / law.l_n if fused is None else None
             weights = tp.weights
         res_fused = lin_fused = None
@@ -798,8 +799,11 @@ class ContactInterface:
                 trial[k][p_sl] = v
             if self.freeze_breakage and "broken" in out.state:
                 self.broke_in_step[p_sl] |= np.asarray(out.state["broken"]) > 0
-        flags = np.zeros(len(self.slaves), dtype=np.uint8)
-        flags[p_sl] = out.flags
+        if p_sl is tp.idx and tp.every_slave:  # the bonds are every slave node, in order
+            flags = out.flags.copy()
+        else:
+            flags = np.zeros(len(self.slaves), dtype=np.uint8)
+            flags[p_sl] = out.flags
         self.changes = int(np.count_nonzero(flags != self._last_flags))
         self._last_flags = flags
         pdofs = np.concatenate([tp.pdofs, f_pdofs]) if len(f_sl) else tp.pdofs

@@ -166,12 +166,10 @@ class TangentPattern:
         if pairs is None or all(p is None for p in pairs):
             return self.M @ (np.concatenate(vals) if vals else np.zeros(0))
         self._contact_values_lin(lins)
-        _, _, full, M_lin = self._lin
+        M_lin = self._lin[3]
         col, corr = self._formed(vals, pairs)
         if corr is None:  # many pairs formed: M on all values
-            w = full.copy()
-            w[col] = np.concatenate(vals)
-            return self.M @ w
+            return self.M @ self._all_values(vals, pairs)
         # M's formed columns times their differences, accumulated as scipy's product of
         # the columns' matrix would (column after column), without forming that matrix
         # (its slicing was most of the 1250 condensed disks' ~0.7 ms per tangent here)
@@ -198,16 +196,29 @@ class TangentPattern:
 
     def _formed(self, vals, pairs):
         """The columns of ``M`` of the given values and their differences from the linear
-        values (``None`` when they are more than LIN_COLUMNS_MAX of all: then ``M`` on all
-        values is faster)."""
+        values; ``(None, None)`` when they are more than LIN_COLUMNS_MAX of all (then ``M``
+        on all values, :meth:`_all_values`, is faster)."""
         full = self._lin[2]
+        if sum(len(v) for v in vals) > LIN_COLUMNS_MAX * len(full):
+            return None, None
         cols = [off + (np.arange(len(v)) if p is None
                        else (36 * p[:, None] + np.arange(36)).reshape(-1))
                 for off, v, p in zip(self._offsets, vals, pairs, strict=True)]
         col = np.concatenate(cols)
-        if len(col) > LIN_COLUMNS_MAX * len(full):
-            return col, None
         return col, np.concatenate(vals) - full[col]
+
+    def _all_values(self, vals, pairs):
+        """Every contact value: the given ones, the linear ones elsewhere (the given pairs'
+        rows of 36 written at once: no index of each value, ~0.13 ms of the 1250 condensed
+        disks' tangents with many pairs formed)."""
+        w = self._lin[2].copy()
+        ends = list(self._offsets[1:]) + [len(w)]
+        for off, end, v, p in zip(self._offsets, ends, vals, pairs, strict=True):
+            if p is None:
+                w[off:off + len(v)] = v
+            elif len(p):
+                w[off:end].reshape(-1, 36)[p] = v.reshape(-1, 36)
+        return w
 
     def contact_matrix(self, vals, pairs=None, lins=None):
         """``T^T K_c T`` alone (without the constant part), on the entries contact reaches
@@ -231,12 +242,10 @@ class TangentPattern:
             data = part["M"] @ (np.concatenate(vals) if vals else np.zeros(0))
         else:
             self._contact_values_lin(lins)
-            _, _, full, M_lin = self._lin
+            M_lin = self._lin[3]
             col, corr = self._formed(vals, pairs)
             if corr is None:  # many pairs formed: M on all values
-                w = full.copy()
-                w[col] = np.concatenate(vals)
-                data = part["M"] @ w
+                data = part["M"] @ self._all_values(vals, pairs)
             else:
                 if part["lin"] is None or part["lin"][0] is not self._lin:
                     part["lin"] = (self._lin, M_lin[part["pos"]])
@@ -298,9 +307,7 @@ class TangentPattern:
                 dense_jit.add_columns(data, self.hit, Mc.indptr, Mc.indices, Mc.data, col,
                                       corr)
                 return self._csr(data)
-            w = self._lin[2].copy()  # many pairs formed: M on all values
-            w[col] = np.concatenate(vals)
-            contact = self.M @ w
+            contact = self.M @ self._all_values(vals, pairs)  # many formed: M on all values
         else:
             contact = self._contact_values(vals)
         data = self.base_data.copy()
@@ -632,7 +639,8 @@ class Scene:
             t0 = time.perf_counter()
             ev = iface.evaluate(Uc, tangent=tangent, linear_apart=True, residual_out=Rc)
             t_contact += time.perf_counter() - t0
-            if ev.failed is not None and np.any(ev.failed):
+            bad_any = ev.failed is not None and bool(np.any(ev.failed))
+            if bad_any:
                 bad = iface.slaves[ev.pair_slave[np.asarray(ev.failed, bool)]]
                 reasons.append(f"contact {iface.name!r} at node(s) "
                                f"{', '.join(str(int(b)) for b in bad[:5])}"
@@ -644,7 +652,7 @@ class Scene:
                     np.add.at(Rc, ev.rows, ev.res)
                 if tangent:
                     with_entries.append(ev)
-            failed |= bool(np.any(ev.failed))
+            failed |= bad_any
         if self.T is not None:
             R += self.TT @ Rc
         K = self._assemble(with_entries, parts) if tangent else None
