@@ -180,6 +180,23 @@ def test_condensed_equals_full_for_several_classes(random_runs):
     assert len(ua) == n_out == g.n_output_nodes
 
 
+def test_centres_of_condensed_copies_are_their_recovered_nodes():
+    """DiskGroup.centre_displacements of condensed copies of several classes (the force
+    chains' points): the displacement of each template's node nearest its centre, as the
+    whole interior recovery gives it, from that node's two DOFs only."""
+    sets, drop, _ = _random_sets("condensed")
+    g = build(load_case(LATTICE, sets, drop=drop)).scene.bodies[0]
+    assert g.n_classes == 2
+    u = np.random.default_rng(3).standard_normal(g.n_dofs)
+    want = np.zeros((g.n_copies, 2))
+    for k, tk in enumerate(g.templates):
+        ic = int(np.argmin(np.linalg.norm(tk.body.X, axis=1)))
+        ck, ud = g._class_displacements(u, k)  # every FE node of the class's copies
+        want[ck] = ud[:, ic]
+    np.testing.assert_allclose(g.centre_displacements(u), want, rtol=0,
+                               atol=1e-13 * np.abs(want).max())
+
+
 def test_resolved_case_file_loads_again(random_runs):
     # the output folder's case.toml (defaults written out, jitter = 0 among them) is a
     # valid case: the same packing again

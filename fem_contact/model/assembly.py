@@ -418,6 +418,19 @@ class DiskGroup:
         out = np.zeros((self.n_copies, 2))
         for k, tk in enumerate(self.templates):
             ic = int(np.argmin(np.linalg.norm(tk.body.X, axis=1)))
+            if self.model == "condensed":
+                # that node's two DOFs only: boundary unknowns, or their interior recovery's
+                # two rows (the whole recovery was 2.9 ms of each force-chain snapshot of
+                # the 1250 condensed disks)
+                ck = np.nonzero(self.classes == k)[0]
+                n = int(self.n_local_class[k])
+                ub = u[(2 * self.copy_offset[ck])[:, None] + np.arange(2 * n)[None, :]]
+                _, P, bd, idof = tk.condensation()
+                for j, d in enumerate((2 * ic, 2 * ic + 1)):
+                    at = np.flatnonzero(bd == d)
+                    out[ck, j] = (ub[:, at[0]] if len(at)
+                                  else ub @ P[np.searchsorted(idof, d)])
+                continue
             ck, ud = self._class_displacements(u, k)
             out[ck] = ud[:, ic]
         return out

@@ -295,6 +295,24 @@ class Stepper:
         self._pv_memo: dict = {}  # t -> prescribed_values(t), the last few
         # each prescription's DOFs as positions in ``fixed`` (prescribed_values)
         self._pv_pos = [np.searchsorted(self.fixed, p.dofs) for p in prescribed]
+        # the constant prescriptions' values, and the others grouped by their amplitude
+        # (one call of each per t; the macro platens' four prescriptions share one), when
+        # no DOF is prescribed twice (else one group each, in order: the last one holds)
+        self._pv_const = np.zeros(len(self.fixed))
+        groups: dict = {}
+        all_pos = np.concatenate(self._pv_pos) if prescribed else np.zeros(0, np.int64)
+        distinct = len(np.unique(all_pos)) == len(all_pos)
+        for k, (p, pos) in enumerate(zip(prescribed, self._pv_pos, strict=True)):
+            ref = np.broadcast_to(np.asarray(p.ref, dtype=float), pos.shape)
+            if p.amplitude is None and distinct:
+                self._pv_const[pos] = ref * 1.0
+                continue
+            amp = p.amplitude if p.amplitude is not None else (lambda t: 1.0)
+            g = groups.setdefault(id(p.amplitude) if distinct else k, (amp, [], []))
+            g[1].append(pos)
+            g[2].append(ref)
+        self._pv_groups = [(a, np.concatenate(ps), np.concatenate(rs))
+                           for a, ps, rs in groups.values()]
         # no force-controlled DOFs (displacement control, the macro specimen's): the
         # external forces and their rate are this one zero vector, read-only, and nothing
         # is gathered from or subtracted of it (each evaluation's residual and tangent did,
@@ -312,10 +330,9 @@ class Stepper:
         hit = memo.get(t)
         if hit is not None:
             return hit.copy()
-        out = np.zeros(len(self.fixed))
-        for p, pos in zip(self.prescribed, self._pv_pos, strict=True):
-            f = 1.0 if p.amplitude is None else float(p.amplitude(t))
-            out[pos] = p.ref * f
+        out = self._pv_const.copy()
+        for amp, pos, ref in self._pv_groups:
+            out[pos] = ref * float(amp(t))
         if len(memo) >= 8:
             memo.pop(next(iter(memo)))
         memo[t] = out.copy()
