@@ -140,7 +140,8 @@ def test_blocks_of_the_tangent_in_parts_are_the_gathered_blocks(model):
     sc.begin_step(np.zeros(sc.n_dofs))
     rng = np.random.default_rng(7)
 
-    def bits(A, B):
+    def bits(A, B):  # (K_fd comes by columns: compared by rows, its values as they are)
+        A, B = A.tocsr(), B.tocsr()
         return (A.shape == B.shape and np.array_equal(A.indptr, B.indptr)
                 and np.array_equal(A.indices, B.indices)
                 and np.array_equal(A.data.view(np.uint64), B.data.view(np.uint64)))
@@ -163,6 +164,9 @@ def test_blocks_of_the_tangent_in_parts_are_the_gathered_blocks(model):
             want = _Blocks(free, fixed).split(P.rest)  # gathered from the whole rest
             assert all(bits(g, w) for g, w in zip(got, want, strict=True))
             assert not pat._part["acc"].any() and not pat._part["seen"].any()
+            # K_fd's product (the stepper's q): the CSR product's bits
+            x = rng.standard_normal(n_fixed)
+            assert np.array_equal((got[1] @ x).view(np.uint64), (want[1] @ x).view(np.uint64))
             # every pair's values given (an evaluation without the linear bonds apart)
             vals = [i.evaluate(sc.contact_U(U)).K_vals for i in sc.interfaces
                     if i.last is not None and len(i.last.K_rows)]

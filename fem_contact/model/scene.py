@@ -230,8 +230,8 @@ class TangentPattern:
         return K
 
     def contact_blocks(self, vals, pairs, lins, free, fixed):
-        """:meth:`contact_matrix`'s blocks ``[free][:, free]`` and ``[free][:, fixed]``
-        (canonical CSR, their data views of one new array), made without the whole
+        """:meth:`contact_matrix`'s blocks ``[free][:, free]`` (CSR) and ``[free][:, fixed]``
+        (CSC), canonical, their data views of one new array, made without the whole
         matrix: ``M``'s rows of the blocks' entries times the values, or the linear
         values' product on those entries (kept per set of them) plus the formed pairs'
         differences added in place. The same bits as the whole matrix's entries gathered
@@ -256,9 +256,8 @@ class TangentPattern:
                                          part["where"], Mc.indptr, Mc.indices, Mc.data,
                                          col, corr)
         out, start = [], 0
-        for idx, ptr, shape in part["blocks"]:
-            B = sp.csr_matrix((data[start:start + len(idx)], idx, ptr), shape=shape,
-                              copy=False)
+        for fmt, idx, ptr, shape in part["blocks"]:
+            B = fmt((data[start:start + len(idx)], idx, ptr), shape=shape, copy=False)
             B.has_canonical_format = True
             start += len(idx)
             out.append(B)
@@ -273,6 +272,14 @@ class TangentPattern:
                 or (np.array_equal(part["free"], free) and np.array_equal(part["fixed"], fixed))):
             return part
         maps = block_maps(self.c_indptr, self.c_indices, (self.n, self.n), free, fixed)
+        # K_fd by columns (CSC): its product with the prescribed values' rate, the
+        # stepper's q, visits its few columns instead of every free row (1250 condensed
+        # disks: 35000 rows, 4 columns; ~60 -> ~10 us), with the same sums in the same
+        # order (each row's terms in column order, from zero)
+        fpos, fidx, fptr, fshape = maps[1]
+        C = sp.csr_matrix((fpos + 1.0, fidx, fptr), shape=fshape).tocsc()
+        C.sort_indices()
+        maps[1] = (C.data.astype(np.int64) - 1, C.indices, C.indptr, fshape)
         pos = np.concatenate([m[0] for m in maps])
         where = np.full(len(self.hit), -1, dtype=np.int64)
         where[pos] = np.arange(len(pos))
@@ -282,7 +289,8 @@ class TangentPattern:
             self._M_csc = self.M.tocsc()
         self._part = part = {
             "free": free, "fixed": fixed, "pos": pos, "where": where, "M": Mb,
-            "blocks": [m[1:] for m in maps], "lin": None,
+            "blocks": [(sp.csr_matrix, *maps[0][1:]), (sp.csc_matrix, *maps[1][1:])],
+            "lin": None,
             "acc": np.zeros(len(pos)), "seen": np.zeros(len(pos), dtype=bool)}
         return part
 

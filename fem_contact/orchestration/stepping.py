@@ -222,7 +222,7 @@ class _Blocks:
     def split(self, K):
         """(K_ff, K_fd) of the CSR matrix K; of a SplitMatrix, K_ff a SplitMatrix (the
         bodies' blocks formed once per run, the rest's as its maker offers them, or
-        gathered as a CSR tangent's)."""
+        gathered as a CSR tangent's; K_fd then by columns where the maker's is)."""
         if isinstance(K, SplitMatrix):
             if self._bodies is None or self._bodies[0] is not K.bodies:
                 self._bodies = (K.bodies, *_Blocks(self.free, self.fixed).split(K.bodies))
