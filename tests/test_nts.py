@@ -273,3 +273,30 @@ def test_partly_bonded_interface_tangent_fd(algorithm):
     J = _fd_global(sc, U, 1e-11)
     K = K.toarray()
     assert np.allclose(K, J, rtol=1e-4, atol=1e-5 * np.abs(K).max())
+
+
+def test_compiled_fixed_frame_tangents_are_element_vectors_bit_for_bit():
+    """elastoplastic_jit.fixed_frame_tangents (the formed bonds' tangents): the tangents
+    of nts.element_vectors for pairs with fixed frames, bit for bit, for a subset of the
+    pairs, a general D (all four entries, signed zeros, a NaN) and per-pair weights."""
+    from fem_contact.kernels import elastoplastic_jit as jit
+
+    if not jit.AVAILABLE:
+        pytest.skip("numba not installed")
+    rng = np.random.default_rng(11)
+    m = 40
+    dg, ds = rng.standard_normal((m, 6)), rng.standard_normal((m, 6))
+    D = rng.standard_normal((m, 2, 2)) * 1e9
+    D[3] = [[-0.0, 0.0], [0.0, -0.0]]
+    D[5, 0, 1] = np.nan
+    w = rng.random(m) * 1e-7
+    a = np.sort(rng.choice(m, 17, replace=False))
+    kin = nts.Kinematics(np.zeros(len(a)), np.zeros(len(a)), np.zeros(len(a)),
+                         np.zeros((len(a), 2)), np.zeros((len(a), 2)), np.ones(len(a)),
+                         dg[a], ds[a], np.zeros((0, 6, 6)), np.zeros((0, 6, 6)),
+                         fixed=np.ones(len(a), dtype=bool))
+    sn, tau = rng.standard_normal(len(a)), rng.standard_normal(len(a))
+    want = nts.element_vectors(kin, sn, tau, D[a], w[a], 2.5e-4, 1.5e-4)[1]
+    got = jit.fixed_frame_tangents(a, dg, ds, D, w, 2.5e-4, 1.5e-4)
+    assert got.shape == want.shape
+    assert np.array_equal(got.view(np.uint64), want.view(np.uint64))

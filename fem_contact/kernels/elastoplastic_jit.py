@@ -478,6 +478,37 @@ def bonds(U, pdofs, l_n, l_t, idx, epsnp0, etp0, ac0, atn0, as0, bonded, broken0
 
 
 @_jit_entry
+def fixed_frame_tangents(a, dg, ds, D, w, l_n, l_t):
+    """The tangents (k, 6, 6) of pairs ``a`` whose frames are fixed (bonds: no Hessian
+    terms), from the full arrays of gap and slip gradients ``dg``, ``ds`` (m, 6), the law's
+    ``D`` (m, 2, 2) and the weights ``w`` (m,): ``w (ds (x) dtau - dg (x) dsig)`` with
+    ``dsig = D_nn deps_n + D_nt deps_t``, ``dtau = D_tn deps_n + D_tt deps_t``, ``deps_n =
+    -dg / l_n``, ``deps_t = ds / l_t``: ``nts.element_vectors``' expressions, each product
+    and sum in its order (the same bits; tested), without gathering the pairs' rows into
+    arrays of their own (the formed bonds' tangents of ``tangent_of_last``)."""
+    k = a.shape[0]
+    K = np.empty((k, 6, 6))
+    dsig = np.empty(6)
+    dtau = np.empty(6)
+    for q in range(k):
+        p = a[q]
+        d00 = D[p, 0, 0]
+        d01 = D[p, 0, 1]
+        d10 = D[p, 1, 0]
+        d11 = D[p, 1, 1]
+        for j in range(6):
+            en = -dg[p, j] / l_n
+            et = ds[p, j] / l_t
+            dsig[j] = d00 * en + d01 * et
+            dtau[j] = d10 * en + d11 * et
+        wp = w[p]
+        for i in range(6):
+            for j in range(6):
+                K[q, i, j] = wp * (ds[p, i] * dtau[j] - dg[p, i] * dsig[j])
+    return K
+
+
+@_jit_entry
 def tied(U, pdofs, l_n, l_t, idx, bonded, E_n, E_t, weights, dg, ds, gd, sd, sigma_n, tau, D,
          flags, lin, res, t_eps_t, t_etp, scatter, rc):
     """The bonded pairs of a glued interface (:class:`~fem_contact.kernels.laws.TiedPenalty`)

@@ -856,6 +856,14 @@ class ContactInterface:
                 K_pairs = np.flatnonzero(~lin_ok)
             K_lin = tp.lin
             a = K_pairs
+            if (len(a) and elastoplastic_jit.ENABLED and elastoplastic_jit.AVAILABLE
+                    and kin.fixed is not None and bool(kin.fixed[a].all())
+                    and np.ndim(law.l_n) == 0 and np.ndim(law.l_t) == 0):
+                # bonds only (fixed frames): compiled, the same expressions
+                Ke = elastoplastic_jit.fixed_frame_tangents(
+                    a, kin.dg, kin.ds, D, np.asarray(weights, dtype=float), float(law.l_n),
+                    float(law.l_t))
+                return self._tangent_entries(pdofs, Ke, K_pairs, K_lin)
             # the free pairs (after the bonds) are all in K_pairs: their Hessians too
             kin_a = None if not len(a) else nts.Kinematics(
                 kin.g[a], kin.xi[a], kin.s[a], kin.normal[a], kin.tangent[a],
@@ -866,6 +874,10 @@ class ContactInterface:
         elif Ke is None:
             Ke = nts.element_vectors(kin, out.sigma_n, out.tau, out.D, weights, law.l_n,
                                      law.l_t)[1]
+        return self._tangent_entries(pdofs, Ke, K_pairs, K_lin)
+
+    def _tangent_entries(self, pdofs, Ke, K_pairs, K_lin):
+        """:meth:`_tangent_values`' answer for the pairs' DOFs and tangents ``Ke``."""
         # the same pairs on the same segments: the same index arrays (the scene then
         # reuses its tangent's pattern, Scene.TangentPattern)
         kp = self._k_pattern
