@@ -863,21 +863,18 @@ class ContactInterface:
                 Ke = elastoplastic_jit.fixed_frame_tangents(
                     a, kin.dg, kin.ds, D, np.asarray(weights, dtype=float), float(law.l_n),
                     float(law.l_t))
-                return self._tangent_entries(pdofs, Ke, K_pairs, K_lin)
-            # the free pairs (after the bonds) are all in K_pairs: their Hessians too
-            kin_a = None if not len(a) else nts.Kinematics(
-                kin.g[a], kin.xi[a], kin.s[a], kin.normal[a], kin.tangent[a],
-                kin.length[a], kin.dg[a], kin.ds[a], kin.d2g, kin.d2s, fixed=kin.fixed[a])
-            Ke = (np.zeros((0, 6, 6)) if kin_a is None else  # (every pair linear)
-                  nts.element_vectors(kin_a, out.sigma_n[a], out.tau[a], D[a],
-                                      weights[a], law.l_n, law.l_t)[1])
+            elif not len(a):  # every pair linear
+                Ke = np.zeros((0, 6, 6))
+            else:  # the free pairs (after the bonds) are all in K_pairs: their Hessians too
+                kin_a = nts.Kinematics(
+                    kin.g[a], kin.xi[a], kin.s[a], kin.normal[a], kin.tangent[a],
+                    kin.length[a], kin.dg[a], kin.ds[a], kin.d2g, kin.d2s,
+                    fixed=kin.fixed[a])
+                Ke = nts.element_vectors(kin_a, out.sigma_n[a], out.tau[a], D[a],
+                                         weights[a], law.l_n, law.l_t)[1]
         elif Ke is None:
             Ke = nts.element_vectors(kin, out.sigma_n, out.tau, out.D, weights, law.l_n,
                                      law.l_t)[1]
-        return self._tangent_entries(pdofs, Ke, K_pairs, K_lin)
-
-    def _tangent_entries(self, pdofs, Ke, K_pairs, K_lin):
-        """:meth:`_tangent_values`' answer for the pairs' DOFs and tangents ``Ke``."""
         # the same pairs on the same segments: the same index arrays (the scene then
         # reuses its tangent's pattern, Scene.TangentPattern)
         kp = self._k_pattern

@@ -146,7 +146,7 @@ class TangentPattern:
         # where each interface's values start, for values given per pair
         self._offsets = np.concatenate([[0], np.cumsum([len(x) for x in self.rows])])[:-1]
         self._M_csc = None
-        self._rows_ix = None  # arange over M's rows (_contact_values' scatter)
+        self._whole_view = None  # _contact_values' view of all the contact entries
         self._lin = None  # (ids, the linear values, as one vector, M times it)
         self._base_lin = None  # (its self._lin, the constant part plus M times the linear values)
         self._part = None  # contact_blocks' maps for the last split of the unknowns
@@ -157,28 +157,42 @@ class TangentPattern:
         return (self.base is base and _same_arrays(self.rows, rows)
                 and _same_arrays(self.cols, cols))
 
-    def _contact_values(self, vals, pairs=None, lins=None):
-        """``M`` times the contact values: ``vals`` one array per interface, all its values;
-        or, where ``pairs[i]`` is given, the values of those pairs only (36 each), the
-        others' being ``lins[i]`` (its bonds' linear tangent, the first of its pairs):
-        then ``M lin`` (formed once per set of linear values) plus ``M`` on the given
-        pairs' columns times their difference from the linear values."""
+    def _contact_values(self, vals, pairs=None, lins=None, part=None):
+        """``M`` times the contact values, on every entry contact reaches or, with ``part``
+        (:meth:`_partition`), on a split's block entries (``M``'s rows of them): ``vals``
+        one array per interface, all its values; or, where ``pairs[i]`` is given, the
+        values of those pairs only (36 each), the others' being ``lins[i]`` (its bonds'
+        linear tangent, the first of its pairs): then ``M lin`` (formed once per set of
+        linear values) plus ``M`` on the given pairs' columns times their difference from
+        the linear values, added in place at the entries they reach (each entry's sum from
+        zero, column after column, as scipy's product of the columns' matrix; without
+        forming that matrix: its slicing was most of the 1250 condensed disks' ~0.7 ms per
+        tangent)."""
+        view = self._whole() if part is None else part
         if pairs is None or all(p is None for p in pairs):
-            return self.M @ (np.concatenate(vals) if vals else np.zeros(0))
+            return view["M"] @ (np.concatenate(vals) if vals else np.zeros(0))
         self._contact_values_lin(lins)
-        M_lin = self._lin[3]
         col, corr = self._formed(vals, pairs)
         if corr is None:  # many pairs formed: M on all values
-            return self.M @ self._all_values(vals, pairs)
-        # M's formed columns times their differences, accumulated as scipy's product of
-        # the columns' matrix would (column after column), without forming that matrix
-        # (its slicing was most of the 1250 condensed disks' ~0.7 ms per tangent here)
-        y = np.zeros(len(M_lin))
-        if self._rows_ix is None:
-            self._rows_ix = np.arange(len(M_lin))
+            return view["M"] @ self._all_values(vals, pairs)
+        if view["lin"] is None or view["lin"][0] is not self._lin:
+            M_lin = self._lin[3]
+            view["lin"] = (self._lin, M_lin if view["pos"] is None else M_lin[view["pos"]])
+        base = view["lin"][1]
+        data = base.copy()
         Mc = self._M_csc
-        dense_jit.add_columns(y, self._rows_ix, Mc.indptr, Mc.indices, Mc.data, col, corr)
-        return M_lin + y
+        dense_jit.add_columns_at(data, base, view["acc"], view["seen"], view["where"],
+                                 Mc.indptr, Mc.indices, Mc.data, col, corr)
+        return data
+
+    def _whole(self):
+        """:meth:`_contact_values`' view of every entry contact reaches (M's own rows)."""
+        if self._whole_view is None:
+            nh = len(self.hit)
+            self._whole_view = {"M": self.M, "pos": None, "where": np.arange(nh),
+                                "lin": None, "acc": np.zeros(nh),
+                                "seen": np.zeros(nh, dtype=bool)}
+        return self._whole_view
 
     def _contact_values_lin(self, lins):
         """``M`` times the linear values (``lins``, one array per interface or None), made
@@ -232,29 +246,12 @@ class TangentPattern:
     def contact_blocks(self, vals, pairs, lins, free, fixed):
         """:meth:`contact_matrix`'s blocks ``[free][:, free]`` (CSR) and ``[free][:, fixed]``
         (CSC), canonical, their data views of one new array, made without the whole
-        matrix: ``M``'s rows of the blocks' entries times the values, or the linear
-        values' product on those entries (kept per set of them) plus the formed pairs'
-        differences added in place. The same bits as the whole matrix's entries gathered
-        (tested); on the 1250 condensed disks (255 k contact entries) the whole matrix and
-        its gather were ~1 ms of each tangent's outside the solve."""
+        matrix (:meth:`_contact_values` on the blocks' entries): the same bits as the
+        whole matrix's entries gathered (tested). On the 1250 condensed disks (255 k
+        contact entries) the whole matrix and its gather were ~1 ms of each tangent's
+        outside the solve."""
         part = self._partition(free, fixed)
-        if pairs is None or all(p is None for p in pairs):
-            data = part["M"] @ (np.concatenate(vals) if vals else np.zeros(0))
-        else:
-            self._contact_values_lin(lins)
-            M_lin = self._lin[3]
-            col, corr = self._formed(vals, pairs)
-            if corr is None:  # many pairs formed: M on all values
-                data = part["M"] @ self._all_values(vals, pairs)
-            else:
-                if part["lin"] is None or part["lin"][0] is not self._lin:
-                    part["lin"] = (self._lin, M_lin[part["pos"]])
-                base = part["lin"][1]
-                data = base.copy()
-                Mc = self._M_csc
-                dense_jit.add_columns_at(data, base, part["acc"], part["seen"],
-                                         part["where"], Mc.indptr, Mc.indices, Mc.data,
-                                         col, corr)
+        data = self._contact_values(vals, pairs, lins, part)
         out, start = [], 0
         for fmt, idx, ptr, shape in part["blocks"]:
             B = fmt((data[start:start + len(idx)], idx, ptr), shape=shape, copy=False)
