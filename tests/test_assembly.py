@@ -876,6 +876,45 @@ def test_bench_residual_table_times_compiled_and_numpy():
     assert float(build[4]) > 0
 
 
+def test_bench_specimen_alternates_rounds_and_takes_medians():
+    """`fem-contact bench specimen --repeat 2` on 4 x 8 rigid disks: two rounds of the
+    shipped compression in subprocesses, the wall time and the share outside the solve
+    their medians (of every round's own summary), the same path in both rounds (the runs
+    are deterministic); a --case that is not shipped is bad input naming the option."""
+    import statistics
+
+    from fem_contact.errors import CaseError
+    from fem_contact.interfaces import bench_specimen as bs
+
+    (row,) = bs.bench_specimen(("tuff_macro_compression",), ("rigid",), vtk=False, repeat=2,
+                               size=(4, 8))
+    assert row["runs"] == 2 and row["status"] == "completed" and row["same_path"]
+    assert row["dofs"] == 3 * 32 + 4  # 32 disks and the platens' prescribed motion
+    assert row["wall"] == statistics.median(row["walls"]) and all(w > 0 for w in row["walls"])
+    assert row["outside"] == statistics.median(row["outsides"])
+    assert all(0.0 < o < 1.0 for o in row["outsides"])
+    assert 0.0 < row["split"]["linear_solve"] < row["wall"]
+    (line,) = bs.specimen_table([row]).splitlines()[2:]
+    cells = [c.strip() for c in line.strip("|").split("|")]
+    assert cells[:5] == ["tuff_macro_compression", "rigid", "100", "completed", "2"]
+    assert cells[-1] == "yes"
+    with pytest.raises(CaseError, match="--case.*'no_such_case'"):
+        bs.bench_specimen(("no_such_case",), ("rigid",))
+    with pytest.raises(CaseError, match="--case.*'no_such_case'"):
+        bs.bench_contact_mesh("no_such_case")
+
+
+def test_bench_with_a_case_that_is_not_shipped_is_bad_input(capsys):
+    """`fem-contact bench specimen|contact_mesh --case NAME` with no cases/NAME.toml: exit 2
+    and one line naming the option (it was a traceback of the subprocess' error)."""
+    from fem_contact.interfaces.cli import main
+
+    for name in ("specimen", "contact_mesh"):
+        assert main(["bench", name, "--case", "no_such_case", "--quick"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--case" in err[0] and "no_such_case" in err[0]
+
+
 def test_bench_snapshot_stores_the_condensed_displacements():
     """`fem-contact bench snapshot` on 6 x 12 disks: a row per model, file and threshold;
     at the shipped threshold the condensed disks' bodies file stores its padded

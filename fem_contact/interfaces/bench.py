@@ -478,7 +478,10 @@ def main(args) -> int:
             sizes = bs.SIZES[:3] if args.quick else bs.SIZES
             text = bs.scaling_table(*bs.bench_scaling(models, sizes, repeat=args.repeat))
         elif args.name == "specimen":
-            text = bs.specimen_table(bs.bench_specimen(models=models))
+            cases = ((args.case,) if args.case
+                     else ("tuff_macro_compression", "tuff_macro_tension"))
+            text = bs.specimen_table(bs.bench_specimen(
+                cases, models, repeat=args.repeat, size=(6, 12) if args.quick else None))
         else:
             text = bs.models_table(bs.bench_models())
     else:

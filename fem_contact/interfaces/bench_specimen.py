@@ -6,9 +6,11 @@
   1250 and 5000 disks for each body model, at an elastic state; the exponent ``p`` of a
   least-squares fit ``time ~ n_disks^p``. Medians of ``--repeat``.
 * ``specimen``: the shipped macro cases from start to the stop criterion (half the peak on
-  the post-peak branch), each in a subprocess of its own: wall time, steps, Newton
-  iterations, peak memory (the subprocess' max RSS), the split of time into contact
-  evaluation, assembly, linear solve and output (``summary.json: time_split``), the peak.
+  the post-peak branch), each in a subprocess of its own, ``--repeat`` rounds alternating
+  over the variants: wall time and the share of it outside the linear solve (medians and
+  ranges), steps, Newton iterations, peak memory (the subprocess' max RSS), the split of
+  time into contact evaluation, assembly, linear solve and output (``summary.json:
+  time_split``, medians), the peak.
 * ``models``: speed against error on a 10 x 20 specimen: rigid, condensed, full P1 and P2
   disks, against the finest full model (P2, contact mesh halved): time, peak stress and its
   deviation, the deviation of the ascending branch and of the strain at the peak.
@@ -36,6 +38,20 @@ log = logging.getLogger(__name__)
 ROOT = Path(__file__).resolve().parents[2]
 MACRO = ROOT / "cases" / "tuff_macro_compression.toml"
 SIZES = ((7, 14), (14, 28), (25, 50), (50, 100))
+
+
+def shipped_case(name: str) -> Path:
+    """The path of a shipped case by its name (``cases/NAME.toml``); a
+    :class:`~fem_contact.errors.CaseError` naming ``--case`` and the shipped ones if there
+    is none (a checkout's ``cases/``: the benchmarks run from a checkout)."""
+    from fem_contact.errors import CaseError
+
+    path = ROOT / "cases" / f"{name}.toml"
+    if not path.is_file():
+        names = sorted(p.stem for p in (ROOT / "cases").glob("*.toml"))
+        raise CaseError(f"no shipped case {name!r} (cases/: {', '.join(names) or 'none'})",
+                        key="--case")
+    return path
 
 
 def specimen_overrides(nx, ny, radius=5.0e-4, thickness=1.0e-3):
@@ -175,44 +191,76 @@ def _peak(summary):
 
 
 def bench_specimen(cases=("tuff_macro_compression", "tuff_macro_tension"),
-                   models=("rigid", "condensed"), vtk=False):
-    rows = []
+                   models=("rigid", "condensed"), vtk=True, repeat=1, size=None):
+    """Each shipped case with each body model, ``repeat`` rounds, alternating (one run of
+    every variant per round, so that the machine's drift falls on all of them alike); each
+    run in a subprocess of its own. ``vtk``: the cases' own output (``True``: as shipped,
+    what the issue's targets are about), or none. ``size``: ``(nx, ny)`` to resize the
+    specimen (:func:`specimen_overrides`; the shipped 25 x 50 when None). Rows per
+    variant, with every run's numbers in ``runs`` and the medians beside them."""
+    variants = [(c, m) for c in cases for m in models]
+    paths = {c: shipped_case(c) for c in cases}
+    runs = {v: [] for v in variants}
     with tempfile.TemporaryDirectory() as tmp:
-        for cname in cases:
-            path = ROOT / "cases" / f"{cname}.toml"
-            for model in models:
-                ov = [f'bodies.specimen.model="{model}"',
-                      f"output.vtk={'true' if vtk else 'false'}"]
-                s, rss, wall = run_in_subprocess(path, ov, Path(tmp) / f"{cname}-{model}")
-                ts = s.get("time_split", {})
-                peak, _ = _peak(s)
-                rows.append({"case": cname, "model": model, "status": s["status"],
-                             "wall": s.get("wall_time"), "process_wall": wall,
-                             "build": s.get("time_build"), "steps": s.get("steps"),
-                             "iterations": s.get("newton_iterations"),
-                             "cutbacks": s.get("cutbacks"), "rss": rss, "split": ts,
-                             "peak": peak, "dofs": s.get("dofs"),
-                             "message": s.get("message", "")})
+        for k in range(repeat):
+            for cname, model in variants:
+                path = paths[cname]
+                ov = [f'bodies.specimen.model="{model}"']
+                if not vtk:
+                    ov.append("output.vtk=false")
+                if size is not None:
+                    ov += specimen_overrides(*size)
+                s, rss, wall = run_in_subprocess(path, ov, Path(tmp) / f"{cname}-{model}-{k}")
+                log.info("%s, %s, round %d: %s in %.2f s", cname, model, k + 1,
+                         s["status"], s.get("wall_time") or float("nan"))
+                runs[(cname, model)].append((s, rss, wall))
+    rows = []
+    for (cname, model), rr in runs.items():
+        s = rr[-1][0]
+        walls = [r[0].get("wall_time") or float("nan") for r in rr]
+        solves = [(r[0].get("time_split") or {}).get("linear_solve", float("nan")) for r in rr]
+        outside = [(w - ls) / w for w, ls in zip(walls, solves, strict=True)]
+        split = {key: statistics.median((r[0].get("time_split") or {}).get(key, float("nan"))
+                                        for r in rr)
+                 for key in ("contact", "assembly", "linear_solve", "output")}
+        peak, _ = _peak(s)
+        rows.append({"case": cname, "model": model,
+                     "status": "/".join(sorted({r[0]["status"] for r in rr})),
+                     "runs": len(rr), "wall": statistics.median(walls), "walls": walls,
+                     "outside": statistics.median(outside), "outsides": outside,
+                     "process_wall": statistics.median(r[2] for r in rr),
+                     "build": statistics.median(r[0].get("time_build") or 0.0 for r in rr),
+                     "steps": s.get("steps"), "iterations": s.get("newton_iterations"),
+                     "cutbacks": s.get("cutbacks"), "rss": max(r[1] or 0.0 for r in rr),
+                     "split": split, "peak": peak, "dofs": s.get("dofs"),
+                     "same_path": len({(r[0].get("steps"), r[0].get("newton_iterations"),
+                                        _peak(r[0])[0]) for r in rr}) == 1,
+                     "message": s.get("message", "")})
     return rows
 
 
 def specimen_table(rows) -> str:
-    out = ["| case | body model | DOFs | status | wall [s] | build [s] | steps | Newton it. | "
-           "cut-backs | peak RSS [MiB] | contact [s] | assembly [s] | linear solve [s] | "
-           "output [s] | outside solver | peak [MPa] |",
+    """Medians of the rounds (wall and the share outside the linear solve with their range
+    over the rounds); ``same path``: every round took the same steps and iterations to
+    the same peak (the runs are deterministic)."""
+    out = ["| case | body model | DOFs | status | runs | wall [s], median (range) | build [s] | "
+           "steps | Newton it. | cut-backs | peak RSS [MiB] | contact [s] | assembly [s] | "
+           "linear solve [s] | output [s] | outside the solve, median (range) | peak [MPa] "
+           "| same path |",
            "| --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | "
-           "---: | ---: | ---: | ---: |"]
+           "---: | ---: | ---: | ---: | ---: | --- |"]
+    nan = float("nan")
     for r in rows:
         ts = r["split"] or {}
-        w = r["wall"] or float("nan")
-        lin = ts.get("linear_solve", float("nan"))
+        walls, outs = r.get("walls") or [r["wall"]], r.get("outsides") or [r["outside"]]
         out.append(
-            f"| {r['case']} | {r['model']} | {r['dofs']} | {r['status']} | {w:.1f} | "
-            f"{r['build'] or 0:.1f} | {r['steps']} | {r['iterations']} | {r['cutbacks']} | "
-            f"{r['rss'] or float('nan'):.0f} | {ts.get('contact', float('nan')):.1f} | "
-            f"{ts.get('assembly', float('nan')):.1f} | {lin:.1f} | "
-            f"{ts.get('output', float('nan')):.1f} | {(w - lin) / w:.0%} | "
-            f"{(r['peak'] or float('nan')) * 1e-6:.4f} |")
+            f"| {r['case']} | {r['model']} | {r['dofs']} | {r['status']} | {r['runs']} | "
+            f"{r['wall']:.2f} ({min(walls):.2f}-{max(walls):.2f}) | {r['build'] or 0:.2f} | "
+            f"{r['steps']} | {r['iterations']} | {r['cutbacks']} | {r['rss'] or nan:.0f} | "
+            f"{ts.get('contact', nan):.2f} | {ts.get('assembly', nan):.2f} | "
+            f"{ts.get('linear_solve', nan):.2f} | {ts.get('output', nan):.2f} | "
+            f"{r['outside']:.1%} ({min(outs):.1%}-{max(outs):.1%}) | "
+            f"{(r['peak'] or nan) * 1e-6:.4f} | {'yes' if r['same_path'] else 'NO'} |")
     return "\n".join(out)
 
 
@@ -310,7 +358,7 @@ def bench_contact_mesh(case="tuff_macro_compression", model="rigid", values=CONT
     finest (the smallest value). Rows: h_contact, slave nodes, status, wall, steps,
     iterations, peak, its deviation, the strain at the peak's, the ascending branch's, and
     the post-peak strains at :data:`FRACTIONS` of the peak (largest relative deviation)."""
-    path = ROOT / "cases" / f"{case}.toml"
+    path = shipped_case(case)
     res = []
     with tempfile.TemporaryDirectory() as tmp:
         for h in values:

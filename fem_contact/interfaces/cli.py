@@ -133,10 +133,12 @@ def _parser():
                    help="scaling/specimen/snapshot: body models (default rigid,condensed); "
                         "contact_mesh: one (default rigid)")
     b.add_argument("--case", default=None, metavar="NAME",
-                   help="contact_mesh: the shipped case (default tuff_macro_compression)")
+                   help="contact_mesh: the shipped case (default tuff_macro_compression); "
+                        "specimen: one of the macro cases (default both)")
     b.add_argument("--repeat", type=int, default=3)
     b.add_argument("--out", type=Path, default=None, help="also write the table (Markdown)")
-    b.add_argument("--quick", action="store_true", help="fewer refinements")
+    b.add_argument("--quick", action="store_true",
+                   help="fewer refinements (specimen: a 6 x 12 specimen)")
     _study_parsers(sub)
     return p
 
