@@ -41,12 +41,53 @@ def test_progress_callback_reports_steps_iterations_and_cutbacks(tmp_path, capsy
     assert steps[-1].fraction == 1.0 and steps[-1].time == pytest.approx(1.0)
     assert all(0 < a.fraction <= b.fraction for a, b in zip(steps, steps[1:], strict=False))
     assert steps[-1].total_iterations == summary["newton_iterations"]
-    assert steps[-1].cutbacks == summary["cutbacks"]
+    assert steps[-1].retries == (summary["cutbacks"] + summary["jump_refinements"]
+                                 + summary["freeze_retries"])
     retries = [p for p in events if p.event == "attempt"]
-    assert retries and retries[0].step == 0 and retries[0].cutbacks == 1
+    assert retries and retries[0].step == 0 and retries[0].retries == 1
     assert all(b.elapsed >= a.elapsed for a, b in zip(events, events[1:], strict=False))
     out, err = capsys.readouterr()
     assert out == "" and err == ""  # library code does not print
+
+
+def test_every_retry_is_an_attempt_of_its_own(tmp_path, caplog):
+    """The 4 x 8 macro compression retries steps in all three ways: cut-backs (failed
+    attempts), refinements (converged attempts taken again smaller) and freeze retries
+    (cycling attempts taken again with breakage frozen). Each attempt has its own
+    (step, attempt) in newton.csv (numbered 0, 1, ... within the step; its iterations 0, 1,
+    ... once), and the progress callback's and run.log's retries are the summary's three
+    counts together (a refinement was numbered as the attempt before it, so that two
+    attempts' rows ran together under one number and run.log's 'cut-backs' disagreed with
+    summary.json's)."""
+    import csv
+    import re
+
+    from fem_contact.interfaces.bench_specimen import specimen_overrides
+
+    case = load_case(REPO / "cases" / "tuff_macro_compression.toml",
+                     [*specimen_overrides(4, 8), "output.vtk=false"])
+    caplog.set_level(logging.INFO, logger="fem_contact")  # run.log's step lines
+    events: list[RunProgress] = []
+    summary, code = run_case(case, tmp_path / "out", progress=events.append)
+    assert code == 0, summary["message"]
+    cut, ref, frz = (summary[k] for k in ("cutbacks", "jump_refinements", "freeze_retries"))
+    assert cut > 0 and ref > 0 and frz > 0  # every kind of retry is exercised
+    with open(tmp_path / "out" / "newton.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    attempts: dict[tuple[int, int], list[int]] = {}
+    for r in rows:
+        attempts.setdefault((int(r["step"]), int(r["attempt"])), []).append(int(r["iteration"]))
+    assert len(attempts) == summary["steps"] + cut + ref + frz
+    per_step: dict[int, list[int]] = {}
+    for (step, a), its in attempts.items():
+        assert its == list(range(len(its))), (step, a, its)
+        per_step.setdefault(step, []).append(a)
+    assert sorted(per_step) == list(range(1, summary["steps"] + 1))
+    assert all(a == list(range(len(a))) for a in per_step.values())
+    assert events[-1].retries == cut + ref + frz
+    log_text = (tmp_path / "out" / "run.log").read_text()
+    last = re.findall(r"step \d+: .*, (\d+) retries so far", log_text)[-1]
+    assert int(last) == cut + ref + frz
 
 
 def test_progress_line_text():
@@ -54,7 +95,7 @@ def test_progress_line_text():
     assert line.text(200).startswith("case: meshing")
     line(RunProgress("step", 12, 0.45, 1.0, 3, 40, 2, 3.0))
     full = line.text(200)
-    for part in ("step 12", "t 0.45/1 ( 45%)", "Newton 3 (40 in all)", "cut-backs 2",
+    for part in ("step 12", "t 0.45/1 ( 45%)", "Newton 3 (40 in all)", "retries 2",
                  "elapsed", "left"):
         assert part in full, full
     short = line.text(60)
@@ -121,7 +162,7 @@ def test_progress_line_on_a_terminal(tmp_path):
                               "--set", "loading.steps=3", "--set", "output.plots=false"])
     assert rc == 0, term
     assert "completed" in out
-    assert "step " in term and "Newton" in term and "cut-backs 0" in term
+    assert "step " in term and "Newton" in term and "retries 0" in term
     assert "elapsed" in term and "left" in term
     assert "\r" in term or "\x1b[" in term  # the line is redrawn in place
     assert "Traceback" not in term

@@ -201,6 +201,8 @@ def test_sigkill_twice_then_sigint_while_resuming_then_resume_gives_the_uninterr
     assert_readable(out)
     s = _summary(out)
     assert s["status"] == "interrupted" and "--resume" in s["message"]
+    for k in ("cutbacks", "jump_refinements", "freeze_retries"):  # the stepper's counts so far
+        assert isinstance(s[k], int) and 0 <= s[k] <= _summary(ref)[k], k
     third = resume_point(load_case(TUFF, EVERY), out)
     assert second.step + 5 <= third.step < 40 and s["steps"] >= third.step
     p = _resume(TUFF, out, EVERY, tmp_path)

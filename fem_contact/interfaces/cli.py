@@ -309,8 +309,9 @@ def _clock(seconds: float) -> str:
 
 class _ProgressLine:
     """One updating line on stderr (rich's Live display): step, load level (pseudo-time),
-    Newton iterations, cut-backs, elapsed and estimated remaining time; shortened to fit
-    the terminal. The estimate is the pseudo-time rate over the last minute of steps."""
+    Newton iterations, retried attempts (RunProgress.retries), elapsed and estimated
+    remaining time; shortened to fit the terminal. The estimate is the pseudo-time rate
+    over the last minute of steps."""
 
     WINDOW = 60.0  # [s] of wall time the rate is measured over
 
@@ -365,12 +366,12 @@ class _ProgressLine:
         pct = 100.0 * p.fraction
         eta = self._remaining()
         full = (f"{what} {step}  t {p.time:.4g}/{p.end_time:.4g} ({pct:3.0f}%)  Newton "
-                f"{p.iterations} ({p.total_iterations} in all)  cut-backs {p.cutbacks}  "
+                f"{p.iterations} ({p.total_iterations} in all)  retries {p.retries}  "
                 f"{elapsed} elapsed, ~{eta} left")
         if len(full) + 2 <= width:
             return full
         return (f"{'retry ' if p.event == 'attempt' else ''}step {step} {pct:.0f}% it "
-                f"{p.iterations}/{p.total_iterations} cut {p.cutbacks} {elapsed} ~{eta}")[:width]
+                f"{p.iterations}/{p.total_iterations} retry {p.retries} {elapsed} ~{eta}")[:width]
 
     def __rich__(self):
         from rich.text import Text

@@ -73,8 +73,11 @@ class RunProgress:
     ``event`` is ``"step"`` when a step has converged (``time`` is the pseudo-time reached)
     and ``"attempt"`` when a step is being tried again after a cut-back (``time`` is the
     pseudo-time tried). ``iterations`` are the Newton iterations of that step or attempt;
-    ``total_iterations`` and ``cutbacks`` count the whole run so far; ``elapsed`` is the
-    wall time since :func:`run_case` started [s].
+    ``total_iterations`` and ``retries`` count the whole run so far (``retries``: the
+    attempts that took a step again, whether it had failed, a cut-back, or had converged
+    and was refined or retried with breakage frozen; ``summary.json`` counts these apart:
+    ``cutbacks``, ``jump_refinements``, ``freeze_retries``); ``elapsed`` is the wall time
+    since :func:`run_case` started [s].
     """
 
     event: str
@@ -83,7 +86,7 @@ class RunProgress:
     end_time: float
     iterations: int
     total_iterations: int
-    cutbacks: int
+    retries: int
     elapsed: float
 
     @property
@@ -113,8 +116,7 @@ class _Observer:
         self.curve = []  # (specimen strain, stress) per converged step
         self.steps = 0  # converged steps written
         self.total_iterations = 0
-        self.cutbacks = 0  # attempts that retried a step (the stepper's own count is in
-        # summary.json: it also counts a last attempt that failed)
+        self.retries = 0  # attempts that took a step again (RunProgress.retries)
         self._t_prev = 0.0  # time of the previous converged step (history column dt)
         self._flags_prev: dict[str, np.ndarray] = {}  # its contact flags (.changed)
         self._attempt = None  # (step, attempt) of the Newton rows coming in
@@ -129,7 +131,7 @@ class _Observer:
                 "t_prev": float(self._t_prev),
                 "flags_prev": {k: v.copy() for k, v in self._flags_prev.items()},
                 "steps": int(self.steps), "total_iterations": int(self.total_iterations),
-                "cutbacks": int(self.cutbacks)}
+                "retries": int(self.retries)}
 
     def load_state_dict(self, d) -> None:
         self.curve = [(float(e), float(s)) for e, s in np.asarray(d["curve"])]
@@ -138,7 +140,8 @@ class _Observer:
                             for k, v in d["flags_prev"].items()}
         self.steps = int(d["steps"])
         self.total_iterations = int(d["total_iterations"])
-        self.cutbacks = int(d["cutbacks"])
+        # ("cutbacks": the same count, named so by checkpoints before 2026-12-24)
+        self.retries = int(d["retries"] if "retries" in d else d["cutbacks"])
         self._attempt, self._newton_rows, self._attempt_iterations = None, [], 0
 
     def _checkpoint_head(self, final: bool, step: int, t: float) -> dict:
@@ -201,7 +204,7 @@ class _Observer:
         if self.progress is None:
             return
         self.progress(RunProgress(event, step, float(t), float(self.case.loading.end_time),
-                                  int(iterations), self.total_iterations, self.cutbacks,
+                                  int(iterations), self.total_iterations, self.retries,
                                   time.perf_counter() - self.t_start))
 
     def on_newton(self, step, attempt, t, row):
@@ -209,8 +212,8 @@ class _Observer:
             self.flush_newton()  # the earlier attempt's rows
             retry = self._attempt is not None and self._attempt[0] == step
             self._attempt, self._attempt_iterations = (step, attempt), 0
-            if retry:  # the same step tried again (no on_step since): a cut-back
-                self.cutbacks += 1
+            if retry:  # the same step tried again (no on_step since)
+                self.retries += 1
                 self._report("attempt", step - 1, t, 0)
         if row["iteration"] > 0:
             self.total_iterations += 1
@@ -287,9 +290,9 @@ class _Observer:
         self._attempt = None  # the next Newton rows are a new step's
         self.timing["output"] += time.perf_counter() - t0
         end = self.case.loading.end_time
-        log.info("step %d: t = %.6g (%.1f%% of %.6g), %d Newton iterations, %d cut-backs so "
+        log.info("step %d: t = %.6g (%.1f%% of %.6g), %d Newton iterations, %d retries so "
                  "far", step, t, 100.0 * t / end if end > 0 else 100.0, end, nr.iterations,
-                 self.cutbacks, extra={FILE_ONLY: True})
+                 self.retries, extra={FILE_ONLY: True})
         self._report("step", step, t, nr.iterations)
         return self.stop_reason()
 
@@ -659,6 +662,16 @@ def _finish_ended(case, point, capture, t_start):
     return summary, 0 if summary.get("status") == "completed" else 1
 
 
+def _retry_counts(stepper) -> dict:
+    """summary.json's counts of retried attempts (``cutbacks``, ``jump_refinements``,
+    ``freeze_retries``) of a run that raised, as a completed run's summary has them: the
+    stepper's counts so far; none before the stepper ran."""
+    if stepper is None or not hasattr(stepper, "_ctr"):
+        return {}
+    c = stepper.counters()
+    return {k: c[k] for k in ("cutbacks", "jump_refinements", "freeze_retries")}
+
+
 def _check_fits(ck, sc) -> None:
     """A checkpoint whose saved state does not fit the scene built now: CaseError."""
     try:
@@ -666,8 +679,10 @@ def _check_fits(ck, sc) -> None:
         if np.shape(st["U"]) != (sc.n_dofs,):
             raise ValueError(f"{np.size(st['U'])} DOFs saved, {sc.n_dofs} built")
         sc.load_state_dict(st["scene"])  # loaded again by Stepper.run(resume=...)
-        for k in ("curve", "t_prev", "flags_prev", "steps", "total_iterations", "cutbacks"):
+        for k in ("curve", "t_prev", "flags_prev", "steps", "total_iterations"):
             ck["observer"][k]  # noqa: B018 (present)
+        if "retries" not in ck["observer"]:
+            ck["observer"]["cutbacks"]  # noqa: B018 (an older checkpoint's name)
     except (KeyError, TypeError, ValueError) as exc:
         raise CaseError(f"the checkpoint does not fit the model built from the case ({exc}); "
                         "start again with --overwrite", key="--resume") from exc
@@ -750,6 +765,7 @@ def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, check
         log.info("%s: resuming from the checkpoint of step %d (t = %.6g)", case.case.name,
                  int(ck["step"]), float(ck["time"]))
     code = 1
+    stepper = None
     try:
         if ck is None:
             writer.write_text(CASE, _case_header(case) + _case_body(case))
@@ -785,7 +801,7 @@ def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, check
         if isinstance(exc, OutputError):
             msg += f"; the {obs.steps} step(s) written before are kept"
         summary.update(status="failed", message=msg, steps=obs.steps,
-                       newton_iterations=obs.total_iterations, cutbacks=obs.cutbacks)
+                       newton_iterations=obs.total_iterations, **_retry_counts(stepper))
         code = 1
         log.error("%s", msg, extra={FILE_ONLY: True})
     except KeyboardInterrupt:
@@ -796,7 +812,7 @@ def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, check
         summary.update(status="interrupted",
                        message=f"interrupted after {obs.steps} converged step(s); continue "
                        "with --resume", steps=obs.steps,
-                       newton_iterations=obs.total_iterations, cutbacks=obs.cutbacks)
+                       newton_iterations=obs.total_iterations, **_retry_counts(stepper))
         log.warning("%s: %s", case.case.name, summary["message"], extra={FILE_ONLY: True})
         raise
     finally:

@@ -554,6 +554,7 @@ class Stepper:
         self._ctr = {"step": 0, "it": 0, "cut": 0, "refine": 0, "freeze": 0, "kink": 0,
                      "ref": 0.0, "pmax": 0.0}
         self._frozen = False
+        self._notified = (None, -1)  # (step, attempt) of the last Newton attempt notified
         self._solver_step = None  # the step whose start the solver was told (_begin_attempt)
         self._solver_state = None  # the solver's state_dict at the last step boundary
         self._last_inc = None  # last converged increment of all DOFs
@@ -707,10 +708,29 @@ class Stepper:
             if begin is not None:
                 begin()
 
-    def _notify_newton(self, nr, step, attempt, t):
-        if self.observer is not None and nr is not None and hasattr(self.observer, "on_newton"):
+    def _notify_newton(self, nr, step, t):
+        """The observer's ``on_newton(step, attempt, t, row)`` for each row of a Newton
+        attempt at ``step``; ``attempt`` counts the attempts at that step before this one
+        (every retry: a cut-back, a refinement, a retry with breakage frozen), so that
+        each attempt's rows have a (step, attempt) of their own. An attempt that made no
+        rows (its first tangent singular, ``nr`` None) is counted too: the next one's
+        number skips it."""
+        last_step, last = self._notified
+        attempt = last + 1 if last_step == step else 0
+        self._notified = (step, attempt)
+        if nr is not None and self.observer is not None and hasattr(self.observer,
+                                                                    "on_newton"):
             for row in nr.rows:
                 self.observer.on_newton(step, attempt, row.get("t", t), row)
+
+    def counters(self) -> dict:
+        """The run's counts so far (also while it runs, e.g. when it raised): converged
+        steps, Newton iterations, cut-backs (failed attempts), refinements and freeze
+        retries (converged attempts taken again smaller or with breakage frozen)."""
+        c = getattr(self, "_ctr", None) or {}
+        return {"steps": c.get("step", 0), "newton_iterations": c.get("it", 0),
+                "cutbacks": c.get("cut", 0), "jump_refinements": c.get("refine", 0),
+                "freeze_retries": c.get("freeze", 0)}
 
     def _report_jump(self, t_j, dt_j, P_old, P_new, how, allow_switch, U) -> bool:
         """An accepted unstable jump: a warning in the result, or, under ``auto``, the
@@ -782,7 +802,6 @@ class Stepper:
             self._begin_attempt(U)
             Ud = self.prescribed_values(t_new)
             fun = self._fun(Ud, self.external_forces(t_new))
-            attempt = consecutive
             u_start = U[self.free]
             try:
                 if s.predictor == "tangent" or (s.predictor == "auto"
@@ -805,7 +824,7 @@ class Stepper:
                 reason = str(exc)
             else:
                 reason = nr.reason
-            self._notify_newton(nr, c["step"] + 1, attempt, t_new)
+            self._notify_newton(nr, c["step"] + 1, t_new)
             c["it"] += nr.iterations if nr is not None else 0
             U_try = None
             if nr is not None and nr.converged:
@@ -1051,7 +1070,7 @@ class Stepper:
             else:
                 reason = nr.reason
             t_new = nr.info.get("t", t) if nr is not None else t
-            self._notify_newton(nr, c["step"] + 1, consecutive, t_new)
+            self._notify_newton(nr, c["step"] + 1, t_new)
             c["it"] += nr.iterations if nr is not None else 0
             if (nr is None or not nr.converged) and self._freeze_remedy(reason):
                 continue
@@ -1187,7 +1206,7 @@ class Stepper:
             nr = newton(fun, U[self.free], self.nopts, ref_norm=c["ref"], solver=self.solver)
         except SingularTangentError:
             return None
-        self._notify_newton(nr, c["step"] + 1, 0, t_new)
+        self._notify_newton(nr, c["step"] + 1, t_new)
         c["it"] += nr.iterations
         if not nr.converged:
             self.scene.begin_step(U)
