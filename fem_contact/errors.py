@@ -45,3 +45,20 @@ class ReturnMappingError(SolverError):
 
 class SingularTangentError(SolverError):
     """The global tangent is singular (e.g. an unsupported rigid-body mode)."""
+
+
+def caused_by_interrupt(exc: BaseException) -> bool:
+    """Whether ``exc`` is Ctrl-C (KeyboardInterrupt), or an error it caused. A
+    KeyboardInterrupt raised in Python code that compiled code called back into (numba
+    unpickling a kernel's constants the first time it runs) reaches the caller as a
+    ``SystemError`` ("returned a result with an exception set") whose cause chain holds
+    it (seen in CI: a SIGINT during a run's first low-rank update exited 1 with a
+    traceback instead of 130)."""
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return False

@@ -279,6 +279,66 @@ def test_resume_of_path_following_in_process(tmp_path, path, extra, steps):
         assert read_checkpoint(tmp_path / "k23" / "checkpoint.npz")["final"]
 
 
+def _wrapped_interrupt():
+    """Ctrl-C as compiled code hands it on when it lands in a Python call-back (numba
+    unpickling a kernel's constants): a SystemError whose cause is the KeyboardInterrupt."""
+    try:
+        raise KeyboardInterrupt
+    except KeyboardInterrupt as ki:
+        try:
+            raise SystemError("<function _numba_unpickle> returned a result with an "
+                              "exception set") from ki
+        except SystemError as exc:
+            return exc
+
+
+def test_ctrl_c_inside_compiled_code_is_an_interrupt(tmp_path, monkeypatch, capsys):
+    """Ctrl-C that reaches the run as numba's SystemError (its cause the
+    KeyboardInterrupt; in CI a SIGINT during a run's first low-rank update exited 1 with a
+    traceback) is an interrupt: the summary says so, the last converged step's checkpoint
+    is kept and resumes to the uninterrupted run's files; the CLI exits 130 with its
+    message. A SystemError of another cause is not taken for one."""
+    from fem_contact.errors import caused_by_interrupt
+    from fem_contact.orchestration import stepping
+
+    sets = [*SOFT, "loading.steps=12"]
+    ref = tmp_path / "ref"
+    run_case(load_case(BLOCK, sets), ref)
+    out = tmp_path / "out"
+
+    def stop(p):
+        if p.event == "step" and p.step == 5:
+            raise _wrapped_interrupt()
+
+    with pytest.raises(KeyboardInterrupt):
+        run_case(load_case(BLOCK, sets), out, progress=stop)
+    assert _summary(out)["status"] == "interrupted"
+    assert resume_point(load_case(BLOCK, sets), out).step == 4
+    run_case(load_case(BLOCK, sets), out, resume=True)
+    assert_same_results(ref, out)
+    # through the CLI: exit 130 and the resume hint, no traceback
+    real = stepping.Stepper._accept
+
+    def accept(self, *a, **k):
+        if self._ctr["step"] == 3:
+            raise _wrapped_interrupt()
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(stepping.Stepper, "_accept", accept)
+    sets_cli = [x for s_ in sets for x in ("--set", s_)]
+    assert main(["run", str(BLOCK), "--out", str(tmp_path / "cli"), "--quiet",
+                 *sets_cli]) == 130
+    err = capsys.readouterr().err
+    assert "interrupted" in err and "--resume" in err and "Traceback" not in err
+    assert _summary(tmp_path / "cli")["status"] == "interrupted"
+    assert not caused_by_interrupt(SystemError("another cause"))
+    monkeypatch.setattr(stepping.Stepper, "_accept",
+                        lambda self, *a, **k: (_ for _ in ()).throw(SystemError("a bug")))
+    with pytest.raises(SystemError, match="a bug"):
+        run_case(load_case(BLOCK, sets), tmp_path / "bug")
+    assert _summary(tmp_path / "bug")["status"] == "failed"
+
+
 def test_checkpoints_kept_back_by_the_interval(tmp_path, monkeypatch):
     """With ``output.checkpoint_interval`` longer than the run, only the first converged
     step's checkpoint is written while it runs; each later boundary's state is kept back,

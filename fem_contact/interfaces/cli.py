@@ -25,7 +25,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from fem_contact.errors import CaseError, FemContactError
+from fem_contact.errors import CaseError, FemContactError, caused_by_interrupt
 
 log = logging.getLogger("fem_contact")
 
@@ -283,6 +283,11 @@ def main(argv=None) -> int:
         print(f"fem-contact: failed: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
+        print("fem-contact: interrupted", file=sys.stderr)
+        return 130
+    except SystemError as exc:  # Ctrl-C inside compiled code's call-back (errors.py)
+        if not caused_by_interrupt(exc):
+            raise
         print("fem-contact: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:  # e.g. `fem-contact check CASE | head`

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fem_contact.errors import CaseError, FemContactError
+from fem_contact.errors import CaseError, FemContactError, caused_by_interrupt
 from fem_contact.interfaces.output import (
     CASE,
     CHECKPOINT,
@@ -804,7 +804,9 @@ def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, check
                        newton_iterations=obs.total_iterations, **_retry_counts(stepper))
         code = 1
         log.error("%s", msg, extra={FILE_ONLY: True})
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, SystemError) as exc:
+        if not caused_by_interrupt(exc):  # (a SystemError of another cause: a bug)
+            raise
         try:
             obs.flush_checkpoint()  # the last converged step's, if it was kept back
         except FemContactError as exc:
@@ -814,7 +816,9 @@ def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, check
                        "with --resume", steps=obs.steps,
                        newton_iterations=obs.total_iterations, **_retry_counts(stepper))
         log.warning("%s: %s", case.case.name, summary["message"], extra={FILE_ONLY: True})
-        raise
+        if isinstance(exc, KeyboardInterrupt):
+            raise
+        raise KeyboardInterrupt from exc  # Ctrl-C inside compiled code's call-back
     finally:
         summary["time_build"] = t_build  # (wall_time: once the last files are written)
         summary["time_output"] = obs.timing["output"]

@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from fem_contact.errors import CaseError, FemContactError
+from fem_contact.errors import CaseError, FemContactError, caused_by_interrupt
 
 log = logging.getLogger(__name__)
 
@@ -426,6 +426,8 @@ def _execute(task: RunTask) -> dict:
     except KeyboardInterrupt:
         raise
     except Exception as exc:  # the run's failure is the variant's, not the study's
+        if caused_by_interrupt(exc):  # Ctrl-C inside compiled code's call-back
+            raise KeyboardInterrupt from exc
         if isinstance(exc, CaseError):
             msg = f"bad input: {exc}"
         elif isinstance(exc, FemContactError):
