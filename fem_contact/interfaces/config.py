@@ -1431,8 +1431,8 @@ def _check_assembly(case: Case, body: AssemblyBody, bkey: str) -> None:
         raise CaseError(f"h {_num(body.h)} exceeds {what} {_num(body.r_min)}",
                         key=f"{bkey}.h")
     if body.packing != "random" and body.jitter >= 0.25 * body.radius:
-        raise CaseError(f"jitter {_num(body.jitter)} must be below a quarter of the radius",
-                        key=f"{bkey}.jitter")
+        raise CaseError(f"jitter {_num(body.jitter)} m must be below a quarter of the radius "
+                        f"({_num(0.25 * body.radius)} m)", key=f"{bkey}.jitter")
     if body.packing == "random":
         # two disks of the smallest class touching each other and a disk of the largest
         # one are 2 asin(r_min / (r_max + r_min)) apart seen from its centre: the closest
