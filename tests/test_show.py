@@ -317,3 +317,33 @@ def test_usage_errors_are_one_line(capsys, hertz_run):
     assert err.strip().splitlines() == [
         "fem-contact: error: argument --step: not an integer: 'last' "
         "(see fem-contact show --help)"]
+
+
+def test_steps_are_shown_at_their_load_factor_under_path_following(tmp_path_factory,
+                                                                    capsys, tmp_path):
+    """Under path following the .pvd's time of a step is its number (the load factor falls
+    on a snap-back and ParaView would play the series out of order); `show` titles a step
+    and lists the steps with the load factor from history.csv instead (it titled the
+    macro compression's last picture "step 175, t = 175"). Without a readable history,
+    the series' own times."""
+    from fem_contact.interfaces.output import read_history
+
+    sets = ["materials.grain.E=3e9", "loading.amplitudes.programme=[[0.0,0.0],[1.0,-60.0]]",
+            'solver.path={method="arc_length"}', "loading.steps=8", "output.plots=false"]
+    out = _run(tmp_path_factory, "uniform_block.toml", *[x for s in sets for x in ("--set", s)])
+    h = read_history(out / "history.csv")
+    load = dict(zip(h["step"].tolist(), h["time"].tolist(), strict=True))
+    res = ResultFolder(out)
+    entries = res.series("bodies")
+    assert len(entries) >= 2
+    for step, t, _ in entries:
+        assert t == load[step] and t != float(step)
+    last = entries[-1][0]
+    assert res.frame(last).time == load[last]
+    rc, text, _ = cli(capsys, "show", out, "--list")
+    assert rc == 0 and f"{last} (t = {load[last]:.6g})" in text
+    bare = tmp_path / "bare"
+    shutil.copytree(out, bare)
+    (bare / "history.csv").unlink()
+    assert [t for _, t, _ in ResultFolder(bare).series("bodies")] == [
+        float(s) for s, _, _ in entries]

@@ -165,8 +165,24 @@ class ResultFolder:
                         if (self.path / "summary.json").is_file() else
                         " (is this the output folder of a run?)")
                 raise CaseError(f"no {name}.pvd in the result folder{hint}", key=str(pvd))
-            self._series[name] = _read_pvd(pvd)
+            times = self._history_times()
+            self._series[name] = [(st, times.get(st, t), f) for st, t, f in _read_pvd(pvd)]
         return self._series[name]
+
+    def _history_times(self) -> dict[int, float]:
+        """Each converged step's load factor (pseudo-time) from ``history.csv``: the
+        ``.pvd``'s time is the step number under path following (docs/outputs.md), where
+        the load factor falls on a snap-back. Empty when there is no readable history (the
+        ``.pvd``'s times then)."""
+        path = self.path / "history.csv"
+        if not path.is_file():
+            return {}
+        try:
+            h = read_history(path)
+            return {int(s): float(t) for s, t in zip(h["step"], h["time"], strict=True)}
+        except (OSError, KeyError, ValueError, TypeError) as exc:
+            log.warning("%s: %s; the steps' times are the series' own", path, exc)
+            return {}
 
     @property
     def steps(self) -> list[int]:
