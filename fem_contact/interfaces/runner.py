@@ -71,13 +71,13 @@ class RunProgress:
     """What a ``progress`` callback of :func:`run_case` is given.
 
     ``event`` is ``"step"`` when a step has converged (``time`` is the pseudo-time reached)
-    and ``"attempt"`` when a step is being tried again after a cut-back (``time`` is the
-    pseudo-time tried). ``iterations`` are the Newton iterations of that step or attempt;
+    and ``"attempt"`` when a step is being tried again (``time`` is the pseudo-time
+    tried). ``iterations`` are the Newton iterations of that step or attempt;
     ``total_iterations`` and ``retries`` count the whole run so far (``retries``: the
-    attempts that took a step again, whether it had failed, a cut-back, or had converged
-    and was refined or retried with breakage frozen; ``summary.json`` counts these apart:
-    ``cutbacks``, ``jump_refinements``, ``freeze_retries``); ``elapsed`` is the wall time
-    since :func:`run_case` started [s].
+    attempts that took a step again, after one that failed, smaller or with bond breakage
+    frozen, or after one that converged and was refined; ``summary.json`` counts these
+    apart: ``cutbacks``, ``freeze_retries``, ``jump_refinements``); ``elapsed`` is the
+    wall time since :func:`run_case` started [s].
     """
 
     event: str
@@ -666,9 +666,9 @@ def _retry_counts(stepper) -> dict:
     """summary.json's counts of retried attempts (``cutbacks``, ``jump_refinements``,
     ``freeze_retries``) of a run that raised, as a completed run's summary has them: the
     stepper's counts so far; none before the stepper ran."""
-    if stepper is None or not hasattr(stepper, "_ctr"):
+    c = stepper.counters() if stepper is not None else None
+    if c is None:
         return {}
-    c = stepper.counters()
     return {k: c[k] for k in ("cutbacks", "jump_refinements", "freeze_retries")}
 
 

@@ -723,14 +723,16 @@ class Stepper:
             for row in nr.rows:
                 self.observer.on_newton(step, attempt, row.get("t", t), row)
 
-    def counters(self) -> dict:
-        """The run's counts so far (also while it runs, e.g. when it raised): converged
-        steps, Newton iterations, cut-backs (failed attempts), refinements and freeze
-        retries (converged attempts taken again smaller or with breakage frozen)."""
-        c = getattr(self, "_ctr", None) or {}
-        return {"steps": c.get("step", 0), "newton_iterations": c.get("it", 0),
-                "cutbacks": c.get("cut", 0), "jump_refinements": c.get("refine", 0),
-                "freeze_retries": c.get("freeze", 0)}
+    def counters(self) -> dict | None:
+        """The run's counts so far (also while it runs, e.g. when it raised), or None
+        before :meth:`run` began: converged steps, Newton iterations, cut-backs (failed
+        attempts, tried again smaller), refinements (converged attempts taken again
+        smaller) and freeze retries (failed attempts taken again with breakage frozen)."""
+        c = getattr(self, "_ctr", None)
+        if c is None:
+            return None
+        return {"steps": c["step"], "newton_iterations": c["it"], "cutbacks": c["cut"],
+                "jump_refinements": c["refine"], "freeze_retries": c["freeze"]}
 
     def _report_jump(self, t_j, dt_j, P_old, P_new, how, allow_switch, U) -> bool:
         """An accepted unstable jump: a warning in the result, or, under ``auto``, the
