@@ -53,7 +53,7 @@ def caused_by_interrupt(exc: BaseException) -> bool:
     unpickling a kernel's constants the first time it runs) reaches the caller as a
     ``SystemError`` ("returned a result with an exception set") whose cause chain holds
     it (seen in CI: a SIGINT during a run's first low-rank update exited 1 with a
-    traceback instead of 130)."""
+    traceback instead of 130); numba's compiler may wrap it in an error of its own."""
     seen: set[int] = set()
     e: BaseException | None = exc
     while e is not None and id(e) not in seen:

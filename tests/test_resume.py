@@ -332,6 +332,11 @@ def test_ctrl_c_inside_compiled_code_is_an_interrupt(tmp_path, monkeypatch, caps
     assert "interrupted" in err and "--resume" in err and "Traceback" not in err
     assert _summary(tmp_path / "cli")["status"] == "interrupted"
     assert not caused_by_interrupt(SystemError("another cause"))
+    # wrapped once more, as numba's compiler may wrap what a pass raised
+    try:
+        raise RuntimeError("Failed in nopython mode pipeline") from _wrapped_interrupt()
+    except RuntimeError as exc:
+        assert caused_by_interrupt(exc)
     monkeypatch.setattr(stepping.Stepper, "_accept",
                         lambda self, *a, **k: (_ for _ in ()).throw(SystemError("a bug")))
     with pytest.raises(SystemError, match="a bug"):

@@ -285,14 +285,14 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("fem-contact: interrupted", file=sys.stderr)
         return 130
-    except SystemError as exc:  # Ctrl-C inside compiled code's call-back (errors.py)
+    except BrokenPipeError:  # e.g. `fem-contact check CASE | head`
+        sys.stderr.close()
+        return 0
+    except Exception as exc:  # Ctrl-C inside compiled code, handed on wrapped (errors.py)
         if not caused_by_interrupt(exc):
             raise
         print("fem-contact: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:  # e.g. `fem-contact check CASE | head`
-        sys.stderr.close()
-        return 0
     return 0
 
 

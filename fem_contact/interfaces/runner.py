@@ -804,13 +804,15 @@ def _run(case, out_dir, overwrite, progress, capture, t_start, point=None, check
                        newton_iterations=obs.total_iterations, **_retry_counts(stepper))
         code = 1
         log.error("%s", msg, extra={FILE_ONLY: True})
-    except (KeyboardInterrupt, SystemError) as exc:
-        if not caused_by_interrupt(exc):  # (a SystemError of another cause: a bug)
+    except (KeyboardInterrupt, Exception) as exc:
+        # Ctrl-C, also as compiled code hands it on: wrapped in a SystemError (a Python
+        # call-back of numba's), or in another error whose cause it is (errors.py)
+        if not caused_by_interrupt(exc):  # (an error of another cause: a bug)
             raise
         try:
             obs.flush_checkpoint()  # the last converged step's, if it was kept back
-        except FemContactError as exc:
-            log.error("%s", exc, extra={FILE_ONLY: True})
+        except FemContactError as err:  # (not ``exc``: an except clause unbinds its name)
+            log.error("%s", err, extra={FILE_ONLY: True})
         summary.update(status="interrupted",
                        message=f"interrupted after {obs.steps} converged step(s); continue "
                        "with --resume", steps=obs.steps,
