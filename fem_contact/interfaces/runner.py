@@ -208,12 +208,14 @@ class _Observer:
                                   time.perf_counter() - self.t_start))
 
     def on_newton(self, step, attempt, t, row):
-        if self._attempt != (step, attempt) or row["iteration"] == 0:
+        if self._attempt != (step, attempt):  # (the stepper numbers every attempt)
             self.flush_newton()  # the earlier attempt's rows
-            retry = self._attempt is not None and self._attempt[0] == step
+            # the attempts since the step's last one seen (its number counts the attempts
+            # before it, one without rows included: Stepper._notify_newton)
+            seen = self._attempt[1] if self._attempt is not None and self._attempt[0] == step else 0
             self._attempt, self._attempt_iterations = (step, attempt), 0
-            if retry:  # the same step tried again (no on_step since)
-                self.retries += 1
+            if attempt > seen:  # the same step tried again (no on_step since)
+                self.retries += attempt - seen
                 self._report("attempt", step - 1, t, 0)
         if row["iteration"] > 0:
             self.total_iterations += 1

@@ -580,10 +580,11 @@ class Stepper:
                 pmethod = pth["method"]
             U, t = self._run_path(U, t, pmethod, resume=pth)
         res = self._res
-        c = self._ctr
-        res.steps, res.iterations, res.cutbacks = c["step"], c["it"], c["cut"]
-        res.refinements, res.freeze_retries = c["refine"], c["freeze"]
-        res.kink_accepts = c["kink"]
+        n = self.counters()
+        res.steps, res.iterations, res.cutbacks = (n["steps"], n["newton_iterations"],
+                                                   n["cutbacks"])
+        res.refinements, res.freeze_retries = n["jump_refinements"], n["freeze_retries"]
+        res.kink_accepts = self._ctr["kink"]
         res.time, res.U, res.wall = t, U, _time.perf_counter() - self._t_start
         return res
 
